@@ -1,0 +1,292 @@
+//! The pinhole model with Brown–Conrady lens distortion, shared by cameras and the projector.
+//!
+//! Conventions (OpenCV's): a world point `X` maps to camera coordinates `Xc = R·X + t`
+//! (millimetres); the camera looks along +Zc, image x to the right, y down; pixel centres sit at
+//! integer coordinates. Distortion acts on normalised coordinates `(x, y) = (Xc/Zc, Yc/Zc)` with
+//! radial `k1, k2, k3` and tangential `p1, p2` terms.
+
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Brown–Conrady distortion coefficients, in OpenCV's order `k1, k2, p1, p2, k3`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Distortion {
+    pub k1: f64,
+    pub k2: f64,
+    pub p1: f64,
+    pub p2: f64,
+    pub k3: f64,
+}
+
+impl Distortion {
+    pub fn is_zero(&self) -> bool {
+        *self == Distortion::default()
+    }
+
+    /// Maps undistorted normalised coordinates to distorted ones.
+    pub fn apply(&self, x: f64, y: f64) -> (f64, f64) {
+        let r2 = x * x + y * y;
+        let radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3));
+        let xd = x * radial + 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x);
+        let yd = y * radial + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y;
+        (xd, yd)
+    }
+
+    /// Inverts [`Distortion::apply`] by Newton's method on the 2×2 system (converges to
+    /// ~1e-15 in a few steps for the mild distortion of machine-vision lenses).
+    pub fn remove(&self, xd: f64, yd: f64) -> (f64, f64) {
+        if self.is_zero() {
+            return (xd, yd);
+        }
+        let (mut x, mut y) = (xd, yd);
+        for _ in 0..20 {
+            let (fx, fy) = self.apply(x, y);
+            let (ex, ey) = (fx - xd, fy - yd);
+            if ex.abs() < 1e-15 && ey.abs() < 1e-15 {
+                break;
+            }
+            // Numerical Jacobian: cheap and exact enough for a well-conditioned 2×2 system.
+            let h = 1e-7;
+            let (ax, ay) = self.apply(x + h, y);
+            let (bx, by) = self.apply(x, y + h);
+            let (j00, j10) = ((ax - fx) / h, (ay - fy) / h);
+            let (j01, j11) = ((bx - fx) / h, (by - fy) / h);
+            let det = j00 * j11 - j01 * j10;
+            if det.abs() < 1e-12 {
+                break;
+            }
+            x -= (j11 * ex - j01 * ey) / det;
+            y -= (-j10 * ex + j00 * ey) / det;
+        }
+        (x, y)
+    }
+}
+
+/// A calibrated pinhole device: intrinsics, distortion and pose.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Pinhole {
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub distortion: Distortion,
+    /// World → device rotation.
+    pub rotation: Matrix3<f64>,
+    /// World → device translation, mm.
+    pub translation_mm: Vector3<f64>,
+}
+
+/// Why a calibration cannot be used.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum CalibrationError {
+    #[error("{field}: {why}")]
+    Invalid { field: &'static str, why: String },
+}
+
+fn invalid(field: &'static str, why: impl Into<String>) -> CalibrationError {
+    CalibrationError::Invalid {
+        field,
+        why: why.into(),
+    }
+}
+
+impl Pinhole {
+    /// Builds a pose that sits at `position_mm` and looks at `target_mm`, with `up` pointing up
+    /// in the image (image y runs opposite to `up`).
+    pub fn look_at(
+        position_mm: Vector3<f64>,
+        target_mm: Vector3<f64>,
+        up: Vector3<f64>,
+    ) -> Option<(Matrix3<f64>, Vector3<f64>)> {
+        let z = (target_mm - position_mm).try_normalize(1e-12)?;
+        let y = (-(up - z * up.dot(&z))).try_normalize(1e-9)?;
+        let x = y.cross(&z);
+        let r = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
+        Some((r, -(r * position_mm)))
+    }
+
+    /// Checks what a decoder relies on: positive size, finite invertible intrinsics, and a proper
+    /// rotation. Names the offending field.
+    pub fn validate(&self) -> Result<(), CalibrationError> {
+        if self.width == 0 || self.height == 0 {
+            return Err(invalid("width/height", "must be positive"));
+        }
+        for (name, v) in [("fx", self.fx), ("fy", self.fy)] {
+            if !v.is_finite() || v.abs() < 1e-9 {
+                let why = format!("{v} makes the camera matrix non-invertible");
+                return Err(invalid(if name == "fx" { "fx" } else { "fy" }, why));
+            }
+        }
+        if !self.cx.is_finite() || !self.cy.is_finite() {
+            return Err(invalid("cx/cy", "must be finite"));
+        }
+        let d = self.distortion;
+        if ![d.k1, d.k2, d.k3, d.p1, d.p2].iter().all(|v| v.is_finite()) {
+            return Err(invalid("distortion", "coefficients must be finite"));
+        }
+        if !self.translation_mm.iter().all(|v| v.is_finite()) {
+            return Err(invalid("translation_mm", "must be finite"));
+        }
+        let r = &self.rotation;
+        let det = r.determinant();
+        if !det.is_finite() || det.abs() < 1e-9 {
+            return Err(invalid(
+                "rotation",
+                format!("matrix is singular (det = {det:.3e}), not invertible"),
+            ));
+        }
+        let ortho = (r.transpose() * r - Matrix3::identity()).norm();
+        if ortho > 1e-6 || det < 0.0 {
+            return Err(invalid(
+                "rotation",
+                format!("not a rotation (|RᵀR − I| = {ortho:.2e}, det = {det:.6})"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Centre of projection in the world frame, mm.
+    pub fn centre_mm(&self) -> Vector3<f64> {
+        -(self.rotation.transpose() * self.translation_mm)
+    }
+
+    /// World point to device coordinates.
+    pub fn to_device(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.rotation * p + self.translation_mm
+    }
+
+    /// Projects a world point to (distorted) pixel coordinates; `None` behind the device.
+    pub fn project(&self, p: &Vector3<f64>) -> Option<[f64; 2]> {
+        let c = self.to_device(p);
+        if c.z <= 1e-9 {
+            return None;
+        }
+        let (xd, yd) = self.distortion.apply(c.x / c.z, c.y / c.z);
+        Some([self.fx * xd + self.cx, self.fy * yd + self.cy])
+    }
+
+    /// Unit ray direction in the world frame through pixel `(col, row)`, lens distortion removed.
+    pub fn pixel_ray(&self, col: f64, row: f64) -> Vector3<f64> {
+        let (x, y) = self
+            .distortion
+            .remove((col - self.cx) / self.fx, (row - self.cy) / self.fy);
+        (self.rotation.transpose() * Vector3::new(x, y, 1.0)).normalize()
+    }
+}
+
+/// Every pixel's undistorted viewing ray, computed once per calibration and reused for every frame.
+#[derive(Clone, Debug)]
+pub struct RayTable {
+    pub width: u32,
+    pub height: u32,
+    pub origin_mm: Vector3<f64>,
+    /// Row-major unit directions in the world frame.
+    pub dirs: Vec<[f32; 3]>,
+}
+
+impl RayTable {
+    pub fn new(cam: &Pinhole) -> RayTable {
+        use rayon::prelude::*;
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let mut dirs = vec![[0f32; 3]; w * h];
+        dirs.par_chunks_mut(w).enumerate().for_each(|(row, out)| {
+            for (col, d) in out.iter_mut().enumerate() {
+                let r = cam.pixel_ray(col as f64, row as f64);
+                *d = [r.x as f32, r.y as f32, r.z as f32];
+            }
+        });
+        RayTable {
+            width: cam.width,
+            height: cam.height,
+            origin_mm: cam.centre_mm(),
+            dirs,
+        }
+    }
+
+    pub fn dir(&self, index: usize) -> Vector3<f64> {
+        let d = self.dirs[index];
+        Vector3::new(d[0] as f64, d[1] as f64, d[2] as f64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cam() -> Pinhole {
+        let (rotation, translation_mm) = Pinhole::look_at(
+            Vector3::new(30.0, 10.0, 100.0),
+            Vector3::zeros(),
+            Vector3::new(-1.0, 0.0, 0.0),
+        )
+        .unwrap();
+        Pinhole {
+            width: 640,
+            height: 480,
+            fx: 2000.0,
+            fy: 2001.0,
+            cx: 319.5,
+            cy: 239.5,
+            distortion: Distortion {
+                k1: -0.12,
+                k2: 0.05,
+                p1: 0.001,
+                p2: -0.0007,
+                k3: 0.0,
+            },
+            rotation,
+            translation_mm,
+        }
+    }
+
+    #[test]
+    fn undistort_inverts_distort() {
+        let d = cam().distortion;
+        for &(x, y) in &[(0.0, 0.0), (0.1, -0.05), (-0.16, 0.12), (0.2, 0.2)] {
+            let (xd, yd) = d.apply(x, y);
+            let (ux, uy) = d.remove(xd, yd);
+            assert!(
+                (ux - x).abs() < 1e-12 && (uy - y).abs() < 1e-12,
+                "{x},{y} -> {ux},{uy}"
+            );
+        }
+    }
+
+    #[test]
+    fn ray_through_pixel_projects_back_to_it() {
+        let c = cam();
+        c.validate().unwrap();
+        for &(col, row) in &[(0.0, 0.0), (319.5, 239.5), (600.2, 17.9), (5.0, 470.0)] {
+            let p = c.centre_mm() + c.pixel_ray(col, row) * 97.0;
+            let [u, v] = c.project(&p).unwrap();
+            assert!(
+                (u - col).abs() < 1e-6 && (v - row).abs() < 1e-6,
+                "({col},{row}) -> ({u},{v})"
+            );
+        }
+    }
+
+    #[test]
+    fn look_at_centres_the_target() {
+        let c = cam();
+        let [u, v] = c.project(&Vector3::zeros()).unwrap();
+        assert!((u - c.cx).abs() < 1e-9 && (v - c.cy).abs() < 1e-9);
+        assert!((c.centre_mm() - Vector3::new(30.0, 10.0, 100.0)).norm() < 1e-9);
+    }
+
+    #[test]
+    fn singular_rotation_is_rejected_by_name() {
+        let mut c = cam();
+        c.rotation = Matrix3::new(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0);
+        let e = c.validate().unwrap_err().to_string();
+        assert!(
+            e.starts_with("rotation") && e.contains("not invertible"),
+            "{e}"
+        );
+        let mut c = cam();
+        c.fx = 0.0;
+        assert!(c.validate().unwrap_err().to_string().starts_with("fx"));
+    }
+}

@@ -1,0 +1,260 @@
+//! Merging the cameras' organised point grids into one cloud without doubled layers.
+//!
+//! Where cameras overlap, each surface patch is kept from the one camera that sees it best (the
+//! smallest angle between its viewing ray and the surface normal, which sets both lateral
+//! resolution and depth precision). A point of camera `i` is dropped when another camera `j`
+//! projects it onto a pixel whose own point lies within `overlap_tolerance_mm` (so it is the same
+//! surface, not an occluded one) and `j` views that pixel more squarely. The normals used for the
+//! choice are taken over ±`normal_span_px` pixels, wide enough to average out the ridge slopes
+//! (up to ~20°) that would otherwise make the choice flicker at ridge scale along a seam.
+
+use super::camera::Pinhole;
+use super::triangulate::CameraPoints;
+use crate::types::PointCloud;
+use nalgebra::Vector3;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MergeParams {
+    /// Two cameras' points closer than this are the same surface, mm.
+    pub overlap_tolerance_mm: f64,
+    /// Half-width of the grid stencil for the normals that rank cameras, pixels.
+    pub normal_span_px: u32,
+    /// Keep every `stride`-th pixel of each grid in both directions (1 keeps all).
+    pub stride: u32,
+}
+
+impl Default for MergeParams {
+    fn default() -> Self {
+        MergeParams {
+            overlap_tolerance_mm: 0.2,
+            normal_span_px: 10,
+            stride: 1,
+        }
+    }
+}
+
+/// One camera's contribution.
+pub struct MergeView<'a> {
+    pub camera: &'a Pinhole,
+    pub points: &'a CameraPoints,
+    /// Per-pixel texture in DN, for the cloud's colour.
+    pub texture: &'a [f32],
+    /// Full scale of the texture (255 for 8-bit frames).
+    pub full_scale: f32,
+}
+
+/// Outward unit normals and view cosines of an organised grid (NaN normal where undefined).
+pub fn grid_normals(
+    points: &CameraPoints,
+    camera_centre: &Vector3<f64>,
+    span: u32,
+) -> Vec<[f32; 4]> {
+    let (w, h) = (points.width as usize, points.height as usize);
+    let k = span.max(1) as usize;
+    let mut out = vec![[f32::NAN; 4]; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(row, out)| {
+        for (col, o) in out.iter_mut().enumerate() {
+            let i = row * w + col;
+            let Some(p) = points.get(i) else { continue };
+            // The widest symmetric stencil up to k whose ends are both valid.
+            let pick = |a: Option<usize>, b: Option<usize>| match (
+                a.and_then(|a| points.get(a)),
+                b.and_then(|b| points.get(b)),
+            ) {
+                (Some(x), Some(y)) => Some(y - x),
+                _ => None,
+            };
+            let du = (1..=k)
+                .rev()
+                .find_map(|d| pick((col >= d).then(|| i - d), (col + d < w).then(|| i + d)));
+            let dv = (1..=k).rev().find_map(|d| {
+                pick(
+                    (row >= d).then(|| i - d * w),
+                    (row + d < h).then(|| i + d * w),
+                )
+            });
+            let (Some(du), Some(dv)) = (du, dv) else {
+                continue;
+            };
+            let Some(mut n) = du.cross(&dv).try_normalize(1e-12) else {
+                continue;
+            };
+            let view = (camera_centre - p).normalize();
+            if n.dot(&view) < 0.0 {
+                n = -n;
+            }
+            *o = [n.x as f32, n.y as f32, n.z as f32, n.dot(&view) as f32];
+        }
+    });
+    out
+}
+
+/// Merges the views into one cloud with normals, gray colours and per-point origins.
+pub fn merge_views(views: &[MergeView], params: &MergeParams) -> PointCloud {
+    let normals: Vec<Vec<[f32; 4]>> = views
+        .iter()
+        .map(|v| grid_normals(v.points, &v.camera.centre_mm(), params.normal_span_px))
+        .collect();
+    let stride = params.stride.max(1) as usize;
+    let tol2 = (params.overlap_tolerance_mm * params.overlap_tolerance_mm) as f32;
+    let mut cloud = PointCloud {
+        normals: Some(Vec::new()),
+        colors: Some(Vec::new()),
+        origin: Some(Vec::new()),
+        ..PointCloud::default()
+    };
+    for (ci, view) in views.iter().enumerate() {
+        let w = view.points.width as usize;
+        let kept: Vec<Vec<u32>> = (0..view.points.height as usize)
+            .into_par_iter()
+            .filter(|row| row % stride == 0)
+            .map(|row| {
+                (0..w)
+                    .step_by(stride)
+                    .map(|col| (row * w + col) as u32)
+                    .filter(|&i| {
+                        let i = i as usize;
+                        let q = normals[ci][i][3];
+                        q.is_finite() && !better_elsewhere(views, &normals, ci, i, q, tol2)
+                    })
+                    .collect()
+            })
+            .collect();
+        for i in kept.into_iter().flatten() {
+            let iu = i as usize;
+            let n = normals[ci][iu];
+            let g = (view.texture[iu] / view.full_scale * 255.0)
+                .round()
+                .clamp(0.0, 255.0) as u8;
+            cloud.points.push(view.points.points[iu]);
+            cloud.normals.as_mut().unwrap().push([n[0], n[1], n[2]]);
+            cloud.colors.as_mut().unwrap().push([g, g, g]);
+            cloud.origin.as_mut().unwrap().push((ci as u16, i));
+        }
+    }
+    cloud
+}
+
+/// Whether another view sees point `i` of view `ci` as the same surface, more squarely.
+fn better_elsewhere(
+    views: &[MergeView],
+    normals: &[Vec<[f32; 4]>],
+    ci: usize,
+    i: usize,
+    q: f32,
+    tol2: f32,
+) -> bool {
+    let p = views[ci].points.points[i];
+    let pv = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+    views.iter().enumerate().any(|(cj, other)| {
+        if cj == ci {
+            return false;
+        }
+        let Some([u, v]) = other.camera.project(&pv) else {
+            return false;
+        };
+        let (col, row) = (u.round(), v.round());
+        if col < 0.0
+            || row < 0.0
+            || col >= other.points.width as f64
+            || row >= other.points.height as f64
+        {
+            return false;
+        }
+        let j = row as usize * other.points.width as usize + col as usize;
+        let pj = other.points.points[j];
+        let qj = normals[cj][j][3];
+        if !pj[0].is_finite() || !qj.is_finite() {
+            return false;
+        }
+        let d2 = (0..3).map(|k| (pj[k] - p[k]).powi(2)).sum::<f32>();
+        d2 < tol2 && (qj > q || (qj == q && cj < ci))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cam(x: f64) -> Pinhole {
+        let (rotation, translation_mm) = Pinhole::look_at(
+            Vector3::new(x, 0.0, 100.0),
+            Vector3::zeros(),
+            Vector3::new(0.0, 1.0, 0.0),
+        )
+        .unwrap();
+        Pinhole {
+            width: 80,
+            height: 60,
+            fx: 800.0,
+            fy: 800.0,
+            cx: 39.5,
+            cy: 29.5,
+            distortion: Default::default(),
+            rotation,
+            translation_mm,
+        }
+    }
+
+    /// Two cameras see the same plane z = 0: every plane point is kept once, from the camera that
+    /// sees it more squarely, so no two merged points coincide.
+    #[test]
+    fn overlapping_views_give_a_single_layer() {
+        let cams = [cam(-20.0), cam(30.0)];
+        let grids: Vec<CameraPoints> = cams
+            .iter()
+            .map(|c| {
+                let rays = crate::algo::camera::RayTable::new(c);
+                let points = (0..rays.dirs.len())
+                    .map(|i| {
+                        let d = rays.dir(i);
+                        let p = rays.origin_mm + d * (-rays.origin_mm.z / d.z);
+                        [p.x as f32, p.y as f32, p.z as f32]
+                    })
+                    .collect();
+                CameraPoints {
+                    width: c.width,
+                    height: c.height,
+                    points,
+                }
+            })
+            .collect();
+        let tex = vec![100.0; 80 * 60];
+        let views: Vec<MergeView> = cams
+            .iter()
+            .zip(&grids)
+            .map(|(c, g)| MergeView {
+                camera: c,
+                points: g,
+                texture: &tex,
+                full_scale: 255.0,
+            })
+            .collect();
+        let cloud = merge_views(
+            &views,
+            &MergeParams {
+                normal_span_px: 2,
+                ..Default::default()
+            },
+        );
+        let origin = cloud.origin.as_ref().unwrap();
+        let from = |c| origin.iter().filter(|o| o.0 == c).count();
+        assert!(from(0) > 0 && from(1) > 0 && cloud.len() < 2 * 80 * 60);
+        // The plane's normal is +Z: camera 0 (20 mm off-axis) views it more squarely than camera 1
+        // (30 mm), so camera 1 keeps only what camera 0 cannot see.
+        for (p, o) in cloud.points.iter().zip(origin) {
+            if o.0 == 1 {
+                let seen_by_0 = cams[0]
+                    .project(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+                    .is_some_and(|[u, v]| u > 2.0 && v > 2.0 && u < 77.0 && v < 57.0);
+                assert!(!seen_by_0, "doubled point {p:?}");
+            }
+        }
+        for n in cloud.normals.as_ref().unwrap() {
+            assert!((n[2] - 1.0).abs() < 1e-4, "{n:?}");
+        }
+    }
+}

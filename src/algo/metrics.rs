@@ -1,0 +1,131 @@
+//! Decode metrics against per-pixel ground truth (DESIGN.md, "Metrics").
+
+use super::camera::Pinhole;
+use super::phase::PhaseMap;
+use super::triangulate::CameraPoints;
+use serde::Serialize;
+
+/// Per-pixel truth of one camera, as plain slices (the simulator fills them).
+pub struct PixelTruth<'a> {
+    /// Whether the camera and the projector both see the pixel's surface point.
+    pub seen: &'a dyn Fn(usize) -> bool,
+    /// True projector coordinate along the encoded axis, pixels.
+    pub coord: &'a dyn Fn(usize) -> f32,
+    /// True surface point, world mm.
+    pub point: &'a [[f32; 3]],
+    /// Base-surface normal under it.
+    pub base_normal: &'a [[f32; 3]],
+    /// True ridge height above the base, mm.
+    pub height: &'a [f32],
+}
+
+/// How well one camera decoded.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct DecodeMetrics {
+    /// Pixels whose surface point both the camera and the projector see.
+    pub pixels_seen: usize,
+    /// Of those, the pixels decoded.
+    pub pixels_decoded: usize,
+    pub decoded_fraction: f64,
+    /// Pixels decoded although truth says nothing is seen there.
+    pub decoded_unseen: usize,
+    pub proj_coord_rms_px: f64,
+    pub proj_coord_max_px: f64,
+    /// Decoded pixels whose coordinate is off by more than half the finest fringe period.
+    pub fringe_order_errors: usize,
+    pub depth_rms_um: f64,
+    pub depth_max_um: f64,
+    /// Least-squares ratio of the ridge height seen in the cloud to the true ridge height
+    /// (1 = ridges recovered at full amplitude, 0 = smoothed away).
+    pub ridge_amplitude_ratio: f64,
+}
+
+/// Compares a camera's phase map and points with truth. `finest_period_px` is the size of one
+/// fringe-order error.
+pub fn decode_metrics(
+    camera: &Pinhole,
+    phase: &PhaseMap,
+    points: &CameraPoints,
+    truth: &PixelTruth,
+    finest_period_px: f64,
+) -> DecodeMetrics {
+    let mut m = DecodeMetrics::default();
+    let (mut se_c, mut se_d, mut hh, mut hm) = (0f64, 0f64, 0f64, 0f64);
+    let mut n_points = 0usize;
+    for i in 0..phase.coord.len() {
+        let seen = (truth.seen)(i);
+        let c = phase.coord[i];
+        m.pixels_seen += seen as usize;
+        if !c.is_finite() {
+            continue;
+        }
+        if !seen {
+            m.decoded_unseen += 1;
+            continue;
+        }
+        m.pixels_decoded += 1;
+        let e = (c - (truth.coord)(i)).abs() as f64;
+        se_c += e * e;
+        m.proj_coord_max_px = m.proj_coord_max_px.max(e);
+        if e > 0.5 * finest_period_px {
+            m.fringe_order_errors += 1;
+        }
+        let Some(p) = points.get(i) else { continue };
+        let t = truth.point[i];
+        let tv = nalgebra::Vector3::new(t[0] as f64, t[1] as f64, t[2] as f64);
+        let dz = (camera.to_device(&p).z - camera.to_device(&tv).z) * 1000.0;
+        se_d += dz * dz;
+        m.depth_max_um = m.depth_max_um.max(dz.abs());
+        n_points += 1;
+        let n = truth.base_normal[i];
+        let dn = (p - tv).dot(&nalgebra::Vector3::new(
+            n[0] as f64,
+            n[1] as f64,
+            n[2] as f64,
+        ));
+        let h = truth.height[i] as f64;
+        hh += h * h;
+        hm += (h + dn) * h;
+    }
+    if m.pixels_seen > 0 {
+        m.decoded_fraction = m.pixels_decoded as f64 / m.pixels_seen as f64;
+    }
+    if m.pixels_decoded > 0 {
+        m.proj_coord_rms_px = (se_c / m.pixels_decoded as f64).sqrt();
+    }
+    if n_points > 0 {
+        m.depth_rms_um = (se_d / n_points as f64).sqrt();
+    }
+    if hh > 0.0 {
+        m.ridge_amplitude_ratio = hm / hh;
+    }
+    m
+}
+
+/// Pools several cameras' metrics (RMS pooled by pixel count, maxima and counts combined).
+pub fn pool(all: &[DecodeMetrics]) -> DecodeMetrics {
+    let mut m = DecodeMetrics::default();
+    let (mut c2, mut d2, mut amp) = (0.0, 0.0, 0.0);
+    for a in all {
+        m.pixels_seen += a.pixels_seen;
+        m.pixels_decoded += a.pixels_decoded;
+        m.decoded_unseen += a.decoded_unseen;
+        m.fringe_order_errors += a.fringe_order_errors;
+        m.proj_coord_max_px = m.proj_coord_max_px.max(a.proj_coord_max_px);
+        m.depth_max_um = m.depth_max_um.max(a.depth_max_um);
+        let n = a.pixels_decoded as f64;
+        c2 += a.proj_coord_rms_px.powi(2) * n;
+        d2 += a.depth_rms_um.powi(2) * n;
+        amp += a.ridge_amplitude_ratio * n;
+    }
+    if m.pixels_seen > 0 {
+        m.decoded_fraction = m.pixels_decoded as f64 / m.pixels_seen as f64;
+    }
+    if m.pixels_decoded > 0 {
+        let n = m.pixels_decoded as f64;
+        m.proj_coord_rms_px = (c2 / n).sqrt();
+        m.depth_rms_um = (d2 / n).sqrt();
+        m.ridge_amplitude_ratio = amp / n;
+    }
+    m
+}

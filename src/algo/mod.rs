@@ -1,0 +1,8 @@
+//! The pure algorithms: no I/O, threads (beyond rayon's data parallelism), clocks or config.
+//! Each takes plain data and its own `Params` struct and returns plain data.
+
+pub mod camera;
+pub mod merge;
+pub mod metrics;
+pub mod phase;
+pub mod triangulate;

@@ -1,0 +1,175 @@
+//! `rollscan bench`: the benchmark harness behind docs/benchmarks.md.
+//!
+//! Times decode + triangulation for one camera on one core and for the whole 3-camera scan
+//! (decode, triangulate, merge) on every core, as medians over repeated runs, and measures heap:
+//! the binary installs [`CountingAlloc`], so the peak of live heap bytes during a stage is exact.
+
+use crate::app::SimScanner;
+use crate::config::Config;
+use crate::pipeline::{self, StageTime};
+use anyhow::Result;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+static LIVE: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+
+/// The system allocator, counting live and peak heap bytes.
+pub struct CountingAlloc;
+
+unsafe impl GlobalAlloc for CountingAlloc {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        // SAFETY: forwarded unchanged to the system allocator.
+        let p = unsafe { System.alloc(layout) };
+        if !p.is_null() {
+            let now = LIVE.fetch_add(layout.size(), Ordering::Relaxed) + layout.size();
+            PEAK.fetch_max(now, Ordering::Relaxed);
+        }
+        p
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: forwarded unchanged to the system allocator.
+        unsafe { System.dealloc(ptr, layout) };
+        LIVE.fetch_sub(layout.size(), Ordering::Relaxed);
+    }
+}
+
+/// Live heap bytes now (0 unless the binary installed [`CountingAlloc`]).
+pub fn heap_live() -> usize {
+    LIVE.load(Ordering::Relaxed)
+}
+
+/// Resets the peak to the current live size and returns it.
+pub fn heap_reset_peak() -> usize {
+    let live = LIVE.load(Ordering::Relaxed);
+    PEAK.store(live, Ordering::Relaxed);
+    live
+}
+
+pub fn heap_peak() -> usize {
+    PEAK.load(Ordering::Relaxed)
+}
+
+/// The process's peak resident set (VmHWM), bytes.
+pub fn peak_rss() -> Option<usize> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: usize = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn stage_ms(stages: &[StageTime], prefix: &str) -> f64 {
+    stages
+        .iter()
+        .filter(|s| s.stage.starts_with(prefix))
+        .map(|s| s.wall_ms)
+        .sum()
+}
+
+const MB: f64 = 1024.0 * 1024.0;
+
+pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
+    let repeat = repeat.max(1);
+    let scanner = SimScanner::new(cfg, None)?;
+    let t0 = Instant::now();
+    let fs = scanner.rig.capture(0);
+    let capture_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let params = cfg.process_params();
+    let cam = fs.calibration.cameras.len() / 2;
+    let dev = &fs.calibration.cameras[cam].model;
+    let frames_bytes: usize = fs
+        .frames
+        .iter()
+        .flatten()
+        .map(|f| f.pixels.len() * f.pixels.bit_depth() as usize / 8)
+        .sum();
+
+    // One camera, one core.
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let (mut dec, mut tri, mut tot) = (Vec::new(), Vec::new(), Vec::new());
+    let mut cam_heap = 0;
+    for _ in 0..repeat {
+        let base = heap_reset_peak();
+        let mut stages = Vec::new();
+        let r = one.install(|| {
+            pipeline::decode_camera(&fs, &scanner.prepared, cam, &params, &mut stages)
+        })?;
+        cam_heap = cam_heap.max(heap_peak() - base);
+        drop(r);
+        let (d, t) = (
+            stage_ms(&stages, "decode"),
+            stage_ms(&stages, "triangulate"),
+        );
+        dec.push(d);
+        tri.push(t);
+        tot.push(d + t);
+    }
+
+    // The whole scan, all cores.
+    let threads = rayon::current_num_threads();
+    let (mut sd, mut st, mut sm, mut stot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut scan_heap = 0;
+    let mut points = 0;
+    for _ in 0..repeat {
+        let base = heap_reset_peak();
+        let t0 = Instant::now();
+        let r = pipeline::process(&fs, &scanner.prepared, &params)?;
+        stot.push(t0.elapsed().as_secs_f64() * 1e3);
+        scan_heap = scan_heap.max(heap_peak() - base);
+        sd.push(stage_ms(&r.stages, "decode"));
+        st.push(stage_ms(&r.stages, "triangulate"));
+        sm.push(stage_ms(&r.stages, "merge"));
+        points = r.cloud.len();
+    }
+    println!(
+        "rollscan bench — median of {repeat} runs; heap peaks are bytes allocated by the stage"
+    );
+    println!();
+    println!(
+        "| run | threads | decode ms | triangulate ms | merge ms | total ms | stage heap peak MB |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    println!(
+        "| one camera ({}×{}, {} frames) | 1 | {:.1} | {:.1} | – | {:.1} | {:.1} |",
+        dev.width,
+        dev.height,
+        fs.schedule.frame_count(),
+        median(dec),
+        median(tri),
+        median(tot),
+        cam_heap as f64 / MB
+    );
+    println!(
+        "| whole scan ({} cameras, {} points) | {threads} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
+        fs.frames.len(),
+        points,
+        median(sd),
+        median(st),
+        median(sm),
+        median(stot),
+        scan_heap as f64 / MB
+    );
+    println!();
+    println!(
+        "setup (ray casting the simulated finger, ray tables): {:.0} ms; rendering one capture: {:.0} ms",
+        scanner.setup_ms, capture_ms
+    );
+    println!(
+        "frames of one capture: {:.1} MB; live heap with the simulator loaded: {:.1} MB",
+        frames_bytes as f64 / MB,
+        heap_live() as f64 / MB
+    );
+    if let Some(rss) = peak_rss() {
+        println!(
+            "peak resident set of the whole process (simulator included): {:.1} MB",
+            rss as f64 / MB
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,5 @@
+//! The hardware edge: the simulated rig and recorded frame sets (replay). Real devices (serial
+//! projector, V4L2 cameras) live here too, behind the same data types.
+
+pub mod replay;
+pub mod sim;

@@ -1,0 +1,289 @@
+//! The simulated projector/camera rig: the project's measuring instrument.
+//!
+//! [`SimRig`] builds a seeded synthetic finger, places the pinhole projector and cameras from
+//! [`SimParams`], casts every camera's rays once, and then renders any number of captures of the
+//! configured pattern schedule with exact per-pixel ground truth ([`truth`]).
+
+pub mod finger;
+pub mod params;
+pub mod render;
+pub mod ridges;
+pub mod rng;
+pub mod truth;
+
+use crate::algo::camera::Pinhole;
+use crate::algo::phase::PatternSchedule;
+use crate::types::{Device, FrameSet, RigCalibration};
+use finger::{Base, Finger, Shape};
+use nalgebra::{Rotation3, Vector3};
+pub use params::SimParams;
+use render::{Albedo, CameraCast, PatternLight};
+use ridges::{RidgeField, RidgeParams};
+use rng::{Rng, stream};
+
+/// Why a simulated rig cannot be built; names the `[sim]` key at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("sim.{key}: {why}")]
+    Invalid { key: String, why: String },
+}
+
+fn invalid(key: impl Into<String>, why: impl Into<String>) -> SimError {
+    SimError::Invalid {
+        key: key.into(),
+        why: why.into(),
+    }
+}
+
+/// A ready simulated rig.
+pub struct SimRig {
+    pub params: SimParams,
+    pub schedule: PatternSchedule,
+    pub finger: Finger,
+    pub albedo: Albedo,
+    pub calibration: RigCalibration,
+    pub casts: Vec<CameraCast>,
+    lights: Vec<PatternLight>,
+}
+
+fn vec3(a: [f64; 3]) -> Vector3<f64> {
+    Vector3::new(a[0], a[1], a[2])
+}
+
+#[allow(clippy::too_many_arguments)]
+fn pinhole(
+    key: &str,
+    width: u32,
+    height: u32,
+    (fx, fy, cx, cy): (f64, f64, f64, f64),
+    distortion: crate::algo::camera::Distortion,
+    position: [f64; 3],
+    look_at: [f64; 3],
+    up: [f64; 3],
+) -> Result<Pinhole, SimError> {
+    let (rotation, translation_mm) = Pinhole::look_at(vec3(position), vec3(look_at), vec3(up))
+        .ok_or_else(|| {
+            invalid(
+                format!("{key}.up"),
+                "position, look_at_mm and up are degenerate",
+            )
+        })?;
+    let p = Pinhole {
+        width,
+        height,
+        fx,
+        fy,
+        cx,
+        cy,
+        distortion,
+        rotation,
+        translation_mm,
+    };
+    p.validate().map_err(|e| invalid(key, e.to_string()))?;
+    Ok(p)
+}
+
+impl SimRig {
+    /// Builds the finger and the devices, and casts every camera's rays.
+    pub fn new(params: &SimParams, schedule: &PatternSchedule) -> Result<SimRig, SimError> {
+        validate(params)?;
+        schedule.validate().map_err(|e| invalid("patterns", e))?;
+        let f = &params.finger;
+        let seed = params.seed;
+        let base = Base::new(Shape {
+            a: f.half_width_mm,
+            b: f.half_thickness_mm,
+            c: f.tip_length_mm,
+            body_mm: f.body_length_mm,
+        });
+        let pr = &params.print;
+        let ridges = RidgeField::new(
+            &RidgeParams {
+                class: f.pattern,
+                period_mm: f.ridge_period_mm,
+                minutiae: f.minutiae,
+                s_half_mm: pr.s_half_mm,
+                t_min_mm: pr.t_min_mm,
+                t_max_mm: pr.t_max_mm,
+            },
+            seed,
+        );
+        // Pose: the axis point under the middle of the print area goes to offset_mm.
+        let mut rng = Rng::new(seed, stream::POSE);
+        let mut jit = |v: f64| v + rng.uniform(-1.0, 1.0) * f.pose_jitter_deg;
+        let (roll, pitch, yaw) = (jit(f.roll_deg), jit(f.pitch_deg), jit(f.yaw_deg));
+        let rotation = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw.to_radians())
+            * Rotation3::from_axis_angle(&Vector3::x_axis(), pitch.to_radians())
+            * Rotation3::from_axis_angle(&Vector3::y_axis(), roll.to_radians());
+        let t_mid = 0.5 * (pr.t_min_mm + pr.t_max_mm);
+        let (_, q_mid) = base
+            .param_of_st(0.0, t_mid)
+            .ok_or_else(|| invalid("print", "the print area's middle is not on the finger"))?;
+        let axis_mid = Vector3::new(0.0, base.sample(0.0, q_mid).point.y, 0.0);
+        let mut jitter = [0.0; 3];
+        for j in jitter.iter_mut() {
+            *j = rng.uniform(-1.0, 1.0) * f.pose_jitter_mm;
+        }
+        let translation = vec3(f.offset_mm) + vec3(jitter) - rotation * axis_mid;
+        let finger = Finger::new(base, ridges, f.ridge_amplitude_mm, rotation, translation);
+        let albedo = Albedo::new(f.albedo_min, f.albedo_max, seed);
+
+        let p = &params.projector;
+        let projector = pinhole(
+            "projector",
+            p.width,
+            p.height,
+            (p.fx, p.fy, p.cx, p.cy),
+            p.distortion,
+            p.position_mm,
+            p.look_at_mm,
+            p.up,
+        )?;
+        let mut cameras = Vec::new();
+        for (i, c) in params.cameras.iter().enumerate() {
+            let model = pinhole(
+                &format!("cameras[{i}]"),
+                c.width,
+                c.height,
+                (c.fx, c.fy, c.cx, c.cy),
+                c.distortion,
+                c.position_mm,
+                c.look_at_mm,
+                c.up,
+            )?;
+            cameras.push(Device {
+                id: c.id.clone(),
+                model,
+            });
+        }
+        let casts = cameras
+            .iter()
+            .map(|c| CameraCast::new(&c.model, &projector, &finger, &albedo))
+            .collect();
+        let extent = schedule.extent(p.width, p.height) as u32;
+        let lights = schedule
+            .patterns()
+            .iter()
+            .map(|pat| PatternLight::new(pat, extent, p))
+            .collect();
+        Ok(SimRig {
+            params: params.clone(),
+            schedule: schedule.clone(),
+            finger,
+            albedo,
+            calibration: RigCalibration {
+                projector: Device {
+                    id: p.id.clone(),
+                    model: projector,
+                },
+                cameras,
+            },
+            casts,
+            lights,
+        })
+    }
+
+    /// Renders capture number `scan` (which, with the seed, keys the sensor noise).
+    pub fn capture(&self, scan: u64) -> FrameSet {
+        let r = &self.params.render;
+        let n_pat = self.lights.len();
+        let frames = self
+            .casts
+            .iter()
+            .enumerate()
+            .map(|(ci, cast)| {
+                (0..n_pat)
+                    .map(|k| {
+                        let sequence = scan * n_pat as u64 + k as u64;
+                        let ts = sequence * r.frame_period_us;
+                        let key = render::noise_key(self.params.seed, scan, ci, k);
+                        render::render_frame(
+                            cast,
+                            &self.lights[k],
+                            self.schedule.orientation,
+                            r,
+                            key,
+                            sequence,
+                            ts,
+                        )
+                    })
+                    .collect()
+            })
+            .collect();
+        FrameSet {
+            calibration: self.calibration.clone(),
+            schedule: self.schedule.clone(),
+            frames,
+        }
+    }
+}
+
+fn validate(p: &SimParams) -> Result<(), SimError> {
+    let f = &p.finger;
+    let positive = [
+        ("finger.half_width_mm", f.half_width_mm),
+        ("finger.half_thickness_mm", f.half_thickness_mm),
+        ("finger.tip_length_mm", f.tip_length_mm),
+        ("finger.body_length_mm", f.body_length_mm),
+        ("finger.ridge_period_mm", f.ridge_period_mm),
+        ("print.ppi", p.print.ppi),
+        ("print.s_half_mm", p.print.s_half_mm),
+        ("projector.gamma", p.projector.gamma),
+        ("projector.gamma_correction", p.projector.gamma_correction),
+    ];
+    for (k, v) in positive {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(invalid(k, format!("must be a positive number, not {v}")));
+        }
+    }
+    if !(f.ridge_amplitude_mm >= 0.0 && f.ridge_amplitude_mm < 0.2) {
+        return Err(invalid(
+            "finger.ridge_amplitude_mm",
+            "must be in [0, 0.2) mm",
+        ));
+    }
+    if !(f.albedo_min > 0.0 && f.albedo_min <= f.albedo_max && f.albedo_max <= 1.0) {
+        return Err(invalid(
+            "finger.albedo_min",
+            "need 0 < albedo_min ≤ albedo_max ≤ 1",
+        ));
+    }
+    if !(p.print.t_min_mm >= 0.0 && p.print.t_min_mm < p.print.t_max_mm) {
+        return Err(invalid("print.t_min_mm", "need 0 ≤ t_min_mm < t_max_mm"));
+    }
+    if p.print.grid_points < 2 {
+        return Err(invalid("print.grid_points", "at least 2"));
+    }
+    let r = &p.render;
+    if r.bit_depth != 8 && r.bit_depth != 16 {
+        return Err(invalid(
+            "render.bit_depth",
+            format!("8 or 16, not {}", r.bit_depth),
+        ));
+    }
+    for (k, v) in [
+        ("render.noise_dn", r.noise_dn),
+        ("render.blur_px", r.blur_px),
+        ("render.ambient_dn", r.ambient_dn),
+        ("projector.defocus_px", p.projector.defocus_px),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(invalid(k, format!("must be ≥ 0, not {v}")));
+        }
+    }
+    if !(p.projector.pattern_bits >= 1 && p.projector.pattern_bits <= 16) {
+        return Err(invalid("projector.pattern_bits", "1 to 16"));
+    }
+    if p.cameras.is_empty() {
+        return Err(invalid("cameras", "at least one camera"));
+    }
+    let mut ids: Vec<&str> = p.cameras.iter().map(|c| c.id.as_str()).collect();
+    ids.sort();
+    if let Some(w) = ids.windows(2).find(|w| w[0] == w[1]) {
+        return Err(invalid(
+            "cameras",
+            format!("duplicate camera id {:?}", w[0]),
+        ));
+    }
+    Ok(())
+}

@@ -1,0 +1,237 @@
+//! Parameters of the simulated rig, as read from the `[sim]` tables of a config file.
+//! Every field has a default; docs/config.md lists them all.
+
+use crate::algo::camera::Distortion;
+use crate::hw::sim::ridges::PatternClass;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimParams {
+    /// Seeds the finger (ridges, minutiae, pose, albedo) and the sensor noise.
+    pub seed: u64,
+    pub finger: FingerParams,
+    pub print: PrintParams,
+    pub render: RenderParams,
+    pub projector: SimProjector,
+    pub cameras: Vec<SimCamera>,
+}
+
+impl Default for SimParams {
+    fn default() -> Self {
+        let cam = |id: &str, angle_deg: f64| {
+            let a = angle_deg.to_radians();
+            SimCamera {
+                id: id.into(),
+                position_mm: [110.0 * a.sin(), 0.0, 110.0 * a.cos()],
+                ..SimCamera::default()
+            }
+        };
+        SimParams {
+            seed: 1,
+            finger: FingerParams::default(),
+            print: PrintParams::default(),
+            render: RenderParams::default(),
+            projector: SimProjector::default(),
+            cameras: vec![
+                cam("cam-left", -45.0),
+                cam("cam-centre", 0.0),
+                cam("cam-right", 45.0),
+            ],
+        }
+    }
+}
+
+/// The synthetic finger (DESIGN.md, "The simulated rig").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FingerParams {
+    pub half_width_mm: f64,
+    pub half_thickness_mm: f64,
+    pub tip_length_mm: f64,
+    pub body_length_mm: f64,
+    pub ridge_period_mm: f64,
+    pub ridge_amplitude_mm: f64,
+    pub pattern: PatternClass,
+    pub minutiae: usize,
+    /// Nominal pose: rotations about the finger axis (roll), X (pitch) and Z (yaw).
+    pub roll_deg: f64,
+    pub pitch_deg: f64,
+    pub yaw_deg: f64,
+    /// Where the middle of the print area's axis sits in the world, mm.
+    pub offset_mm: [f64; 3],
+    /// Seeded uniform jitter added to each angle and offset.
+    pub pose_jitter_deg: f64,
+    pub pose_jitter_mm: f64,
+    pub albedo_min: f64,
+    pub albedo_max: f64,
+}
+
+impl Default for FingerParams {
+    fn default() -> Self {
+        FingerParams {
+            half_width_mm: 8.0,
+            half_thickness_mm: 6.5,
+            tip_length_mm: 8.0,
+            body_length_mm: 30.0,
+            ridge_period_mm: 0.47,
+            ridge_amplitude_mm: 0.03,
+            pattern: PatternClass::Loop,
+            minutiae: 30,
+            roll_deg: 0.0,
+            pitch_deg: 0.0,
+            yaw_deg: 0.0,
+            offset_mm: [0.0, 0.0, 0.0],
+            pose_jitter_deg: 2.0,
+            pose_jitter_mm: 0.5,
+            albedo_min: 0.75,
+            albedo_max: 0.95,
+        }
+    }
+}
+
+/// The printed area in the rolled domain and the truth raster.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PrintParams {
+    pub ppi: f64,
+    /// s spans ±s_half_mm; t spans [t_min_mm, t_max_mm] (t = 0 at the tip apex).
+    pub s_half_mm: f64,
+    pub t_min_mm: f64,
+    pub t_max_mm: f64,
+    /// Points per side of the distortion grid (47 → 2,209 points, as in the thesis).
+    pub grid_points: usize,
+}
+
+impl Default for PrintParams {
+    fn default() -> Self {
+        PrintParams {
+            ppi: 500.0,
+            s_half_mm: 8.0,
+            t_min_mm: 6.0,
+            t_max_mm: 24.0,
+            grid_points: 47,
+        }
+    }
+}
+
+/// Image formation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RenderParams {
+    /// DN of a white pattern on albedo 1 at normal incidence and the reference distance.
+    pub peak_dn: f64,
+    /// DN of ambient light on albedo 1.
+    pub ambient_dn: f64,
+    /// Gaussian sensor noise, σ in DN.
+    pub noise_dn: f64,
+    /// Camera defocus: Gaussian σ in camera pixels (0 disables).
+    pub blur_px: f64,
+    /// 8 or 16.
+    pub bit_depth: u8,
+    pub exposure_us: u64,
+    pub frame_period_us: u64,
+}
+
+impl Default for RenderParams {
+    fn default() -> Self {
+        RenderParams {
+            peak_dn: 230.0,
+            ambient_dn: 6.0,
+            noise_dn: 2.0,
+            blur_px: 0.5,
+            bit_depth: 8,
+            exposure_us: 8000,
+            frame_period_us: 16_667,
+        }
+    }
+}
+
+/// The simulated projector (a DLP LightCrafter 4500-like 912 × 1140 light engine).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimProjector {
+    pub id: String,
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub distortion: Distortion,
+    pub position_mm: [f64; 3],
+    pub look_at_mm: [f64; 3],
+    /// Direction that appears up in the projector image.
+    pub up: [f64; 3],
+    /// The light engine's true gamma.
+    pub gamma: f64,
+    /// The gamma the rig pre-compensates patterns with (a mismatch shows as phase harmonics).
+    pub gamma_correction: f64,
+    /// Bits per pattern value on the DMD.
+    pub pattern_bits: u8,
+    /// Defocus: Gaussian σ in projector pixels, on top of the DMD pixel's box.
+    pub defocus_px: f64,
+}
+
+impl Default for SimProjector {
+    fn default() -> Self {
+        SimProjector {
+            id: "sim-projector".into(),
+            width: 912,
+            height: 1140,
+            fx: 2500.0,
+            fy: 2500.0,
+            cx: 455.5,
+            cy: 569.5,
+            distortion: Distortion::default(),
+            position_mm: [0.0, 45.0, 100.0],
+            look_at_mm: [0.0, 0.0, 0.0],
+            up: [-1.0, 0.0, 0.0],
+            gamma: 2.2,
+            gamma_correction: 2.2,
+            pattern_bits: 8,
+            defocus_px: 0.8,
+        }
+    }
+}
+
+/// One simulated camera.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimCamera {
+    pub id: String,
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub distortion: Distortion,
+    pub position_mm: [f64; 3],
+    pub look_at_mm: [f64; 3],
+    pub up: [f64; 3],
+}
+
+impl Default for SimCamera {
+    fn default() -> Self {
+        SimCamera {
+            id: "cam".into(),
+            width: 1280,
+            height: 1024,
+            fx: 3900.0,
+            fy: 3900.0,
+            cx: 639.5,
+            cy: 511.5,
+            distortion: Distortion {
+                k1: -0.05,
+                k2: 0.02,
+                p1: 2e-4,
+                p2: -1e-4,
+                k3: 0.0,
+            },
+            position_mm: [0.0, 0.0, 110.0],
+            look_at_mm: [0.0, 0.0, 0.0],
+            up: [-1.0, 0.0, 0.0],
+        }
+    }
+}

@@ -1,0 +1,427 @@
+//! Image formation for the simulated rig.
+//!
+//! Rays are cast once per camera ([`CameraCast`]): each pixel's ray hits the ridged finger (or
+//! not), the hit is tested for the projector's view (facing, cast shadow, inside the projector
+//! frame) and projected into the projector. A frame is then cheap: the pattern's light at that
+//! projector coordinate ([`PatternLight`]: the DMD's quantised, gamma-encoded values, each pixel a
+//! box blurred by the projector's defocus), times Lambertian shading, albedo and inverse-square
+//! falloff, plus ambient light; then camera defocus blur, Gaussian noise and quantisation.
+
+use super::finger::Finger;
+use super::params::{RenderParams, SimProjector};
+use super::rng::{gaussian, mix64, stream};
+use crate::algo::camera::Pinhole;
+use crate::algo::phase::{FringeOrientation, Pattern};
+use crate::types::{Frame, Pixels};
+use nalgebra::Vector3;
+use rayon::prelude::*;
+
+/// Pixel flags of a cast.
+pub const HIT: u8 = 1;
+/// The hit point's ridged surface faces the projector, is not in shadow and lies inside the projector's frame.
+pub const LIT: u8 = 2;
+
+/// Per-pixel ground truth of one camera, row-major (structure of arrays).
+#[derive(Clone, Debug)]
+pub struct CameraCast {
+    pub width: u32,
+    pub height: u32,
+    pub flags: Vec<u8>,
+    /// Ridged hit point, world mm (NaN where no hit).
+    pub point: Vec<[f32; 3]>,
+    /// Base-surface normal under the hit, world (NaN where no hit).
+    pub base_normal: Vec<[f32; 3]>,
+    /// Ridge height at the hit above the base, mm.
+    pub ridge_mm: Vec<f32>,
+    /// Rolled coordinates (s, t), mm (NaN where no hit).
+    pub st: Vec<[f32; 2]>,
+    /// Projector coordinates (u, v), pixels (NaN where not lit).
+    pub proj: Vec<[f32; 2]>,
+    /// albedo·cos(incidence)·falloff for lit pixels, else 0.
+    pub radiance: Vec<f32>,
+    pub albedo: Vec<f32>,
+}
+
+/// A smooth seeded albedo over the rolled domain (a few long-wavelength sinusoids).
+#[derive(Clone, Debug)]
+pub struct Albedo {
+    lo: f64,
+    hi: f64,
+    waves: Vec<(f64, f64, f64)>,
+}
+
+impl Albedo {
+    pub fn new(lo: f64, hi: f64, seed: u64) -> Albedo {
+        let mut rng = super::rng::Rng::new(seed, stream::ALBEDO);
+        let waves = (0..3)
+            .map(|_| {
+                let (ang, wl) = (
+                    rng.uniform(0.0, std::f64::consts::TAU),
+                    rng.uniform(3.0, 9.0),
+                );
+                let k = std::f64::consts::TAU / wl;
+                (
+                    k * ang.cos(),
+                    k * ang.sin(),
+                    rng.uniform(0.0, std::f64::consts::TAU),
+                )
+            })
+            .collect();
+        Albedo { lo, hi, waves }
+    }
+
+    pub fn at(&self, s: f64, t: f64) -> f64 {
+        let v: f64 = self
+            .waves
+            .iter()
+            .map(|(ks, kt, ph)| (ks * s + kt * t + ph).cos())
+            .sum::<f64>()
+            / self.waves.len() as f64;
+        self.lo + (self.hi - self.lo) * 0.5 * (1.0 + v)
+    }
+}
+
+impl CameraCast {
+    /// Casts every pixel of `camera` at `finger`, as seen and lit by `projector`.
+    pub fn new(
+        camera: &Pinhole,
+        projector: &Pinhole,
+        finger: &Finger,
+        albedo: &Albedo,
+    ) -> CameraCast {
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        let n = w * h;
+        let origin = camera.centre_mm();
+        let light = projector.centre_mm();
+        let d0 = light.norm();
+        let nan3 = [f32::NAN; 3];
+        let nan2 = [f32::NAN; 2];
+        let rows: Vec<Vec<PixelTruth>> = (0..h)
+            .into_par_iter()
+            .map(|row| {
+                (0..w)
+                    .map(|col| {
+                        let d = camera.pixel_ray(col as f64, row as f64);
+                        cast_pixel(&origin, &d, projector, finger, albedo, &light, d0)
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut cast = CameraCast {
+            width: camera.width,
+            height: camera.height,
+            flags: vec![0; n],
+            point: vec![nan3; n],
+            base_normal: vec![nan3; n],
+            ridge_mm: vec![0.0; n],
+            st: vec![nan2; n],
+            proj: vec![nan2; n],
+            radiance: vec![0.0; n],
+            albedo: vec![0.0; n],
+        };
+        for (i, px) in rows.into_iter().flatten().enumerate() {
+            cast.flags[i] = px.flags;
+            cast.point[i] = px.point;
+            cast.base_normal[i] = px.base_normal;
+            cast.ridge_mm[i] = px.height;
+            cast.st[i] = px.st;
+            cast.proj[i] = px.proj;
+            cast.radiance[i] = px.radiance;
+            cast.albedo[i] = px.albedo;
+        }
+        cast
+    }
+
+    pub fn count(&self, flags: u8) -> usize {
+        self.flags.iter().filter(|&&f| f & flags == flags).count()
+    }
+}
+
+struct PixelTruth {
+    flags: u8,
+    point: [f32; 3],
+    base_normal: [f32; 3],
+    height: f32,
+    st: [f32; 2],
+    proj: [f32; 2],
+    radiance: f32,
+    albedo: f32,
+}
+
+fn f3(v: &Vector3<f64>) -> [f32; 3] {
+    [v.x as f32, v.y as f32, v.z as f32]
+}
+
+fn cast_pixel(
+    origin: &Vector3<f64>,
+    d: &Vector3<f64>,
+    projector: &Pinhole,
+    finger: &Finger,
+    albedo: &Albedo,
+    light: &Vector3<f64>,
+    d0: f64,
+) -> PixelTruth {
+    let mut px = PixelTruth {
+        flags: 0,
+        point: [f32::NAN; 3],
+        base_normal: [f32::NAN; 3],
+        height: 0.0,
+        st: [f32::NAN; 2],
+        proj: [f32::NAN; 2],
+        radiance: 0.0,
+        albedo: 0.0,
+    };
+    let Some(hit) = finger.intersect(origin, d) else {
+        return px;
+    };
+    px.flags = HIT;
+    px.point = f3(&hit.point);
+    px.base_normal = f3(&hit.base_normal);
+    px.height = hit.height as f32;
+    px.st = [hit.s as f32, hit.t as f32];
+    let a = albedo.at(hit.s, hit.t);
+    px.albedo = a as f32;
+    let to_light = light - hit.point;
+    let dist = to_light.norm();
+    let l = to_light / dist;
+    // The projector sees the point when the ridged surface itself faces it (a ridge flank turned
+    // away is dark even where the base faces the light) and nothing casts a shadow on it.
+    if hit.normal.dot(&l) <= 0.0 || !finger.unshadowed(&hit.point, light) {
+        return px;
+    }
+    let Some([u, v]) = projector.project(&hit.point) else {
+        return px;
+    };
+    let (pw, ph) = (projector.width as f64, projector.height as f64);
+    if !(-0.5..pw - 0.5).contains(&u) || !(-0.5..ph - 0.5).contains(&v) {
+        return px;
+    }
+    px.flags |= LIT;
+    px.proj = [u as f32, v as f32];
+    let cos_inc = hit.normal.dot(&l).max(0.0);
+    px.radiance = (a * cos_inc * (d0 / dist).powi(2)) as f32;
+    px
+}
+
+/// The light one pattern puts at a continuous projector coordinate: DMD pixel values (gamma
+/// pre-compensated, quantised to the pattern bit depth, then through the engine's true gamma),
+/// each pixel a unit box convolved with a Gaussian of the defocus σ, sampled every 1/16 pixel.
+#[derive(Clone, Debug)]
+pub struct PatternLight {
+    start: f64,
+    table: Vec<f32>,
+}
+
+const LIGHT_SUBSTEPS: f64 = 16.0;
+
+impl PatternLight {
+    pub fn new(pattern: &Pattern, extent: u32, p: &SimProjector) -> PatternLight {
+        let levels = ((1u32 << p.pattern_bits.clamp(1, 16)) - 1) as f64;
+        let dmd: Vec<f64> = (0..extent)
+            .map(|j| {
+                let ideal = pattern.intensity(j as f64, extent as f64);
+                let coded = (ideal.powf(1.0 / p.gamma_correction) * levels).round() / levels;
+                coded.powf(p.gamma)
+            })
+            .collect();
+        let sigma = p.defocus_px.max(0.0);
+        let reach = (4.0 * sigma).ceil() as i64 + 1;
+        let start = -(reach as f64) - 1.0;
+        let len = ((extent as f64 - start + reach as f64 + 1.0) * LIGHT_SUBSTEPS) as usize;
+        let table = (0..len)
+            .into_par_iter()
+            .map(|k| {
+                let c = start + k as f64 / LIGHT_SUBSTEPS;
+                let lo = ((c - reach as f64).floor() as i64).max(0);
+                let hi = ((c + reach as f64).ceil() as i64).min(extent as i64 - 1);
+                (lo..=hi)
+                    .map(|j| dmd[j as usize] * box_gauss(c - j as f64, sigma))
+                    .sum::<f64>() as f32
+            })
+            .collect();
+        PatternLight { start, table }
+    }
+
+    #[inline]
+    pub fn at(&self, c: f32) -> f32 {
+        let x = (c as f64 - self.start) * LIGHT_SUBSTEPS;
+        let i = x.floor();
+        let f = (x - i) as f32;
+        let i = i as usize;
+        match (self.table.get(i), self.table.get(i + 1)) {
+            (Some(a), Some(b)) => a + (b - a) * f,
+            _ => 0.0,
+        }
+    }
+}
+
+/// A unit box centred at 0 convolved with N(0, σ²), at x.
+fn box_gauss(x: f64, sigma: f64) -> f64 {
+    if sigma < 1e-6 {
+        return if x.abs() < 0.5 { 1.0 } else { 0.0 };
+    }
+    let k = 1.0 / (sigma * std::f64::consts::SQRT_2);
+    0.5 * (erf((x + 0.5) * k) - erf((x - 0.5) * k))
+}
+
+/// erf to 1.2e-7 (Numerical Recipes' erfc Chebyshev fit).
+pub fn erf(x: f64) -> f64 {
+    let z = x.abs();
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let y = t
+        * (-z * z - 1.265_512_23
+            + t * (1.000_023_68
+                + t * (0.374_091_96
+                    + t * (0.096_784_18
+                        + t * (-0.186_288_06
+                            + t * (0.278_868_07
+                                + t * (-1.135_203_98
+                                    + t * (1.488_515_87
+                                        + t * (-0.822_152_23 + t * 0.170_872_77)))))))))
+            .exp();
+    if x >= 0.0 { 1.0 - y } else { y - 1.0 }
+}
+
+/// Renders one frame of `cast` under `light`.
+#[allow(clippy::too_many_arguments)]
+pub fn render_frame(
+    cast: &CameraCast,
+    light: &PatternLight,
+    orientation: FringeOrientation,
+    r: &RenderParams,
+    noise_key: u64,
+    sequence: u64,
+    timestamp_us: u64,
+) -> Frame {
+    let (w, h) = (cast.width as usize, cast.height as usize);
+    let axis = match orientation {
+        FringeOrientation::Vertical => 0,
+        FringeOrientation::Horizontal => 1,
+    };
+    let mut img: Vec<f32> = (0..w * h)
+        .into_par_iter()
+        .map(|i| {
+            if cast.flags[i] & HIT == 0 {
+                return 0.0;
+            }
+            let mut v = cast.albedo[i] * r.ambient_dn as f32;
+            if cast.flags[i] & LIT != 0 {
+                v += cast.radiance[i] * r.peak_dn as f32 * light.at(cast.proj[i][axis]);
+            }
+            v
+        })
+        .collect();
+    if r.blur_px > 0.0 {
+        img = gaussian_blur(&img, w, h, r.blur_px);
+    }
+    let full = ((1u32 << r.bit_depth) - 1) as f32;
+    let scale = full / 255.0;
+    let sigma = r.noise_dn as f32;
+    let noisy = |i: usize, v: f32| {
+        let n = gaussian(noise_key, i as u64) as f32 * sigma;
+        ((v + n) * scale).round().clamp(0.0, full)
+    };
+    let pixels = if r.bit_depth == 8 {
+        Pixels::U8(
+            img.par_iter()
+                .enumerate()
+                .map(|(i, &v)| noisy(i, v) as u8)
+                .collect(),
+        )
+    } else {
+        Pixels::U16(
+            img.par_iter()
+                .enumerate()
+                .map(|(i, &v)| noisy(i, v) as u16)
+                .collect(),
+        )
+    };
+    Frame {
+        width: cast.width,
+        height: cast.height,
+        pixels,
+        sequence,
+        timestamp_us,
+    }
+}
+
+/// Key for the noise of one frame of one scan of one camera.
+pub fn noise_key(seed: u64, scan: u64, camera: usize, frame: usize) -> u64 {
+    mix64(seed ^ mix64(stream::NOISE ^ mix64(scan ^ mix64(((camera as u64) << 32) | frame as u64))))
+}
+
+/// Separable Gaussian blur, edges clamped.
+fn gaussian_blur(img: &[f32], w: usize, h: usize, sigma: f64) -> Vec<f32> {
+    let r = (3.0 * sigma).ceil() as isize;
+    let mut k: Vec<f32> = (-r..=r)
+        .map(|x| (-(x * x) as f64 / (2.0 * sigma * sigma)).exp() as f32)
+        .collect();
+    let sum: f32 = k.iter().sum();
+    k.iter_mut().for_each(|v| *v /= sum);
+    let mut tmp = vec![0f32; w * h];
+    tmp.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
+        let row = &img[y * w..(y + 1) * w];
+        for (x, o) in out.iter_mut().enumerate() {
+            *o = k
+                .iter()
+                .enumerate()
+                .map(|(j, kv)| {
+                    kv * row[(x as isize + j as isize - r).clamp(0, w as isize - 1) as usize]
+                })
+                .sum();
+        }
+    });
+    let mut out = vec![0f32; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, o)| {
+        for (j, kv) in k.iter().enumerate() {
+            let yy = (y as isize + j as isize - r).clamp(0, h as isize - 1) as usize;
+            let src = &tmp[yy * w..(yy + 1) * w];
+            for (ov, sv) in o.iter_mut().zip(src) {
+                *ov += kv * sv;
+            }
+        }
+    });
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn erf_matches_known_values() {
+        for &(x, v) in &[
+            (0.0, 0.0),
+            (0.5, 0.520_499_877_8),
+            (1.0, 0.842_700_792_9),
+            (-2.0, -0.995_322_265),
+        ] {
+            assert!((erf(x) - v).abs() < 2e-7, "erf({x})");
+        }
+    }
+
+    /// With gamma matched and fine quantisation, the projected light is the ideal sinusoid with
+    /// its contrast reduced by exactly the box–Gaussian transfer function at that frequency.
+    #[test]
+    fn pattern_light_is_an_attenuated_sinusoid() {
+        let p = SimProjector {
+            pattern_bits: 16,
+            ..SimProjector::default()
+        };
+        let pat = Pattern {
+            periods: 64.0,
+            shift_rad: 0.7,
+        };
+        let light = PatternLight::new(&pat, 912, &p);
+        let f = 64.0 / 912.0; // cycles per pixel
+        let sigma = p.defocus_px;
+        let w = std::f64::consts::TAU * f;
+        let mtf = (w / 2.0).sin() / (w / 2.0) * (-0.5 * (w * sigma).powi(2)).exp();
+        for k in 0..500 {
+            let c = 100.0 + k as f64 * 1.37;
+            let ideal = 0.5 + 0.5 * mtf * (w * c + 0.7).cos();
+            let got = light.at(c as f32) as f64;
+            assert!((got - ideal).abs() < 2e-4, "at {c}: {got} vs {ideal}");
+        }
+    }
+}

@@ -1,0 +1,119 @@
+//! The `rollscan` command line: parses flags, then dispatches to the jobs in `rollscan::app`.
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[global_allocator]
+static ALLOC: rollscan::bench::CountingAlloc = rollscan::bench::CountingAlloc;
+
+#[derive(Parser)]
+#[command(
+    name = "rollscan",
+    version,
+    about = "Touchless 3D fingerprint scanner software"
+)]
+struct Cli {
+    /// Config file (TOML); without it the built-in simulated rig (config/sim.toml) is used.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    /// More log output (-v info is the default; -vv debug).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+    /// Only errors.
+    #[arg(short, long, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    mode: Mode,
+}
+
+#[derive(Subcommand)]
+enum Mode {
+    /// Run one scan on the configured rig and write a scan folder into the spool.
+    Scan {
+        /// Seed of the simulated finger and noise (overrides sim.seed).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Spool folder (overrides output.spool_dir).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Record one capture of the simulated rig, with ground truth, as a frame set folder.
+    Simulate {
+        /// The frame set folder to create (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        seed: Option<u64>,
+    },
+    /// Decode recorded frame sets into scan folders.
+    Replay {
+        /// Frame set folders.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Spool folder (overrides output.spool_dir).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Time decode and triangulation on the simulated rig and report peak memory.
+    Bench {
+        /// Repetitions of each timed run (the median is reported).
+        #[arg(long, default_value_t = 7)]
+        repeat: usize,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let level = match (cli.quiet, cli.verbose) {
+        (true, _) => tracing::Level::ERROR,
+        (false, 0 | 1) => tracing::Level::INFO,
+        _ => tracing::Level::DEBUG,
+    };
+    tracing_subscriber::fmt()
+        .with_max_level(level)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
+    let cfg = rollscan::config::Config::load(cli.config.as_deref())?;
+    match cli.mode {
+        Mode::Scan { seed, out } => {
+            let dir = rollscan::app::scan(&cfg, seed, out.as_deref())?;
+            println!("{}", dir.display());
+        }
+        Mode::Simulate { out, seed } => {
+            let dir = rollscan::app::simulate(&cfg, seed, &out)?;
+            println!("{}", dir.display());
+        }
+        Mode::Replay { dirs, out } => {
+            let spool = out.unwrap_or_else(|| cfg.file.output.spool_dir.clone());
+            let mut failed = 0;
+            for d in &dirs {
+                match rollscan::app::replay_one(&cfg, d, &spool) {
+                    Ok(p) => println!("{}", p.display()),
+                    Err(e) => {
+                        tracing::error!("{}: {e:#}", d.display());
+                        failed += 1;
+                    }
+                }
+            }
+            if failed > 0 {
+                tracing::error!("{failed} of {} frame sets failed", dirs.len());
+                return Ok(ExitCode::FAILURE);
+            }
+        }
+        Mode::Bench { repeat } => rollscan::bench::run(&cfg, repeat)?,
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,491 @@
+//! Files rollscan writes and reads: PNG (8/16-bit grayscale, with resolution), PLY point clouds,
+//! NumPy `.npy` arrays for ground truth, JSON; and atomic writes.
+//!
+//! Everything a scan produces goes into a [`StagingDir`], a hidden folder beside its final name
+//! that is renamed into place only when complete, so a reader never sees a half-written scan and
+//! a failed scan leaves nothing behind. Files are 0640 and folders 0750: fingerprints are
+//! biometric data.
+
+use crate::types::PointCloud;
+use std::fs::{self, File, OpenOptions};
+use std::io::{self, BufWriter, Write};
+use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt};
+use std::path::{Path, PathBuf};
+
+pub const FILE_MODE: u32 = 0o640;
+pub const DIR_MODE: u32 = 0o750;
+
+/// Writes `bytes` to `path` atomically: a temporary file beside it, fsync, rename, fsync folder.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .ok_or_else(|| io::Error::other("no file name"))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    let result = (|| {
+        let mut f = OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .mode(FILE_MODE)
+            .open(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        fs::rename(&tmp, path)?;
+        File::open(dir)?.sync_all()
+    })();
+    if result.is_err() {
+        let _ = fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// A folder filled under a hidden name and renamed to its final name by [`StagingDir::commit`];
+/// dropped uncommitted, it is removed with everything in it.
+pub struct StagingDir {
+    staging: PathBuf,
+    target: PathBuf,
+    committed: bool,
+}
+
+impl StagingDir {
+    /// Stages `target`, which must not exist yet. Its parent is created if needed.
+    pub fn new(target: &Path) -> io::Result<StagingDir> {
+        let parent = target
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        fs::DirBuilder::new()
+            .recursive(true)
+            .mode(DIR_MODE)
+            .create(parent)?;
+        if target.exists() {
+            return Err(io::Error::new(
+                io::ErrorKind::AlreadyExists,
+                format!("{} already exists", target.display()),
+            ));
+        }
+        let name = target
+            .file_name()
+            .ok_or_else(|| io::Error::other("no folder name"))?;
+        let staging = parent.join(format!(
+            ".{}.partial-{}",
+            name.to_string_lossy(),
+            std::process::id()
+        ));
+        if staging.exists() {
+            fs::remove_dir_all(&staging)?;
+        }
+        fs::DirBuilder::new().mode(DIR_MODE).create(&staging)?;
+        Ok(StagingDir {
+            staging,
+            target: target.to_path_buf(),
+            committed: false,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.staging
+    }
+
+    pub fn target(&self) -> &Path {
+        &self.target
+    }
+
+    /// Writes one file (relative path; sub-folders are created) and fsyncs it.
+    pub fn write(&self, rel: &str, bytes: &[u8]) -> io::Result<()> {
+        let path = self.staging.join(rel);
+        if let Some(p) = path.parent() {
+            fs::DirBuilder::new()
+                .recursive(true)
+                .mode(DIR_MODE)
+                .create(p)?;
+        }
+        let mut f = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(FILE_MODE)
+            .open(&path)?;
+        f.write_all(bytes)?;
+        f.sync_all()
+    }
+
+    /// Renames the staged folder to its target.
+    pub fn commit(mut self) -> io::Result<PathBuf> {
+        File::open(&self.staging)?.sync_all()?;
+        fs::rename(&self.staging, &self.target)?;
+        if let Some(p) = self.target.parent() {
+            File::open(if p.as_os_str().is_empty() {
+                Path::new(".")
+            } else {
+                p
+            })?
+            .sync_all()?;
+        }
+        self.committed = true;
+        Ok(self.target.clone())
+    }
+}
+
+impl Drop for StagingDir {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = fs::remove_dir_all(&self.staging);
+        }
+    }
+}
+
+/// Encodes 8-bit grayscale as PNG, with its resolution (pHYs) when `ppi` is given.
+pub fn png_gray8(width: u32, height: u32, data: &[u8], ppi: Option<f64>) -> Vec<u8> {
+    encode_png(width, height, png::BitDepth::Eight, data, ppi)
+}
+
+/// Encodes 16-bit grayscale as PNG (samples are stored big-endian, as PNG requires).
+pub fn png_gray16(width: u32, height: u32, data: &[u16]) -> Vec<u8> {
+    let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_be_bytes()).collect();
+    encode_png(width, height, png::BitDepth::Sixteen, &bytes, None)
+}
+
+fn encode_png(
+    width: u32,
+    height: u32,
+    depth: png::BitDepth,
+    data: &[u8],
+    ppi: Option<f64>,
+) -> Vec<u8> {
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, width, height);
+        enc.set_color(png::ColorType::Grayscale);
+        enc.set_depth(depth);
+        enc.set_compression(png::Compression::Fast);
+        if let Some(ppi) = ppi {
+            let ppm = (ppi / 0.0254).round() as u32;
+            enc.set_pixel_dims(Some(png::PixelDimensions {
+                xppu: ppm,
+                yppu: ppm,
+                unit: png::Unit::Meter,
+            }));
+        }
+        // Writing into a Vec cannot fail for a well-formed header and a buffer of the right size.
+        let mut w = enc.write_header().expect("PNG header");
+        w.write_image_data(data)
+            .expect("PNG data of the declared size");
+    }
+    out
+}
+
+/// A decoded grayscale PNG.
+#[derive(Debug)]
+pub struct GrayPng {
+    pub width: u32,
+    pub height: u32,
+    pub bit_depth: u8,
+    /// Samples; 8-bit images widen to u16 only in `samples16`.
+    pub samples8: Vec<u8>,
+    pub samples16: Vec<u16>,
+    /// Pixels per metre, if the file says.
+    pub pixels_per_metre: Option<u32>,
+}
+
+/// Decodes an 8- or 16-bit grayscale PNG; anything else is an error that says what it is.
+pub fn read_gray_png(bytes: &[u8]) -> Result<GrayPng, String> {
+    let dec = png::Decoder::new(io::Cursor::new(bytes));
+    let mut reader = dec
+        .read_info()
+        .map_err(|e| format!("not a readable PNG: {e}"))?;
+    let info = reader.info();
+    let (width, height) = (info.width, info.height);
+    let pixels_per_metre = info
+        .pixel_dims
+        .filter(|d| d.unit == png::Unit::Meter)
+        .map(|d| d.xppu);
+    if info.color_type != png::ColorType::Grayscale {
+        return Err(format!(
+            "colour type {:?}, expected grayscale",
+            info.color_type
+        ));
+    }
+    let bit_depth = match info.bit_depth {
+        png::BitDepth::Eight => 8,
+        png::BitDepth::Sixteen => 16,
+        other => return Err(format!("bit depth {other:?}, expected 8 or 16")),
+    };
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| "image too large".to_string())?;
+    let mut buf = vec![0u8; size];
+    reader
+        .next_frame(&mut buf)
+        .map_err(|e| format!("corrupt PNG data: {e}"))?;
+    let (samples8, samples16) = if bit_depth == 8 {
+        (buf, Vec::new())
+    } else {
+        (
+            Vec::new(),
+            buf.chunks_exact(2)
+                .map(|c| u16::from_be_bytes([c[0], c[1]]))
+                .collect(),
+        )
+    };
+    Ok(GrayPng {
+        width,
+        height,
+        bit_depth,
+        samples8,
+        samples16,
+        pixels_per_metre,
+    })
+}
+
+/// PLY encodings.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PlyEncoding {
+    Binary,
+    Ascii,
+}
+
+/// Encodes a cloud as PLY (binary little-endian or ASCII) with normals and colours when present.
+pub fn ply_bytes(cloud: &PointCloud, encoding: PlyEncoding) -> Vec<u8> {
+    let mut out = BufWriter::new(Vec::with_capacity(cloud.len() * 27 + 300));
+    let fmt = match encoding {
+        PlyEncoding::Binary => "binary_little_endian",
+        PlyEncoding::Ascii => "ascii",
+    };
+    let normals = cloud.normals.as_ref().filter(|n| n.len() == cloud.len());
+    let colors = cloud.colors.as_ref().filter(|c| c.len() == cloud.len());
+    let mut header = format!(
+        "ply\nformat {fmt} 1.0\ncomment rollscan {} point cloud, units mm\nelement vertex {}\n\
+         property float x\nproperty float y\nproperty float z\n",
+        env!("CARGO_PKG_VERSION"),
+        cloud.len()
+    );
+    if normals.is_some() {
+        header.push_str("property float nx\nproperty float ny\nproperty float nz\n");
+    }
+    if colors.is_some() {
+        header.push_str("property uchar red\nproperty uchar green\nproperty uchar blue\n");
+    }
+    header.push_str("end_header\n");
+    // Writes into a Vec cannot fail.
+    let _ = out.write_all(header.as_bytes());
+    for (i, p) in cloud.points.iter().enumerate() {
+        match encoding {
+            PlyEncoding::Binary => {
+                for v in p {
+                    let _ = out.write_all(&v.to_le_bytes());
+                }
+                if let Some(n) = normals {
+                    for v in &n[i] {
+                        let _ = out.write_all(&v.to_le_bytes());
+                    }
+                }
+                if let Some(c) = colors {
+                    let _ = out.write_all(&c[i]);
+                }
+            }
+            PlyEncoding::Ascii => {
+                let _ = write!(out, "{} {} {}", p[0], p[1], p[2]);
+                if let Some(n) = normals {
+                    let _ = write!(out, " {} {} {}", n[i][0], n[i][1], n[i][2]);
+                }
+                if let Some(c) = colors {
+                    let _ = write!(out, " {} {} {}", c[i][0], c[i][1], c[i][2]);
+                }
+                let _ = writeln!(out);
+            }
+        }
+    }
+    out.into_inner().unwrap_or_default()
+}
+
+/// Element types of the `.npy` files rollscan writes and reads.
+pub trait NpyElement: Copy {
+    const DESCR: &'static str;
+    fn put(self, out: &mut Vec<u8>);
+    fn get(b: &[u8]) -> Self;
+    const SIZE: usize;
+}
+impl NpyElement for f32 {
+    const DESCR: &'static str = "<f4";
+    const SIZE: usize = 4;
+    fn put(self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+    fn get(b: &[u8]) -> Self {
+        f32::from_le_bytes([b[0], b[1], b[2], b[3]])
+    }
+}
+impl NpyElement for u8 {
+    const DESCR: &'static str = "|u1";
+    const SIZE: usize = 1;
+    fn put(self, out: &mut Vec<u8>) {
+        out.push(self);
+    }
+    fn get(b: &[u8]) -> Self {
+        b[0]
+    }
+}
+
+/// Encodes a C-ordered array as NumPy `.npy` (format 1.0).
+pub fn npy_bytes<T: NpyElement>(shape: &[usize], data: impl IntoIterator<Item = T>) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let shape_txt = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
+    let mut header = format!(
+        "{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}",
+        T::DESCR,
+        shape_txt
+    );
+    // Magic (6) + version (2) + length (2) + header + '\n' must be a multiple of 64.
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    for v in data {
+        v.put(&mut out);
+    }
+    out
+}
+
+/// Decodes a `.npy` written by [`npy_bytes`]: checks type and shape, returns the elements.
+pub fn read_npy<T: NpyElement>(bytes: &[u8], shape: &[usize]) -> Result<Vec<T>, String> {
+    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+        return Err("not a .npy file".into());
+    }
+    let hlen = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    let header = bytes
+        .get(10..10 + hlen)
+        .and_then(|h| std::str::from_utf8(h).ok())
+        .ok_or("truncated .npy header")?;
+    if !header.contains(&format!("'descr': '{}'", T::DESCR))
+        || header.contains("'fortran_order': True")
+    {
+        return Err(format!(
+            "expected a C-ordered {} array, header says {}",
+            T::DESCR,
+            header.trim()
+        ));
+    }
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let want = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
+    if !header.contains(&format!("'shape': {want}")) {
+        return Err(format!(
+            "expected shape {want}, header says {}",
+            header.trim()
+        ));
+    }
+    let n: usize = shape.iter().product();
+    let body = &bytes[10 + hlen..];
+    if body.len() != n * T::SIZE {
+        return Err(format!(
+            "{} data bytes, expected {}",
+            body.len(),
+            n * T::SIZE
+        ));
+    }
+    Ok(body.chunks_exact(T::SIZE).map(T::get).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn png_round_trips_with_resolution() {
+        let data: Vec<u8> = (0..12u8).collect();
+        let bytes = png_gray8(4, 3, &data, Some(500.0));
+        let img = read_gray_png(&bytes).unwrap();
+        assert_eq!((img.width, img.height, img.bit_depth), (4, 3, 8));
+        assert_eq!(img.samples8, data);
+        // 500 ppi = 19,685 pixels per metre.
+        assert_eq!(img.pixels_per_metre, Some(19_685));
+        let d16: Vec<u16> = vec![0, 1, 65535, 300];
+        let img = read_gray_png(&png_gray16(2, 2, &d16)).unwrap();
+        assert_eq!((img.bit_depth, img.samples16.clone()), (16, d16));
+    }
+
+    #[test]
+    fn corrupt_png_is_an_error() {
+        let mut bytes = png_gray8(4, 3, &[7; 12], None);
+        let n = bytes.len();
+        bytes.truncate(n - 20);
+        assert!(read_gray_png(&bytes).is_err());
+        assert!(
+            read_gray_png(b"not a png")
+                .unwrap_err()
+                .contains("not a readable PNG")
+        );
+    }
+
+    #[test]
+    fn npy_round_trips_and_checks_shape() {
+        let v = [1.0f32, -2.5, 3.25, f32::NAN, 0.0, 6.0];
+        let b = npy_bytes(&[2, 3], v);
+        assert_eq!((10 + u16::from_le_bytes([b[8], b[9]]) as usize) % 64, 0);
+        let back: Vec<f32> = read_npy(&b, &[2, 3]).unwrap();
+        assert_eq!(back[2], 3.25);
+        assert!(back[3].is_nan());
+        assert!(read_npy::<f32>(&b, &[3, 2]).is_err());
+        assert!(read_npy::<u8>(&b, &[2, 3]).is_err());
+    }
+
+    #[test]
+    fn ply_header_counts_and_sizes() {
+        let cloud = PointCloud {
+            points: vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.5]],
+            normals: Some(vec![[0.0, 0.0, 1.0]; 2]),
+            colors: Some(vec![[9, 9, 9]; 2]),
+            origin: None,
+        };
+        let b = ply_bytes(&cloud, PlyEncoding::Binary);
+        let text = String::from_utf8_lossy(&b);
+        let end = text.find("end_header\n").unwrap() + 11;
+        assert!(text.contains("element vertex 2"));
+        assert_eq!(b.len() - end, 2 * (24 + 3));
+        let a = String::from_utf8(ply_bytes(&cloud, PlyEncoding::Ascii)).unwrap();
+        assert!(a.ends_with("4 5 6.5 0 0 1 9 9 9\n"), "{a}");
+    }
+
+    #[test]
+    fn staging_dir_vanishes_unless_committed() {
+        let root = std::env::temp_dir().join(format!("rollscan-stage-{}", std::process::id()));
+        let target = root.join("scan-1");
+        {
+            let s = StagingDir::new(&target).unwrap();
+            s.write("a/b.txt", b"x").unwrap();
+        }
+        assert!(!target.exists());
+        assert_eq!(fs::read_dir(&root).unwrap().count(), 0);
+        let s = StagingDir::new(&target).unwrap();
+        s.write("b.txt", b"y").unwrap();
+        s.commit().unwrap();
+        assert_eq!(fs::read(target.join("b.txt")).unwrap(), b"y");
+        use std::os::unix::fs::PermissionsExt;
+        let mode = fs::metadata(target.join("b.txt"))
+            .unwrap()
+            .permissions()
+            .mode()
+            & 0o777;
+        assert_eq!(mode & !FILE_MODE, 0, "mode {mode:o}");
+        fs::remove_dir_all(&root).unwrap();
+    }
+}
