@@ -243,12 +243,15 @@ pub fn decode_phase<T: Sample>(
         }
     }
     let levels = level_tables(schedule);
-    let min_b = params.min_modulation * full_scale;
-    let max_res = params.max_order_residual_rad;
-    let scale = (extent / (std::f64::consts::TAU * schedule.levels.last().unwrap().periods)) as f32;
+    let limits = Limits {
+        full_scale,
+        min_b: params.min_modulation * full_scale,
+        max_res: params.max_order_residual_rad,
+        lo: params.edge_margin_px,
+        hi: extent as f32 - params.edge_margin_px,
+        scale: (extent / (std::f64::consts::TAU * schedule.levels.last().unwrap().periods)) as f32,
+    };
     let w = width as usize;
-    let (lo, hi) = (params.edge_margin_px, extent as f32 - params.edge_margin_px);
-
     let mut coord = vec![f32::NAN; n_px];
     let mut modulation = vec![0f32; n_px];
     let mut texture = vec![0f32; n_px];
@@ -257,20 +260,14 @@ pub fn decode_phase<T: Sample>(
         .zip(modulation.par_chunks_mut(w))
         .zip(texture.par_chunks_mut(w))
         .enumerate()
-        .for_each(|(row, ((coord, modulation), texture))| {
-            let base = row * w;
-            for col in 0..w {
-                let i = base + col;
-                if let Some((c, b, a)) =
-                    decode_pixel(frames, i, &levels, full_scale, min_b, max_res)
-                    && (lo..=hi).contains(&(c * scale))
-                {
-                    coord[col] = c * scale;
-                    modulation[col] = b;
-                    texture[col] = a;
-                }
-            }
-        });
+        .for_each_init(
+            || RowScratch::new(levels.len(), w),
+            |scratch, (row, ((coord, modulation), texture))| {
+                let span = row * w..(row + 1) * w;
+                let rows: Vec<&[T]> = frames.iter().map(|f| &f[span.clone()]).collect();
+                decode_row(&rows, &levels, &limits, scratch, coord, modulation, texture);
+            },
+        );
     Ok(PhaseMap {
         width,
         height,
@@ -318,85 +315,151 @@ fn level_tables(schedule: &PatternSchedule) -> Vec<LevelTable> {
         .collect()
 }
 
-/// Wrapped phase in (−π, π], modulation and mean of one level at one pixel.
-#[inline(always)]
-fn level_phase<T: Sample>(frames: &[&[T]], i: usize, l: &LevelTable) -> (f32, f32, f32, f32) {
-    let (mut s, mut c, mut sum, mut max) = (0f32, 0f32, 0f32, 0f32);
-    for (n, &(sn, cn)) in l.trig.iter().enumerate() {
-        let v = frames[l.first + n][i].value();
-        s += v * sn;
-        c += v * cn;
-        sum += v;
-        max = max.max(v);
-    }
-    let b = l.two_over_n * (s * s + c * c).sqrt();
-    (fast_atan2(-s, c), b, sum * l.two_over_n * 0.5, max)
-}
-
-/// Returns (absolute phase of the finest level, its modulation, its mean) or `None` if masked.
-#[inline(always)]
-fn decode_pixel<T: Sample>(
-    frames: &[&[T]],
-    i: usize,
-    levels: &[LevelTable],
+struct Limits {
     full_scale: f32,
     min_b: f32,
     max_res: f32,
-) -> Option<(f32, f32, f32)> {
-    // The finest level first: it has the weakest modulation, and most rejected pixels
-    // (background, shadow) fail here before any other level is read.
-    let finest = levels.last().unwrap();
-    let (phi_f, b_f, a_f, max_f) = level_phase(frames, i, finest);
-    if !(b_f >= min_b) || max_f >= full_scale {
-        return None;
-    }
-    let (phi0, b0, _, max0) = level_phase(frames, i, &levels[0]);
-    if b0 < min_b || max0 >= full_scale {
-        return None;
-    }
-    let mut abs = if phi0 < 0.0 { phi0 + 2.0 * PI } else { phi0 };
-    for (k, l) in levels.iter().enumerate().skip(1) {
-        let (phi, b, _, max) = if k + 1 == levels.len() {
-            (phi_f, b_f, a_f, max_f)
-        } else {
-            level_phase(frames, i, l)
-        };
-        if b < min_b || max >= full_scale {
-            return None;
-        }
-        let predicted = abs * l.ratio_to_previous;
-        let order = ((predicted - phi) * (0.5 / PI)).round();
-        abs = phi + 2.0 * PI * order;
-        if (predicted - abs).abs() > max_res {
-            return None;
-        }
-    }
-    Some((abs, b_f, a_f))
+    lo: f32,
+    hi: f32,
+    scale: f32,
 }
 
-/// atan2 to within 1e-5 rad (Hastings' minimax polynomial for atan on [0, 1]), about four times
-/// faster than libm's; the decoder's phase noise is three orders of magnitude larger.
+/// Per-thread row buffers: wrapped phase per level, and the running validity.
+struct RowScratch {
+    s: Vec<f32>,
+    c: Vec<f32>,
+    phase: Vec<Vec<f32>>,
+    /// 1.0 while the pixel is still valid, 0.0 once masked (a float, so the loops vectorise).
+    ok: Vec<f32>,
+    max: Vec<f32>,
+}
+
+impl RowScratch {
+    fn new(levels: usize, w: usize) -> RowScratch {
+        RowScratch {
+            s: vec![0.0; w],
+            c: vec![0.0; w],
+            phase: vec![vec![0.0; w]; levels],
+            ok: vec![1.0; w],
+            max: vec![0.0; w],
+        }
+    }
+}
+
+/// Decodes one image row. Written as simple loops over the row, with no branches inside,
+/// so the compiler vectorises every step (this is what makes a 1.3-megapixel camera decode
+/// in a few milliseconds per core).
+#[allow(clippy::too_many_arguments)]
+fn decode_row<T: Sample>(
+    rows: &[&[T]],
+    levels: &[LevelTable],
+    lim: &Limits,
+    sc: &mut RowScratch,
+    coord: &mut [f32],
+    modulation: &mut [f32],
+    texture: &mut [f32],
+) {
+    let w = coord.len();
+    sc.ok[..w].iter_mut().for_each(|o| *o = 1.0);
+    sc.max[..w].iter_mut().for_each(|m| *m = 0.0);
+    for r in rows {
+        for (m, v) in sc.max[..w].iter_mut().zip(&r[..w]) {
+            *m = m.max(v.value());
+        }
+    }
+    let last = levels.len() - 1;
+    for (k, l) in levels.iter().enumerate() {
+        sc.s.iter_mut().for_each(|v| *v = 0.0);
+        sc.c.iter_mut().for_each(|v| *v = 0.0);
+        for (n, &(sn, cn)) in l.trig.iter().enumerate() {
+            let r = &rows[l.first + n][..w];
+            for ((sv, cv), v) in sc.s[..w].iter_mut().zip(sc.c[..w].iter_mut()).zip(r) {
+                let v = v.value();
+                *sv += v * sn;
+                *cv += v * cn;
+            }
+        }
+        // B ≥ min_b  ⇔  S² + C² ≥ (min_b / (2/N))².
+        let thr = (lim.min_b / l.two_over_n).powi(2);
+        let phase = &mut sc.phase[k][..w];
+        for (((p, ok), &s), &c) in phase.iter_mut().zip(sc.ok[..w].iter_mut()).zip(&sc.s[..w]).zip(&sc.c[..w]) {
+            let m2 = s * s + c * c;
+            *ok = if m2 >= thr { *ok } else { 0.0 };
+            *p = fast_atan2(-s, c);
+        }
+        if k == last {
+            for ((m, &s), &c) in modulation.iter_mut().zip(&sc.s[..w]).zip(&sc.c[..w]) {
+                *m = l.two_over_n * (s * s + c * c).sqrt();
+            }
+        }
+    }
+    // Texture: mean of the finest level.
+    let fin = &levels[last];
+    texture.iter_mut().for_each(|t| *t = 0.0);
+    for n in 0..fin.trig.len() {
+        for (t, v) in texture.iter_mut().zip(&rows[fin.first + n][..w]) {
+            *t += v.value();
+        }
+    }
+    let inv_n = fin.two_over_n * 0.5;
+    texture.iter_mut().for_each(|t| *t *= inv_n);
+    // Hierarchical unwrapping, coarsest level first (its phase, at most one period across the
+    // projector, is absolute once mapped to [0, 2π)).
+    const TAU: f32 = 2.0 * PI;
+    let (first, rest) = sc.phase.split_first_mut().unwrap();
+    for p in first[..w].iter_mut() {
+        *p = if *p < 0.0 { *p + TAU } else { *p };
+    }
+    let mut abs: &mut Vec<f32> = first;
+    for (k, phase) in rest.iter_mut().enumerate() {
+        let ratio = levels[k + 1].ratio_to_previous;
+        for ((p, ok), &prev) in phase[..w].iter_mut().zip(sc.ok[..w].iter_mut()).zip(&abs[..w]) {
+            let predicted = prev * ratio;
+            let order = round_small((predicted - *p) * (1.0 / TAU));
+            let a = *p + TAU * order;
+            *ok = if (predicted - a).abs() <= lim.max_res { *ok } else { 0.0 };
+            *p = a;
+        }
+        abs = phase;
+    }
+    for ((((out, m), &a), &ok), &mx) in coord
+        .iter_mut()
+        .zip(modulation.iter_mut())
+        .zip(&abs[..w])
+        .zip(&sc.ok[..w])
+        .zip(&sc.max[..w])
+    {
+        let c = a * lim.scale;
+        let good = ok > 0.0 && mx < lim.full_scale && c >= lim.lo && c <= lim.hi;
+        *out = if good { c } else { f32::NAN };
+        *m = if good { *m } else { 0.0 };
+    }
+}
+
+/// Round to nearest for |x| < 2²², without SSE4.1's `roundps` (so it vectorises on baseline
+/// x86-64): adding and subtracting 1.5·2²³ leaves the nearest integer in the mantissa.
+#[inline(always)]
+fn round_small(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0;
+    (x + MAGIC) - MAGIC
+}
+
+/// atan2 to within 1e-5 rad (Hastings' minimax polynomial for atan on [0, 1]), branch-free so
+/// it vectorises; the decoder's phase noise is three orders of magnitude larger.
 #[inline(always)]
 pub fn fast_atan2(y: f32, x: f32) -> f32 {
     let (ax, ay) = (x.abs(), y.abs());
-    let (num, den) = if ax >= ay { (ay, ax) } else { (ax, ay) };
-    if den == 0.0 {
-        return 0.0;
-    }
-    let z = num / den;
+    let (mx, mn) = (ax.max(ay), ax.min(ay));
+    let z = mn / mx.max(f32::MIN_POSITIVE);
     let z2 = z * z;
     let mut r = z
         * (0.999_977_26
             + z2 * (-0.332_623_47
                 + z2 * (0.193_543_46
                     + z2 * (-0.116_432_87 + z2 * (0.052_653_32 - 0.011_721_2 * z2)))));
-    if ay > ax {
-        r = std::f32::consts::FRAC_PI_2 - r;
-    }
-    if x < 0.0 {
-        r = PI - r;
-    }
-    if y < 0.0 { -r } else { r }
+    r = if ay > ax { std::f32::consts::FRAC_PI_2 - r } else { r };
+    r = if x < 0.0 { PI - r } else { r };
+    r.copysign(y)
 }
 
 #[cfg(test)]
