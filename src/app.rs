@@ -221,7 +221,7 @@ impl SimScanner {
     pub fn new(cfg: &Config, seed: Option<u64>) -> Result<SimScanner> {
         let t0 = Instant::now();
         let rig = build_sim(cfg, seed)?;
-        let prepared = Prepared::new(&rig.calibration);
+        let prepared = Prepared::new(&rig.calibration, rig.schedule.orientation);
         Ok(SimScanner {
             rig,
             prepared,
@@ -294,7 +294,7 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path) -> Result<PathBuf> {
     let truth = replay::read_camera_truth(&set)?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let fs = &set.frames;
-    let prepared = Prepared::new(&fs.calibration);
+    let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
     let mut result = pipeline::process(fs, &prepared, &cfg.process_params())
         .with_context(|| format!("{}: decoding failed", dir.display()))?;
     result.stages.insert(

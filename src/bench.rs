@@ -64,6 +64,10 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+fn min(v: &[f64]) -> f64 {
+    v.iter().copied().fold(f64::INFINITY, f64::min)
+}
+
 fn stage_ms(stages: &[StageTime], prefix: &str) -> f64 {
     stages
         .iter()
@@ -132,27 +136,29 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
     );
     println!();
     println!(
-        "| run | threads | decode ms | triangulate ms | merge ms | total ms | stage heap peak MB |"
+        "| run | threads | decode ms | triangulate ms | merge ms | total ms (min) | stage heap peak MB |"
     );
     println!("|---|---|---|---|---|---|---|");
     println!(
-        "| one camera ({}×{}, {} frames) | 1 | {:.1} | {:.1} | – | {:.1} | {:.1} |",
+        "| one camera ({}×{}, {} frames) | 1 | {:.1} | {:.1} | – | {:.1} ({:.1}) | {:.1} |",
         dev.width,
         dev.height,
         fs.schedule.frame_count(),
         median(dec),
         median(tri),
-        median(tot),
+        median(tot.clone()),
+        min(&tot),
         cam_heap as f64 / MB
     );
     println!(
-        "| whole scan ({} cameras, {} points) | {threads} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
+        "| whole scan ({} cameras, {} points) | {threads} | {:.1} | {:.1} | {:.1} | {:.1} ({:.1}) | {:.1} |",
         fs.frames.len(),
         points,
         median(sd),
         median(st),
         median(sm),
-        median(stot),
+        median(stot.clone()),
+        min(&stot),
         scan_heap as f64 / MB
     );
     println!();

@@ -137,6 +137,9 @@ impl Config {
                 format!("must be in (0, π), not {}", d.max_order_residual_rad),
             ));
         }
+        if !(d.noise_dn >= 0.0 && d.noise_dn.is_finite()) {
+            return Err(self.invalid("decode.noise_dn", "must be ≥ 0"));
+        }
         if !(d.edge_margin_px >= 0.0 && d.edge_margin_px.is_finite()) {
             return Err(self.invalid("decode.edge_margin_px", "must be ≥ 0"));
         }
@@ -192,5 +195,42 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("levels[0].periods"), "{e}");
+    }
+
+    /// Every key of the file format appears in docs/config.md (as `key`), so the page stays
+    /// complete as keys are added.
+    #[test]
+    fn every_key_is_documented() {
+        let doc = include_str!("../docs/config.md");
+        fn walk(v: &toml::Value, out: &mut Vec<String>) {
+            match v {
+                toml::Value::Table(t) => {
+                    for (k, v) in t {
+                        out.push(k.clone());
+                        walk(v, out);
+                    }
+                }
+                toml::Value::Array(a) => a.iter().for_each(|v| walk(v, out)),
+                _ => {}
+            }
+        }
+        let mut keys = Vec::new();
+        walk(
+            &toml::Value::try_from(FileConfig::default()).unwrap(),
+            &mut keys,
+        );
+        let documented = |k: &str| {
+            [
+                format!("`{k}"),
+                format!(" {k} ="),
+                format!(".{k}`"),
+                format!(".{k}]"),
+                format!("[{k}]"),
+            ]
+            .iter()
+            .any(|pat| doc.contains(pat.as_str()))
+        };
+        let missing: Vec<_> = keys.iter().filter(|k| !documented(k)).collect();
+        assert!(missing.is_empty(), "undocumented keys: {missing:?}");
     }
 }

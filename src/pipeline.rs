@@ -1,13 +1,13 @@
 //! Running the stages on one capture: decode → triangulate per camera, then merge.
 //!
 //! Each stage is a pure function from `algo`; this module only sequences them and times them.
-//! The per-camera ray tables depend only on the calibration, so [`Prepared`] builds them once and
-//! every capture with that calibration reuses them.
+//! The per-camera ray and triangulation tables depend only on the calibration, so [`Prepared`]
+//! builds them once and every capture with that calibration reuses them.
 
 use crate::algo::camera::RayTable;
 use crate::algo::merge::{MergeParams, MergeView, merge_views};
-use crate::algo::phase::{DecodeParams, PhaseMap, decode_phase};
-use crate::algo::triangulate::{CameraPoints, triangulate};
+use crate::algo::phase::{DecodeParams, FringeOrientation, PhaseMap, decode_phase};
+use crate::algo::triangulate::{CameraPoints, Triangulator};
 use crate::types::{FrameSet, Pixels, PointCloud, RigCalibration};
 use serde::Serialize;
 use std::time::Instant;
@@ -50,20 +50,24 @@ pub enum PipelineError {
     Mismatch(String),
 }
 
-/// Calibration-derived state reused across captures.
+/// Calibration-derived state reused across captures: per camera, its ray table and the
+/// per-pixel terms of triangulation against the projector.
 pub struct Prepared {
     pub calibration: RigCalibration,
-    pub rays: Vec<RayTable>,
+    pub orientation: FringeOrientation,
+    pub triangulators: Vec<Triangulator>,
 }
 
 impl Prepared {
-    pub fn new(calibration: &RigCalibration) -> Prepared {
+    pub fn new(calibration: &RigCalibration, orientation: FringeOrientation) -> Prepared {
+        let projector = &calibration.projector.model;
         Prepared {
             calibration: calibration.clone(),
-            rays: calibration
+            orientation,
+            triangulators: calibration
                 .cameras
                 .iter()
-                .map(|c| RayTable::new(&c.model))
+                .map(|c| Triangulator::new(RayTable::new(&c.model), projector, orientation))
                 .collect(),
         }
     }
@@ -122,12 +126,7 @@ pub fn decode_camera(
     })
     .map_err(err)?;
     let points = timed(stages, format!("triangulate:{}", dev.id), || {
-        triangulate(
-            &phase,
-            &prepared.rays[camera],
-            proj,
-            fs.schedule.orientation,
-        )
+        prepared.triangulators[camera].triangulate(&phase)
     });
     Ok(CameraResult {
         id: dev.id.clone(),
@@ -142,9 +141,9 @@ pub fn process(
     prepared: &Prepared,
     params: &ProcessParams,
 ) -> Result<ScanResult, PipelineError> {
-    if fs.calibration != prepared.calibration {
+    if fs.calibration != prepared.calibration || fs.schedule.orientation != prepared.orientation {
         return Err(PipelineError::Mismatch(
-            "calibration differs from the prepared rig".into(),
+            "calibration or fringe orientation differs from the prepared rig".into(),
         ));
     }
     if fs.frames.len() != fs.calibration.cameras.len() {

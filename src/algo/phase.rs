@@ -147,6 +147,10 @@ pub struct DecodeParams {
     /// Largest accepted disagreement between a level's phase and the coarser level's prediction,
     /// radians. A correct order leaves noise × ratio; a wrong one at least 2π minus this.
     pub max_order_residual_rad: f32,
+    /// Sensor noise σ the decoder assumes, in DN of an 8-bit frame (scaled for 16-bit ones).
+    /// With it, each level that fixes the next one's fringe order must have the modulation to do
+    /// so reliably (see [`level_min_modulation`]).
+    pub noise_dn: f32,
     /// Coordinates within this many pixels of either projector edge are masked: a unit-frequency
     /// phase is cyclic, so noise can wrap a point at one edge to the other.
     pub edge_margin_px: f32,
@@ -157,6 +161,7 @@ impl Default for DecodeParams {
         DecodeParams {
             min_modulation: 0.04,
             max_order_residual_rad: 1.2,
+            noise_dn: 2.0,
             edge_margin_px: 8.0,
         }
     }
@@ -242,10 +247,9 @@ pub fn decode_phase<T: Sample>(
             });
         }
     }
-    let levels = level_tables(schedule);
+    let levels = level_tables(schedule, params, full_scale);
     let limits = Limits {
         full_scale,
-        min_b: params.min_modulation * full_scale,
         max_res: params.max_order_residual_rad,
         lo: params.edge_margin_px,
         hi: extent as f32 - params.edge_margin_px,
@@ -283,9 +287,39 @@ struct LevelTable {
     trig: Vec<(f32, f32)>,
     two_over_n: f32,
     ratio_to_previous: f32,
+    min_b: f32,
 }
 
-fn level_tables(schedule: &PatternSchedule) -> Vec<LevelTable> {
+/// Smallest modulation (DN) at which level `k` may fix the next level's fringe order.
+///
+/// The next level's predicted phase carries the noise of this level's phase times the frequency
+/// ratio r: σ_pred ≈ r·√(2/N)·σ_n/B (N steps, sensor noise σ_n). A wrong order slips past the
+/// residual check only if the prediction error exceeds 2π − max_residual, so σ_pred is held to a
+/// fifth of that (a 5σ margin, ~6e-7 per pixel). The finest level has no successor; it, and every
+/// level, also needs the configured floor `min_modulation`.
+pub fn level_min_modulation(
+    schedule: &PatternSchedule,
+    k: usize,
+    params: &DecodeParams,
+    full_scale: f32,
+) -> f32 {
+    let floor = params.min_modulation * full_scale;
+    let Some(next) = schedule.levels.get(k + 1) else {
+        return floor;
+    };
+    let l = &schedule.levels[k];
+    let ratio = (next.periods / l.periods) as f32;
+    let sigma_n = params.noise_dn * full_scale / 255.0;
+    let needed = 5.0 * ratio * (2.0 / l.steps as f32).sqrt() * sigma_n
+        / (2.0 * PI - params.max_order_residual_rad);
+    floor.max(needed)
+}
+
+fn level_tables(
+    schedule: &PatternSchedule,
+    params: &DecodeParams,
+    full_scale: f32,
+) -> Vec<LevelTable> {
     let mut first = 0;
     let patterns = schedule.patterns();
     schedule
@@ -308,6 +342,7 @@ fn level_tables(schedule: &PatternSchedule) -> Vec<LevelTable> {
                 } else {
                     (l.periods / schedule.levels[k - 1].periods) as f32
                 },
+                min_b: level_min_modulation(schedule, k, params, full_scale),
             };
             first += l.steps as usize;
             t
@@ -317,7 +352,6 @@ fn level_tables(schedule: &PatternSchedule) -> Vec<LevelTable> {
 
 struct Limits {
     full_scale: f32,
-    min_b: f32,
     max_res: f32,
     lo: f32,
     hi: f32,
@@ -362,27 +396,37 @@ fn decode_row<T: Sample>(
     let w = coord.len();
     sc.ok[..w].iter_mut().for_each(|o| *o = 1.0);
     sc.max[..w].iter_mut().for_each(|m| *m = 0.0);
-    for r in rows {
-        for (m, v) in sc.max[..w].iter_mut().zip(&r[..w]) {
-            *m = m.max(v.value());
-        }
-    }
+    texture.iter_mut().for_each(|t| *t = 0.0);
     let last = levels.len() - 1;
     for (k, l) in levels.iter().enumerate() {
         sc.s.iter_mut().for_each(|v| *v = 0.0);
         sc.c.iter_mut().for_each(|v| *v = 0.0);
+        // One pass per frame accumulates S, C, the saturation maximum and (finest level) the
+        // texture sum.
+        let finest = if k == last { 1.0 } else { 0.0 };
         for (n, &(sn, cn)) in l.trig.iter().enumerate() {
             let r = &rows[l.first + n][..w];
-            for ((sv, cv), v) in sc.s[..w].iter_mut().zip(sc.c[..w].iter_mut()).zip(r) {
+            let acc = sc.s[..w]
+                .iter_mut()
+                .zip(sc.c[..w].iter_mut())
+                .zip(sc.max[..w].iter_mut());
+            for ((((sv, cv), mx), t), v) in acc.zip(texture.iter_mut()).zip(r) {
                 let v = v.value();
                 *sv += v * sn;
                 *cv += v * cn;
+                *mx = mx.max(v);
+                *t += v * finest;
             }
         }
         // B ≥ min_b  ⇔  S² + C² ≥ (min_b / (2/N))².
-        let thr = (lim.min_b / l.two_over_n).powi(2);
+        let thr = (l.min_b / l.two_over_n).powi(2);
         let phase = &mut sc.phase[k][..w];
-        for (((p, ok), &s), &c) in phase.iter_mut().zip(sc.ok[..w].iter_mut()).zip(&sc.s[..w]).zip(&sc.c[..w]) {
+        for (((p, ok), &s), &c) in phase
+            .iter_mut()
+            .zip(sc.ok[..w].iter_mut())
+            .zip(&sc.s[..w])
+            .zip(&sc.c[..w])
+        {
             let m2 = s * s + c * c;
             *ok = if m2 >= thr { *ok } else { 0.0 };
             *p = fast_atan2(-s, c);
@@ -394,14 +438,7 @@ fn decode_row<T: Sample>(
         }
     }
     // Texture: mean of the finest level.
-    let fin = &levels[last];
-    texture.iter_mut().for_each(|t| *t = 0.0);
-    for n in 0..fin.trig.len() {
-        for (t, v) in texture.iter_mut().zip(&rows[fin.first + n][..w]) {
-            *t += v.value();
-        }
-    }
-    let inv_n = fin.two_over_n * 0.5;
+    let inv_n = levels[last].two_over_n * 0.5;
     texture.iter_mut().for_each(|t| *t *= inv_n);
     // Hierarchical unwrapping, coarsest level first (its phase, at most one period across the
     // projector, is absolute once mapped to [0, 2π)).
@@ -413,11 +450,19 @@ fn decode_row<T: Sample>(
     let mut abs: &mut Vec<f32> = first;
     for (k, phase) in rest.iter_mut().enumerate() {
         let ratio = levels[k + 1].ratio_to_previous;
-        for ((p, ok), &prev) in phase[..w].iter_mut().zip(sc.ok[..w].iter_mut()).zip(&abs[..w]) {
+        for ((p, ok), &prev) in phase[..w]
+            .iter_mut()
+            .zip(sc.ok[..w].iter_mut())
+            .zip(&abs[..w])
+        {
             let predicted = prev * ratio;
             let order = round_small((predicted - *p) * (1.0 / TAU));
             let a = *p + TAU * order;
-            *ok = if (predicted - a).abs() <= lim.max_res { *ok } else { 0.0 };
+            *ok = if (predicted - a).abs() <= lim.max_res {
+                *ok
+            } else {
+                0.0
+            };
             *p = a;
         }
         abs = phase;
@@ -457,7 +502,11 @@ pub fn fast_atan2(y: f32, x: f32) -> f32 {
             + z2 * (-0.332_623_47
                 + z2 * (0.193_543_46
                     + z2 * (-0.116_432_87 + z2 * (0.052_653_32 - 0.011_721_2 * z2)))));
-    r = if ay > ax { std::f32::consts::FRAC_PI_2 - r } else { r };
+    r = if ay > ax {
+        std::f32::consts::FRAC_PI_2 - r
+    } else {
+        r
+    };
     r = if x < 0.0 { PI - r } else { r };
     r.copysign(y)
 }

@@ -33,40 +33,126 @@ impl CameraPoints {
     }
 }
 
-/// Triangulates every decoded pixel of `phase` seen through `rays` against `projector`.
+/// Per-camera state for triangulating against one projector, built once per calibration.
+///
+/// For a pixel with undistorted ray `o + λd`, the stripe plane of projector coordinate `c` is
+/// `(P_axis − a·P_z)·X = 0` in projector coordinates, with `a = (c − c₀)/f`; so
+/// `λ = −(p_axis − a·p_z) / (q_axis − a·q_z)`, where `p = R_p·o + t_p` is shared by every pixel
+/// and `q = R_p·d` is tabulated per pixel here. Triangulating a pixel is then a handful of
+/// multiply-adds and one division, in a loop the compiler vectorises.
+pub struct Triangulator {
+    rays: RayTable,
+    projector: Pinhole,
+    orientation: FringeOrientation,
+    /// (q_axis, q_z) per pixel.
+    q: Vec<[f64; 2]>,
+    p_axis: f64,
+    p_z: f64,
+    c0: f64,
+    inv_f: f64,
+}
+
+impl Triangulator {
+    pub fn new(
+        rays: RayTable,
+        projector: &Pinhole,
+        orientation: FringeOrientation,
+    ) -> Triangulator {
+        let p = projector.to_device(&rays.origin_mm);
+        let (axis, c0, f) = match orientation {
+            FringeOrientation::Vertical => (0, projector.cx, projector.fx),
+            FringeOrientation::Horizontal => (1, projector.cy, projector.fy),
+        };
+        let q = rays
+            .dirs
+            .par_iter()
+            .map(|d| {
+                let q = projector.rotation * Vector3::new(d[0] as f64, d[1] as f64, d[2] as f64);
+                [q[axis], q.z]
+            })
+            .collect();
+        Triangulator {
+            p_axis: p[axis],
+            p_z: p.z,
+            c0,
+            inv_f: 1.0 / f,
+            rays,
+            projector: projector.clone(),
+            orientation,
+            q,
+        }
+    }
+
+    pub fn rays(&self) -> &RayTable {
+        &self.rays
+    }
+
+    /// Triangulates every decoded pixel of `phase`.
+    pub fn triangulate(&self, phase: &PhaseMap) -> CameraPoints {
+        let w = phase.width as usize;
+        let mut points = vec![[f32::NAN; 3]; phase.coord.len()];
+        let o = self.rays.origin_mm;
+        let exact = self.projector.distortion.is_zero();
+        let po = self.projector.to_device(&o);
+        points.par_chunks_mut(w).enumerate().for_each(|(row, out)| {
+            let span = row * w..(row + 1) * w;
+            let (coord, q, dirs) = (
+                &phase.coord[span.clone()],
+                &self.q[span.clone()],
+                &self.rays.dirs[span],
+            );
+            for (((p, &c), q), d) in out.iter_mut().zip(coord).zip(q).zip(dirs) {
+                let a = (c as f64 - self.c0) * self.inv_f;
+                let den = q[0] - a * q[1];
+                let lambda = -(self.p_axis - a * self.p_z) / den;
+                let ok = c.is_finite() && den.abs() > 1e-6 && lambda > 0.0;
+                let x = o.x + lambda * d[0] as f64;
+                let y = o.y + lambda * d[1] as f64;
+                let z = o.z + lambda * d[2] as f64;
+                *p = if ok {
+                    [x as f32, y as f32, z as f32]
+                } else {
+                    [f32::NAN; 3]
+                };
+            }
+            if !exact {
+                for (col, p) in out.iter_mut().enumerate() {
+                    let i = row * w + col;
+                    let c = phase.coord[i];
+                    if !c.is_finite() {
+                        continue;
+                    }
+                    let d = self.rays.dir(i);
+                    *p = match intersect(&self.projector, self.orientation, &po, &o, &d, c as f64) {
+                        Some(l) => {
+                            let x = o + d * l;
+                            [x.x as f32, x.y as f32, x.z as f32]
+                        }
+                        None => [f32::NAN; 3],
+                    };
+                }
+            }
+        });
+        CameraPoints {
+            width: phase.width,
+            height: phase.height,
+            points,
+        }
+    }
+}
+
+/// One-off triangulation (builds a [`Triangulator`] for a single map).
 pub fn triangulate(
     phase: &PhaseMap,
     rays: &RayTable,
     projector: &Pinhole,
     orientation: FringeOrientation,
 ) -> CameraPoints {
-    let w = phase.width as usize;
-    let mut points = vec![[f32::NAN; 3]; phase.coord.len()];
-    let o = rays.origin_mm;
-    let po = projector.to_device(&o);
-    let exact = projector.distortion.is_zero();
-    points.par_chunks_mut(w).enumerate().for_each(|(row, out)| {
-        for (col, p) in out.iter_mut().enumerate() {
-            let i = row * w + col;
-            let c = phase.coord[i];
-            if !c.is_finite() {
-                continue;
-            }
-            let d = rays.dir(i);
-            if let Some(lambda) = intersect(projector, orientation, &po, &o, &d, c as f64, exact) {
-                let x = o + d * lambda;
-                *p = [x.x as f32, x.y as f32, x.z as f32];
-            }
-        }
-    });
-    CameraPoints {
-        width: phase.width,
-        height: phase.height,
-        points,
-    }
+    Triangulator::new(rays.clone(), projector, orientation).triangulate(phase)
 }
 
-/// Ray parameter (mm from the camera centre) where the ray meets projector coordinate `c`.
+/// Ray parameter (mm from the camera centre) where the ray meets projector coordinate `c`
+/// through a distorted projector: the plane solution refined by Newton's method.
 #[inline]
 fn intersect(
     projector: &Pinhole,
@@ -75,7 +161,6 @@ fn intersect(
     o: &Vector3<f64>,
     d: &Vector3<f64>,
     c: f64,
-    exact: bool,
 ) -> Option<f64> {
     let pd = projector.rotation * d;
     let (a, num_axis, den_axis) = match orientation {
@@ -88,7 +173,7 @@ fn intersect(
         return None;
     }
     let mut lambda = -(num_axis - a * po.z) / denom;
-    if !exact {
+    {
         let coord = |l: f64| -> Option<f64> {
             let [u, v] = projector.project(&(o + d * l))?;
             Some(match orientation {

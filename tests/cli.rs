@@ -1,0 +1,332 @@
+//! The built binary end to end on the small simulated rig: scan folders, record/replay, and bad
+//! input (each case must fail with a message naming the file and field, and leave no scan folder).
+
+mod common;
+use common::*;
+use std::path::{Path, PathBuf};
+
+fn small() -> String {
+    small_rig().display().to_string()
+}
+
+/// Records seed 7 on the small rig into `dir/set`.
+fn record(dir: &Path) -> PathBuf {
+    let set = dir.join("set");
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "simulate",
+        "--seed",
+        "7",
+        "--out",
+        set.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    set
+}
+
+fn only_scan_folder(spool: &Path) -> PathBuf {
+    let e = entries(spool);
+    assert_eq!(e.len(), 1, "{e:?}");
+    spool.join(&e[0])
+}
+
+#[test]
+fn scan_writes_a_complete_private_scan_folder() {
+    let t = TempDir::new("scan");
+    let spool = t.path().join("spool");
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "scan",
+        "--out",
+        spool.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let dir = only_scan_folder(&spool);
+    let mut files = entries(&dir);
+    files.sort();
+    assert_eq!(files, ["cloud.ply", "report.json"]);
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(dir.join("cloud.ply"))
+        .unwrap()
+        .permissions()
+        .mode()
+        & 0o777;
+    assert_eq!(mode & 0o007, 0, "cloud.ply is readable by others: {mode:o}");
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap();
+    let points = report["cloud"]["points"].as_u64().unwrap();
+    assert!(points > 10_000, "{report}");
+    assert_eq!(
+        report["decode"]["all"]["fringe_order_errors"], 0,
+        "{report}"
+    );
+    assert!(
+        report["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|s| s["stage"] == "merge")
+    );
+    let ply = std::fs::read(dir.join("cloud.ply")).unwrap();
+    let head = String::from_utf8_lossy(&ply[..400]);
+    assert!(
+        head.starts_with("ply\nformat binary_little_endian 1.0\n"),
+        "{head}"
+    );
+    assert!(
+        head.contains(&format!("element vertex {points}\n")),
+        "{head}"
+    );
+}
+
+/// simulate → replay gives the cloud a direct scan of the same seed gives, bit for bit.
+#[test]
+fn replay_of_a_recording_reproduces_the_direct_scan_exactly() {
+    let t = TempDir::new("replay");
+    let set = record(t.path());
+    for f in [
+        "frameset.toml",
+        "cam-left/000.png",
+        "cam-right/011.png",
+        "truth/print.png",
+        "truth/minutiae.json",
+        "truth/grid.json",
+        "truth/cam-centre_hit.npy",
+    ] {
+        assert!(set.join(f).is_file(), "{f} missing");
+    }
+    let (direct, replayed) = (t.path().join("direct"), t.path().join("replayed"));
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "scan",
+        "--seed",
+        "7",
+        "--out",
+        direct.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "replay",
+        set.to_str().unwrap(),
+        "--out",
+        replayed.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let a = std::fs::read(only_scan_folder(&direct).join("cloud.ply")).unwrap();
+    let b = std::fs::read(only_scan_folder(&replayed).join("cloud.ply")).unwrap();
+    assert!(a == b, "clouds differ ({} vs {} bytes)", a.len(), b.len());
+    // The replayed report has the decode metrics too (truth travels with the frame set).
+    let r: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(only_scan_folder(&replayed).join("report.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(r["source"]["kind"], "replay");
+    assert!(
+        r["decode"]["all"]["decoded_fraction"].as_f64().unwrap() > 0.9,
+        "{r}"
+    );
+}
+
+/// Edits the manifest of a copy of `set` with `edit`, replays it, and checks the failure.
+fn replay_fails(set: &Path, tag: &str, edit: impl FnOnce(&Path), expect: &[&str]) {
+    let t = TempDir::new(tag);
+    let copy = t.path().join("set");
+    copy_tree(set, &copy);
+    edit(&copy);
+    let spool = t.path().join("spool");
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "replay",
+        copy.to_str().unwrap(),
+        "--out",
+        spool.to_str().unwrap(),
+    ]);
+    let err = stderr(&o);
+    assert!(!o.status.success(), "{tag}: replay succeeded");
+    for e in expect {
+        assert!(err.contains(e), "{tag}: expected {e:?} in:\n{err}");
+    }
+    assert!(
+        entries(&spool).is_empty(),
+        "{tag}: left {:?}",
+        entries(&spool)
+    );
+}
+
+fn edit_manifest(dir: &Path, f: impl FnOnce(String) -> String) {
+    let p = dir.join("frameset.toml");
+    let text = std::fs::read_to_string(&p).unwrap();
+    let new = f(text.clone());
+    assert_ne!(new, text, "the edit changed nothing");
+    std::fs::write(p, new).unwrap();
+}
+
+/// Removes the `k`-th `[[frames]]` table.
+fn drop_frame_entry(text: String, k: usize) -> String {
+    let starts: Vec<usize> = text.match_indices("[[frames]]").map(|(i, _)| i).collect();
+    let end = starts.get(k + 1).copied().unwrap_or_else(|| {
+        text[starts[k]..]
+            .find("\n[")
+            .map_or(text.len(), |e| starts[k] + e + 1)
+    });
+    format!("{}{}", &text[..starts[k]], &text[end..])
+}
+
+#[test]
+fn bad_frame_sets_fail_clearly_and_write_nothing() {
+    let t = TempDir::new("bad");
+    let set = record(t.path());
+    let manifest = "frameset.toml";
+    replay_fails(
+        &set,
+        "missing-file",
+        |d| std::fs::remove_file(d.join("cam-left/003.png")).unwrap(),
+        &["cam-left/003.png", "cannot open"],
+    );
+    replay_fails(
+        &set,
+        "missing-entry",
+        |d| edit_manifest(d, |t| drop_frame_entry(t, 3)),
+        &[manifest, "missing frame", "pattern 3"],
+    );
+    replay_fails(
+        &set,
+        "extra-frame",
+        |d| edit_manifest(d, |t| t.replacen("pattern = 11", "pattern = 12", 1)),
+        &[manifest, "frames[11].pattern", "extra frame"],
+    );
+    replay_fails(
+        &set,
+        "doubled-frame",
+        |d| edit_manifest(d, |t| t.replacen("pattern = 1\n", "pattern = 0\n", 1)),
+        &[manifest, "appears twice"],
+    );
+    replay_fails(
+        &set,
+        "wrong-size",
+        |d| {
+            std::fs::write(
+                d.join("cam-centre/000.png"),
+                rollscan::output::png_gray8(10, 10, &[0; 100], None),
+            )
+            .unwrap()
+        },
+        &["cam-centre/000.png", "10×10", "320×256"],
+    );
+    replay_fails(
+        &set,
+        "wrong-depth",
+        |d| {
+            std::fs::write(
+                d.join("cam-centre/004.png"),
+                rollscan::output::png_gray16(320, 256, &vec![0; 320 * 256]),
+            )
+            .unwrap()
+        },
+        &["cam-centre/004.png", "16-bit", "bit_depth = 8"],
+    );
+    replay_fails(
+        &set,
+        "corrupt-png",
+        |d| {
+            let p = d.join("cam-right/007.png");
+            let b = std::fs::read(&p).unwrap();
+            std::fs::write(&p, &b[..b.len() / 2]).unwrap();
+        },
+        &["cam-right/007.png", "PNG"],
+    );
+    replay_fails(
+        &set,
+        "outside",
+        |d| {
+            edit_manifest(d, |t| {
+                t.replacen(
+                    "file = \"cam-left/000.png\"",
+                    "file = \"../../escape.png\"",
+                    1,
+                )
+            })
+        },
+        &[manifest, "frames.file", "outside the frame set folder"],
+    );
+    replay_fails(
+        &set,
+        "absolute",
+        |d| {
+            edit_manifest(d, |t| {
+                t.replacen("file = \"cam-left/000.png\"", "file = \"/etc/passwd\"", 1)
+            })
+        },
+        &[manifest, "outside the frame set folder"],
+    );
+    replay_fails(
+        &set,
+        "version",
+        |d| edit_manifest(d, |t| t.replacen("version = 1", "version = 2", 1)),
+        &[manifest, "unknown manifest version 2"],
+    );
+    replay_fails(
+        &set,
+        "singular",
+        |d| {
+            edit_manifest(d, |t| {
+                let i = t.find("[projector]").unwrap();
+                let j = i + t[i..].find("rotation = [[").unwrap() + "rotation = [[".len();
+                let k = j + t[j..].find(']').unwrap();
+                format!("{}0.0, 0.0, 0.0{}", &t[..j], &t[k..])
+            })
+        },
+        &[manifest, "projector", "rotation", "not invertible"],
+    );
+    replay_fails(
+        &set,
+        "no-manifest",
+        |d| std::fs::remove_file(d.join(manifest)).unwrap(),
+        &[manifest, "cannot read"],
+    );
+}
+
+#[test]
+fn bad_config_names_the_file_and_key() {
+    let t = TempDir::new("cfg");
+    let cfg = t.path().join("bad.toml");
+    let spool = t.path().join("spool");
+    std::fs::write(
+        &cfg,
+        "[decode]\nmin_modulation = 0.04\nmax_order_residual = 1.0\n",
+    )
+    .unwrap();
+    let o = rollscan(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "scan",
+        "--out",
+        spool.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("bad.toml") && e.contains("max_order_residual"),
+        "{e}"
+    );
+    std::fs::write(&cfg, "[sim.finger]\nhalf_width_mm = -3.0\n").unwrap();
+    let o = rollscan(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "scan",
+        "--out",
+        spool.to_str().unwrap(),
+    ]);
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("bad.toml") && e.contains("sim.finger.half_width_mm"),
+        "{e}"
+    );
+    assert!(entries(&spool).is_empty());
+}
