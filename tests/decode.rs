@@ -6,12 +6,54 @@ use rollscan::config::Config;
 use rollscan::hw::sim::SimRig;
 use rollscan::pipeline::{Prepared, process};
 
-fn run(cfg: &Config) -> rollscan::app::DecodeReport {
+fn run_full(cfg: &Config) -> (rollscan::app::DecodeReport, rollscan::pipeline::ScanResult) {
     let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).expect("rig");
     let fs = rig.capture(0);
     let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
     let result = process(&fs, &prepared, &cfg.process_params()).expect("decode");
-    decode_report(&fs, &result, &sim_truth(&rig))
+    (decode_report(&fs, &result, &sim_truth(&rig)), result)
+}
+
+fn run(cfg: &Config) -> rollscan::app::DecodeReport {
+    run_full(cfg).0
+}
+
+/// Fraction of cloud points that have a point of another camera within `radius_mm`: near the
+/// seams between cameras only (a thin band), but most of an overlap if it were doubled.
+fn cross_camera_neighbour_fraction(cloud: &rollscan::types::PointCloud, radius_mm: f32) -> f64 {
+    use kiddo::{ImmutableKdTree, SquaredEuclidean};
+    let origin = cloud.origin.as_ref().unwrap();
+    let cams = origin.iter().map(|o| o.0).max().unwrap() as usize + 1;
+    let per_cam: Vec<Vec<[f32; 3]>> = (0..cams)
+        .map(|c| {
+            cloud
+                .points
+                .iter()
+                .zip(origin)
+                .filter(|(_, o)| o.0 as usize == c)
+                .map(|(p, _)| *p)
+                .collect()
+        })
+        .collect();
+    let trees: Vec<ImmutableKdTree<f32, 3>> = per_cam
+        .iter()
+        .map(|p| ImmutableKdTree::new_from_slice(p).unwrap())
+        .collect();
+    let mut close = 0usize;
+    for (ci, pts) in per_cam.iter().enumerate() {
+        for p in pts {
+            let near = trees
+                .iter()
+                .enumerate()
+                .filter(|(cj, _)| *cj != ci)
+                .any(|(_, t)| {
+                    let nearest = t.query(p).nearest_one::<SquaredEuclidean<f32>>().execute();
+                    nearest.distance < radius_mm * radius_mm
+                });
+            close += near as usize;
+        }
+    }
+    close as f64 / cloud.len() as f64
 }
 
 /// The default rig (σ = 2 DN noise, 4 steps at 1, 8 and 64 periods) meets the decode targets on
@@ -20,7 +62,16 @@ fn run(cfg: &Config) -> rollscan::app::DecodeReport {
 fn default_rig_meets_decode_targets() {
     let cfg = Config::load(None).unwrap();
     assert_eq!(cfg.file.sim.render.noise_dn, 2.0);
-    let report = run(&cfg);
+    let (report, result) = run_full(&cfg);
+    // No doubled layers where cameras overlap: only the seams between cameras and the holes one
+    // camera fills for another (dark ridge flanks) have another camera's point within 0.1 mm,
+    // about 6% of the points. Keeping every camera's points (no overlap removal) puts 98% there.
+    let doubled = cross_camera_neighbour_fraction(&result.cloud, 0.1);
+    assert!(
+        doubled < 0.10,
+        "{:.1}% of points have another camera's point within 0.1 mm",
+        100.0 * doubled
+    );
     for c in &report.cameras {
         let m = &c.metrics;
         let figures = format!("{}: {m:#?}", c.id);

@@ -92,11 +92,83 @@ pub fn grid_normals(
     out
 }
 
+/// Replaces each valid view cosine by its mean over a (2r+1)² window of valid pixels (a
+/// separable box filter that skips holes), so the camera ranking varies smoothly and the seams
+/// between cameras are clean lines rather than ridge-scale interleaving.
+fn smooth_view_cosines(n: &mut [[f32; 4]], w: usize, r: usize) {
+    let h = n.len() / w;
+    let valid = |v: f32| v.is_finite();
+    // Row pass: running sums of (value, count).
+    let mut tmp = vec![(0f32, 0f32); n.len()];
+    tmp.par_chunks_mut(w).enumerate().for_each(|(row, out)| {
+        let src = &n[row * w..(row + 1) * w];
+        let (mut s, mut c) = (0f32, 0f32);
+        let add = |s: &mut f32, c: &mut f32, v: f32, sign: f32| {
+            if valid(v) {
+                *s += sign * v;
+                *c += sign;
+            }
+        };
+        for v in &src[..r.min(w)] {
+            add(&mut s, &mut c, v[3], 1.0);
+        }
+        for x in 0..w {
+            if x + r < w {
+                add(&mut s, &mut c, src[x + r][3], 1.0);
+            }
+            if x > r {
+                add(&mut s, &mut c, src[x - r - 1][3], -1.0);
+            }
+            out[x] = (s, c);
+        }
+    });
+    // Column pass on the row sums, written back where the pixel itself is valid.
+    let cols: Vec<Vec<f32>> = (0..w)
+        .into_par_iter()
+        .map(|x| {
+            let (mut s, mut c) = (0f32, 0f32);
+            let mut out = vec![f32::NAN; h];
+            for y in 0..r.min(h) {
+                s += tmp[y * w + x].0;
+                c += tmp[y * w + x].1;
+            }
+            for (y, o) in out.iter_mut().enumerate() {
+                if y + r < h {
+                    s += tmp[(y + r) * w + x].0;
+                    c += tmp[(y + r) * w + x].1;
+                }
+                if y > r {
+                    s -= tmp[(y - r - 1) * w + x].0;
+                    c -= tmp[(y - r - 1) * w + x].1;
+                }
+                *o = if c > 0.5 { s / c } else { f32::NAN };
+            }
+            out
+        })
+        .collect();
+    for (x, col) in cols.iter().enumerate() {
+        for (y, v) in col.iter().enumerate() {
+            let p = &mut n[y * w + x];
+            if p[3].is_finite() {
+                p[3] = *v;
+            }
+        }
+    }
+}
+
 /// Merges the views into one cloud with normals, gray colours and per-point origins.
 pub fn merge_views(views: &[MergeView], params: &MergeParams) -> PointCloud {
     let normals: Vec<Vec<[f32; 4]>> = views
         .iter()
-        .map(|v| grid_normals(v.points, &v.camera.centre_mm(), params.normal_span_px))
+        .map(|v| {
+            let mut n = grid_normals(v.points, &v.camera.centre_mm(), params.normal_span_px);
+            smooth_view_cosines(
+                &mut n,
+                v.points.width as usize,
+                params.normal_span_px as usize,
+            );
+            n
+        })
         .collect();
     let stride = params.stride.max(1) as usize;
     let tol2 = (params.overlap_tolerance_mm * params.overlap_tolerance_mm) as f32;
