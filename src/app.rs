@@ -183,7 +183,7 @@ pub fn write_scan(
     let target = spool.join(&report.scan_id);
     let stage = StagingDir::new(&target)
         .with_context(|| format!("cannot create a scan folder in {}", spool.display()))?;
-    let ply = output::ply_bytes(&result.cloud, cfg.file.output.ply);
+    let ply = crate::ply::ply_bytes(&result.cloud, cfg.file.output.ply);
     stage
         .write("cloud.ply", &ply)
         .context("writing cloud.ply")?;

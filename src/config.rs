@@ -7,8 +7,8 @@
 use crate::algo::merge::MergeParams;
 use crate::algo::phase::{DecodeParams, PatternSchedule};
 use crate::hw::sim::SimParams;
-use crate::output::PlyEncoding;
 use crate::pipeline::ProcessParams;
+use crate::ply::PlyEncoding;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 

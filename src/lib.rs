@@ -12,4 +12,5 @@ pub mod config;
 pub mod hw;
 pub mod output;
 pub mod pipeline;
+pub mod ply;
 pub mod types;

@@ -1,14 +1,13 @@
-//! Files rollscan writes and reads: PNG (8/16-bit grayscale, with resolution), PLY point clouds,
-//! NumPy `.npy` arrays for ground truth, JSON; and atomic writes.
+//! Files rollscan writes and reads: PNG (8/16-bit grayscale, with resolution), NumPy `.npy`
+//! arrays for ground truth; and atomic writes (PLY lives in [`crate::ply`]).
 //!
 //! Everything a scan produces goes into a [`StagingDir`], a hidden folder beside its final name
 //! that is renamed into place only when complete, so a reader never sees a half-written scan and
 //! a failed scan leaves nothing behind. Files are 0640 and folders 0750: fingerprints are
 //! biometric data.
 
-use crate::types::PointCloud;
 use std::fs::{self, File, OpenOptions};
-use std::io::{self, BufWriter, Write};
+use std::io::{self, Write};
 use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt};
 use std::path::{Path, PathBuf};
 
@@ -245,68 +244,6 @@ pub fn read_gray_png(bytes: &[u8]) -> Result<GrayPng, String> {
     })
 }
 
-/// PLY encodings.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum PlyEncoding {
-    Binary,
-    Ascii,
-}
-
-/// Encodes a cloud as PLY (binary little-endian or ASCII) with normals and colours when present.
-pub fn ply_bytes(cloud: &PointCloud, encoding: PlyEncoding) -> Vec<u8> {
-    let mut out = BufWriter::new(Vec::with_capacity(cloud.len() * 27 + 300));
-    let fmt = match encoding {
-        PlyEncoding::Binary => "binary_little_endian",
-        PlyEncoding::Ascii => "ascii",
-    };
-    let normals = cloud.normals.as_ref().filter(|n| n.len() == cloud.len());
-    let colors = cloud.colors.as_ref().filter(|c| c.len() == cloud.len());
-    let mut header = format!(
-        "ply\nformat {fmt} 1.0\ncomment rollscan {} point cloud, units mm\nelement vertex {}\n\
-         property float x\nproperty float y\nproperty float z\n",
-        env!("CARGO_PKG_VERSION"),
-        cloud.len()
-    );
-    if normals.is_some() {
-        header.push_str("property float nx\nproperty float ny\nproperty float nz\n");
-    }
-    if colors.is_some() {
-        header.push_str("property uchar red\nproperty uchar green\nproperty uchar blue\n");
-    }
-    header.push_str("end_header\n");
-    // Writes into a Vec cannot fail.
-    let _ = out.write_all(header.as_bytes());
-    for (i, p) in cloud.points.iter().enumerate() {
-        match encoding {
-            PlyEncoding::Binary => {
-                for v in p {
-                    let _ = out.write_all(&v.to_le_bytes());
-                }
-                if let Some(n) = normals {
-                    for v in &n[i] {
-                        let _ = out.write_all(&v.to_le_bytes());
-                    }
-                }
-                if let Some(c) = colors {
-                    let _ = out.write_all(&c[i]);
-                }
-            }
-            PlyEncoding::Ascii => {
-                let _ = write!(out, "{} {} {}", p[0], p[1], p[2]);
-                if let Some(n) = normals {
-                    let _ = write!(out, " {} {} {}", n[i][0], n[i][1], n[i][2]);
-                }
-                if let Some(c) = colors {
-                    let _ = write!(out, " {} {} {}", c[i][0], c[i][1], c[i][2]);
-                }
-                let _ = writeln!(out);
-            }
-        }
-    }
-    out.into_inner().unwrap_or_default()
-}
-
 /// Element types of the `.npy` files rollscan writes and reads.
 pub trait NpyElement: Copy {
     const DESCR: &'static str;
@@ -446,23 +383,6 @@ mod tests {
         assert!(back[3].is_nan());
         assert!(read_npy::<f32>(&b, &[3, 2]).is_err());
         assert!(read_npy::<u8>(&b, &[2, 3]).is_err());
-    }
-
-    #[test]
-    fn ply_header_counts_and_sizes() {
-        let cloud = PointCloud {
-            points: vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.5]],
-            normals: Some(vec![[0.0, 0.0, 1.0]; 2]),
-            colors: Some(vec![[9, 9, 9]; 2]),
-            origin: None,
-        };
-        let b = ply_bytes(&cloud, PlyEncoding::Binary);
-        let text = String::from_utf8_lossy(&b);
-        let end = text.find("end_header\n").unwrap() + 11;
-        assert!(text.contains("element vertex 2"));
-        assert_eq!(b.len() - end, 2 * (24 + 3));
-        let a = String::from_utf8(ply_bytes(&cloud, PlyEncoding::Ascii)).unwrap();
-        assert!(a.ends_with("4 5 6.5 0 0 1 9 9 9\n"), "{a}");
     }
 
     #[test]
