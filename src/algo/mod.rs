@@ -2,7 +2,11 @@
 //! Each takes plain data and its own `Params` struct and returns plain data.
 
 pub mod camera;
+pub mod curvature;
+pub mod error;
+pub mod knn;
 pub mod merge;
 pub mod metrics;
+pub mod normals;
 pub mod phase;
 pub mod triangulate;
