@@ -4,8 +4,10 @@
 pub mod camera;
 pub mod curvature;
 pub mod error;
+pub mod geodesic;
 pub mod knn;
 pub mod merge;
+pub mod mesh;
 pub mod metrics;
 pub mod normals;
 pub mod phase;

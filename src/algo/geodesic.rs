@@ -1,0 +1,341 @@
+//! Geodesic distances on a triangle mesh by fast marching (Kimmel & Sethian, "Computing geodesic
+//! paths on manifolds", PNAS 95(15), 1998).
+//!
+//! Vertices are accepted in order of distance from a heap. A vertex C of a triangle (A, B, C)
+//! whose other two vertices have distances is updated with a planar wavefront through edge AB:
+//! in the triangle's plane, with C at the origin, find the unit-speed linear field
+//! `T(x) = T₀ + n·x` with `T(A) = T_A`, `T(B) = T_B`; its value at C is valid when the
+//! characteristic reaching C comes through AB (−n inside the angle at C) and T₀ ≥ T_A, T_B;
+//! otherwise C takes the better of the two edge paths. An obtuse angle at C breaks that causality,
+//! so — as Kimmel & Sethian prescribe — the triangle across AB is unfolded into C's plane, and on
+//! from there, until a vertex D falls inside the acute wedge at C; the update then uses the two
+//! virtual triangles (A, D, C) and (D, B, C). The result is first-order accurate in the edge
+//! length and exact on flat meshes for plane waves.
+
+use super::mesh::TriMesh;
+use nalgebra::{Vector2, Vector3};
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+/// How many triangles the obtuse-angle unfolding may cross.
+const MAX_UNFOLD: usize = 8;
+/// Edge rings around a source initialised with straight-line distances.
+const SOURCE_RINGS: usize = 3;
+
+#[derive(PartialEq)]
+struct Entry(f64, u32);
+impl Eq for Entry {}
+impl Ord for Entry {
+    fn cmp(&self, o: &Self) -> Ordering {
+        o.0.total_cmp(&self.0).then(o.1.cmp(&self.1))
+    }
+}
+impl PartialOrd for Entry {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+
+/// A reusable solver for repeated distance queries on one mesh.
+pub struct FastMarching<'m> {
+    mesh: &'m TriMesh,
+    dist: Vec<f64>,
+    accepted: Vec<bool>,
+    heap: BinaryHeap<Entry>,
+}
+
+impl<'m> FastMarching<'m> {
+    pub fn new(mesh: &'m TriMesh) -> FastMarching<'m> {
+        FastMarching {
+            mesh,
+            dist: vec![f64::INFINITY; mesh.verts.len()],
+            accepted: vec![false; mesh.verts.len()],
+            heap: BinaryHeap::new(),
+        }
+    }
+
+    /// Distances (mm) from the nearest of `sources` to every vertex (∞ where unreachable).
+    pub fn distances(&mut self, sources: &[u32]) -> &[f64] {
+        self.dist.iter_mut().for_each(|d| *d = f64::INFINITY);
+        self.accepted.iter_mut().for_each(|a| *a = false);
+        self.heap.clear();
+        // A point source's first-order error is largest next to it, where the wavefront is most
+        // curved; its first rings get their straight-line distance instead (the surface is flat
+        // to within (ring radius)²·κ/2 there).
+        for &s in sources {
+            let ps = self.mesh.vertex(s);
+            for v in self.rings(s, SOURCE_RINGS) {
+                let d = (self.mesh.vertex(v) - ps).norm();
+                if d < self.dist[v as usize] {
+                    self.dist[v as usize] = d;
+                    self.heap.push(Entry(d, v));
+                }
+            }
+        }
+        while let Some(Entry(d, v)) = self.heap.pop() {
+            if self.accepted[v as usize] || d > self.dist[v as usize] {
+                continue;
+            }
+            self.accepted[v as usize] = true;
+            for &t in &self.mesh.vert_tris[v as usize] {
+                let tri = self.mesh.tris[t as usize];
+                for &c in &tri {
+                    if self.accepted[c as usize] {
+                        continue;
+                    }
+                    let (a, b) = others(tri, c);
+                    let new = self.update(c, a, b, t);
+                    if new < self.dist[c as usize] {
+                        self.dist[c as usize] = new;
+                        self.heap.push(Entry(new, c));
+                    }
+                }
+            }
+        }
+        &self.dist
+    }
+
+    /// Vertices within `k` edge rings of `s` (including `s`).
+    fn rings(&self, s: u32, k: usize) -> Vec<u32> {
+        let mut out = vec![s];
+        let mut frontier = vec![s];
+        for _ in 0..k {
+            let mut next = Vec::new();
+            for &v in &frontier {
+                for &t in &self.mesh.vert_tris[v as usize] {
+                    for &w in &self.mesh.tris[t as usize] {
+                        if !out.contains(&w) {
+                            out.push(w);
+                            next.push(w);
+                        }
+                    }
+                }
+            }
+            frontier = next;
+        }
+        out
+    }
+
+    /// Best arrival time at C through triangle t = (A, B, C).
+    fn update(&self, c: u32, a: u32, b: u32, t: u32) -> f64 {
+        let (ta, tb) = (self.dist[a as usize], self.dist[b as usize]);
+        let m = self.mesh;
+        let (pc, pa, pb) = (m.vertex(c), m.vertex(a), m.vertex(b));
+        let mut best = (ta + (pa - pc).norm()).min(tb + (pb - pc).norm());
+        if !(ta.is_finite() && tb.is_finite()) {
+            return best;
+        }
+        // 2D frame of the triangle with C at the origin and A on the +x axis.
+        let ex = (pa - pc).normalize();
+        let nrm = (pa - pc).cross(&(pb - pc));
+        if nrm.norm() < 1e-300 {
+            return best;
+        }
+        let ey = nrm.normalize().cross(&ex);
+        let to2 = |p: &Vector3<f64>| Vector2::new((p - pc).dot(&ex), (p - pc).dot(&ey));
+        let (qa, qb) = (to2(&pa), to2(&pb));
+        if qa.dot(&qb) >= 0.0 {
+            best = best.min(planar(qa, ta, qb, tb));
+        } else if let Some((qd, td)) = self.unfold(c, a, b, t, qa, qb) {
+            best = best.min(planar(qa, ta, qd, td)).min(planar(qd, td, qb, tb));
+        }
+        best
+    }
+
+    /// Unfolds the strip of triangles across AB (and beyond) into C's plane until a vertex with a
+    /// distance lands inside the acute wedge at C; returns its 2D position and distance.
+    fn unfold(
+        &self,
+        c: u32,
+        a: u32,
+        b: u32,
+        t: u32,
+        qa: Vector2<f64>,
+        qb: Vector2<f64>,
+    ) -> Option<(Vector2<f64>, f64)> {
+        let m = self.mesh;
+        // The acute wedge at C: directions making ≤ 90° with both CA and CB.
+        let in_wedge = |q: Vector2<f64>| q.dot(&qa) >= 0.0 && q.dot(&qb) >= 0.0;
+        let (mut e0, mut e1, mut q0, mut q1, mut tri) = (a, b, qa, qb, t);
+        for _ in 0..MAX_UNFOLD {
+            let next = m.across(e0, e1, tri)?;
+            let d = m.third(next, e0, e1);
+            if d == c {
+                return None;
+            }
+            // Place D in the plane: same distances to e0 and e1 as in 3D, on the far side of the
+            // edge from C (the origin).
+            let (p0, p1, pd) = (m.vertex(e0), m.vertex(e1), m.vertex(d));
+            let (r0, r1) = ((pd - p0).norm(), (pd - p1).norm());
+            let qd = place(q0, q1, r0, r1)?;
+            let td = self.dist[d as usize];
+            if in_wedge(qd) {
+                return td.is_finite().then_some((qd, td));
+            }
+            // Continue across the edge of the new triangle that the wedge still crosses.
+            let cross = |u: Vector2<f64>, v: Vector2<f64>| u.x * v.y - u.y * v.x;
+            let wedge_mid = qa.normalize() + qb.normalize();
+            if cross(qd, wedge_mid) * cross(q0, wedge_mid) < 0.0 {
+                (e1, q1) = (d, qd);
+            } else {
+                (e0, q0) = (d, qd);
+            }
+            tri = next;
+        }
+        None
+    }
+}
+
+/// The other two vertices of a triangle.
+fn others(tri: [u32; 3], c: u32) -> (u32, u32) {
+    match tri.iter().position(|&v| v == c) {
+        Some(0) => (tri[1], tri[2]),
+        Some(1) => (tri[2], tri[0]),
+        _ => (tri[0], tri[1]),
+    }
+}
+
+/// The point at distances r0 from q0 and r1 from q1, on the side of the line q0–q1 away from the
+/// origin.
+fn place(q0: Vector2<f64>, q1: Vector2<f64>, r0: f64, r1: f64) -> Option<Vector2<f64>> {
+    let e = q1 - q0;
+    let l = e.norm();
+    if l < 1e-300 {
+        return None;
+    }
+    let u = e / l;
+    let x = (r0 * r0 - r1 * r1 + l * l) / (2.0 * l);
+    let h = (r0 * r0 - x * x).max(0.0).sqrt();
+    let perp = Vector2::new(-u.y, u.x);
+    let base = q0 + u * x;
+    // Choose the side opposite the origin.
+    let side = if perp.dot(&(-q0)) > 0.0 { -1.0 } else { 1.0 };
+    Some(base + perp * (side * h))
+}
+
+/// Planar-wave value at the origin from (qa, ta), (qb, tb); ∞ when the wave does not arrive
+/// through the segment between them.
+fn planar(qa: Vector2<f64>, ta: f64, qb: Vector2<f64>, tb: f64) -> f64 {
+    let det = qa.x * qb.y - qa.y * qb.x;
+    if det.abs() < 1e-300 {
+        return f64::INFINITY;
+    }
+    // P n = (T − T₀·1) with P = [qaᵀ; qbᵀ]; n = u − T₀ v.
+    let inv = |r: Vector2<f64>| {
+        Vector2::new(
+            (qb.y * r.x - qa.y * r.y) / det,
+            (-qb.x * r.x + qa.x * r.y) / det,
+        )
+    };
+    let u = inv(Vector2::new(ta, tb));
+    let v = inv(Vector2::new(1.0, 1.0));
+    let (aa, bb, cc) = (v.dot(&v), -2.0 * u.dot(&v), u.dot(&u) - 1.0);
+    let disc = bb * bb - 4.0 * aa * cc;
+    if disc < 0.0 || aa < 1e-300 {
+        return f64::INFINITY;
+    }
+    let t0 = (-bb + disc.sqrt()) / (2.0 * aa);
+    if t0 < ta.max(tb) {
+        return f64::INFINITY;
+    }
+    let n = u - v * t0;
+    // The characteristic arrives from −n: it must lie in the cone spanned by qa and qb.
+    let (alpha, beta) = {
+        let r = -n;
+        (
+            (qb.y * r.x - qb.x * r.y) / det,
+            (-qa.y * r.x + qa.x * r.y) / det,
+        )
+    };
+    if alpha >= -1e-12 && beta >= -1e-12 {
+        t0
+    } else {
+        f64::INFINITY
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(n: usize, h: f64, f: impl Fn(f64, f64) -> [f64; 3]) -> TriMesh {
+        let verts = (0..n * n)
+            .map(|k| f((k % n) as f64 * h, (k / n) as f64 * h))
+            .collect();
+        TriMesh::grid(n, n, verts)
+    }
+
+    #[test]
+    fn flat_mesh_gives_euclidean_distances() {
+        let n = 61;
+        let h = 0.2;
+        let m = grid(n, h, |x, y| [x, y, 0.0]);
+        let mut fm = FastMarching::new(&m);
+        let src = (30 * n + 30) as u32;
+        let d = fm.distances(&[src]).to_vec();
+        let mut worst = 0f64;
+        for (k, dk) in d.iter().enumerate() {
+            let (x, y) = ((k % n) as f64 * h - 6.0, (k / n) as f64 * h - 6.0);
+            let e = (x * x + y * y).sqrt();
+            if e > 1.0 {
+                worst = worst.max((dk - e).abs() / e);
+            }
+        }
+        // First-order error, largest near the source (measured 1.5% beyond 5 edges).
+        assert!(worst < 0.02, "worst relative error {worst}");
+        let far = d[n - 1]; // corner (6, −6) from the centre
+        assert!((far - 72f64.sqrt()).abs() / 72f64.sqrt() < 0.01, "{far}");
+    }
+
+    /// A cylinder of radius r, unrolled, is flat: geodesics are straight lines in (r·θ, y).
+    #[test]
+    fn cylinder_geodesics_match_the_unrolled_plane() {
+        let (r, n) = (7.0, 81);
+        let m = grid(n, 1.0, |i, j| {
+            let th = (i - 40.0) * 0.02;
+            [r * th.sin(), (j - 40.0) * 0.14, r * th.cos()]
+        });
+        let mut fm = FastMarching::new(&m);
+        let d = fm.distances(&[(40 * n + 40) as u32]).to_vec();
+        for &(i, j) in &[(80usize, 40usize), (80, 80), (60, 0), (10, 70)] {
+            let s = (i as f64 - 40.0) * 0.02 * r;
+            let y = (j as f64 - 40.0) * 0.14;
+            let exact = (s * s + y * y).sqrt();
+            let got = d[j * n + i];
+            assert!(
+                (got - exact).abs() / exact < 0.01,
+                "({i},{j}): {got} vs {exact}"
+            );
+        }
+    }
+
+    /// On a sphere, distances are great-circle arcs; a skewed latitude–longitude mesh has many
+    /// obtuse triangles, which the unfolding must handle.
+    #[test]
+    fn sphere_geodesics_are_great_circles() {
+        let r = 8.0;
+        let n = 121;
+        let m = grid(n, 1.0, |i, j| {
+            let lon = (i - 60.0) * 0.02 + 0.004 * j; // skewed: obtuse triangles
+            let lat = (j - 60.0) * 0.02;
+            [
+                r * lat.cos() * lon.sin(),
+                r * lat.sin(),
+                r * lat.cos() * lon.cos(),
+            ]
+        });
+        let src = (60 * n + 60) as u32;
+        let ps = m.vertex(src) / r;
+        let mut fm = FastMarching::new(&m);
+        let d = fm.distances(&[src]).to_vec();
+        let mut worst = 0f64;
+        for k in (0..n * n).step_by(37) {
+            let pk = m.vertex(k as u32) / r;
+            let exact = r * ps.dot(&pk).clamp(-1.0, 1.0).acos();
+            if exact > 2.0 {
+                worst = worst.max((d[k] - exact).abs() / exact);
+            }
+        }
+        assert!(worst < 0.02, "worst relative error {worst}");
+    }
+}

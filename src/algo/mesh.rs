@@ -1,0 +1,90 @@
+//! A triangle mesh with the adjacency the geodesic solver needs.
+
+use std::collections::HashMap;
+
+/// An indexed triangle mesh (mm) with vertex → triangles and edge → triangles adjacency.
+#[derive(Clone, Debug)]
+pub struct TriMesh {
+    pub verts: Vec<[f64; 3]>,
+    pub tris: Vec<[u32; 3]>,
+    /// Triangles around each vertex.
+    pub vert_tris: Vec<Vec<u32>>,
+    /// The (at most two) triangles on each edge, keyed by (min, max) vertex.
+    edge_tris: HashMap<(u32, u32), [u32; 2]>,
+}
+
+const NONE: u32 = u32::MAX;
+
+impl TriMesh {
+    pub fn new(verts: Vec<[f64; 3]>, tris: Vec<[u32; 3]>) -> TriMesh {
+        let mut vert_tris = vec![Vec::new(); verts.len()];
+        let mut edge_tris: HashMap<(u32, u32), [u32; 2]> = HashMap::with_capacity(tris.len() * 2);
+        for (t, tri) in tris.iter().enumerate() {
+            for k in 0..3 {
+                vert_tris[tri[k] as usize].push(t as u32);
+                let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                let e = edge_tris
+                    .entry((a.min(b), a.max(b)))
+                    .or_insert([NONE, NONE]);
+                if e[0] == NONE {
+                    e[0] = t as u32;
+                } else {
+                    e[1] = t as u32;
+                }
+            }
+        }
+        TriMesh {
+            verts,
+            tris,
+            vert_tris,
+            edge_tris,
+        }
+    }
+
+    /// The triangle across edge (a, b) from triangle `t`, if any.
+    pub fn across(&self, a: u32, b: u32, t: u32) -> Option<u32> {
+        let e = self.edge_tris.get(&(a.min(b), a.max(b)))?;
+        let other = if e[0] == t { e[1] } else { e[0] };
+        (other != NONE && other != t).then_some(other)
+    }
+
+    /// The vertex of triangle `t` that is neither `a` nor `b`.
+    pub fn third(&self, t: u32, a: u32, b: u32) -> u32 {
+        let tri = self.tris[t as usize];
+        *tri.iter().find(|&&v| v != a && v != b).unwrap_or(&tri[0])
+    }
+
+    pub fn vertex(&self, v: u32) -> nalgebra::Vector3<f64> {
+        nalgebra::Vector3::from(self.verts[v as usize])
+    }
+
+    /// A regular grid mesh of `nu × nv` vertices (row-major, `verts[j*nu + i]`), two triangles per
+    /// cell split along alternating diagonals (so no direction is favoured), skipping cells with
+    /// a missing (non-finite) corner.
+    pub fn grid(nu: usize, nv: usize, verts: Vec<[f64; 3]>) -> TriMesh {
+        let mut tris = Vec::with_capacity(2 * nu * nv);
+        let ok = |i: usize| verts[i][0].is_finite();
+        for j in 0..nv.saturating_sub(1) {
+            for i in 0..nu.saturating_sub(1) {
+                let (a, b, c, d) = (
+                    j * nu + i,
+                    j * nu + i + 1,
+                    (j + 1) * nu + i,
+                    (j + 1) * nu + i + 1,
+                );
+                if !(ok(a) && ok(b) && ok(c) && ok(d)) {
+                    continue;
+                }
+                let (a, b, c, d) = (a as u32, b as u32, c as u32, d as u32);
+                if (i + j) % 2 == 0 {
+                    tris.push([a, b, d]);
+                    tris.push([a, d, c]);
+                } else {
+                    tris.push([a, b, c]);
+                    tris.push([b, d, c]);
+                }
+            }
+        }
+        TriMesh::new(verts, tris)
+    }
+}
