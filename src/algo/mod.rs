@@ -4,6 +4,7 @@
 pub mod camera;
 pub mod curvature;
 pub mod error;
+pub mod flatten;
 pub mod geodesic;
 pub mod knn;
 pub mod merge;
