@@ -88,3 +88,45 @@ impl TriMesh {
         TriMesh::new(verts, tris)
     }
 }
+
+impl TriMesh {
+    /// The same vertices with only the triangles of the largest edge-connected component.
+    pub fn largest_component(&self) -> TriMesh {
+        let nt = self.tris.len();
+        let mut comp = vec![u32::MAX; nt];
+        let mut sizes = Vec::new();
+        for start in 0..nt {
+            if comp[start] != u32::MAX {
+                continue;
+            }
+            let id = sizes.len() as u32;
+            let mut stack = vec![start as u32];
+            comp[start] = id;
+            let mut size = 0usize;
+            while let Some(t) = stack.pop() {
+                size += 1;
+                let tri = self.tris[t as usize];
+                for k in 0..3 {
+                    if let Some(o) = self.across(tri[k], tri[(k + 1) % 3], t)
+                        && comp[o as usize] == u32::MAX
+                    {
+                        comp[o as usize] = id;
+                        stack.push(o);
+                    }
+                }
+            }
+            sizes.push(size);
+        }
+        let Some(best) = (0..sizes.len()).max_by_key(|&i| sizes[i]) else {
+            return self.clone();
+        };
+        let tris = self
+            .tris
+            .iter()
+            .zip(&comp)
+            .filter(|(_, c)| **c as usize == best)
+            .map(|(t, _)| *t)
+            .collect();
+        TriMesh::new(self.verts.clone(), tris)
+    }
+}

@@ -1,0 +1,319 @@
+//! The finger's cylindrical frame and the `surface` base shape: the scan's own surface smoothed
+//! below the ridge scale, as a regular grid mesh.
+//!
+//! A finger is a height field over a cylinder about its axis (except at the very apex), so the
+//! cloud is binned on a regular (θ, y) grid — y along the axis toward the tip, θ around it, zero
+//! at the middle of the scanned side, increasing toward `axis × pad` (world +X for a finger along
+//! +Y facing +Z) — and the radius is smoothed by normalised Gaussian convolution of σ =
+//! `smooth_mm`, which removes ridges (period ≈ 0.47 mm: attenuation exp(−2π²σ²/P²) ≈ 3e-4 at
+//! σ = 0.3 mm) but keeps the finger's shape (curvature radii ≥ 6 mm). Each point's ridge signal is
+//! its radial height above that base.
+
+use super::error::AlgoError;
+use super::mesh::TriMesh;
+use super::normals::pca;
+use nalgebra::Vector3;
+use rayon::prelude::*;
+
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BaseParams {
+    /// Grid spacing of the base mesh, mm (arc length at the mean radius, and along the axis).
+    pub cell_mm: f64,
+    /// Gaussian σ of the smoothing, mm.
+    pub smooth_mm: f64,
+}
+
+impl Default for BaseParams {
+    fn default() -> Self {
+        BaseParams {
+            cell_mm: 0.25,
+            smooth_mm: 0.3,
+        }
+    }
+}
+
+/// Cylindrical coordinates about the fitted finger axis.
+#[derive(Clone, Copy, Debug)]
+pub struct CylFrame {
+    pub origin: Vector3<f64>,
+    /// Along the axis, toward the tip.
+    pub axis: Vector3<f64>,
+    /// θ = 0 direction (the middle of the scanned side).
+    pub ez: Vector3<f64>,
+    /// θ = +π/2 direction, `axis × ez`.
+    pub ex: Vector3<f64>,
+    /// Mean radius of the cloud, mm.
+    pub radius_mm: f64,
+}
+
+impl CylFrame {
+    /// Fits the frame: axis from PCA, its centre line by a least-squares circle in the
+    /// cross-section (Kåsa), the tip end where the cloud is narrower.
+    pub fn fit(points: &[[f32; 3]]) -> Result<CylFrame, AlgoError> {
+        let p = pca(points
+            .iter()
+            .map(|q| [q[0] as f64, q[1] as f64, q[2] as f64]));
+        let mut axis = p.axes[2];
+        let c = p.centroid;
+        let seed = if axis.x.abs() < 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
+        let e1 = (seed - axis * seed.dot(&axis)).normalize();
+        let e2 = axis.cross(&e1);
+        // Kåsa circle fit: x² + y² + D x + E y + F = 0 in the (e1, e2) plane.
+        let mut ata = nalgebra::Matrix3::<f64>::zeros();
+        let mut atb = Vector3::<f64>::zeros();
+        for q in points {
+            let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - c;
+            let (x, y) = (d.dot(&e1), d.dot(&e2));
+            let row = Vector3::new(x, y, 1.0);
+            ata += row * row.transpose();
+            atb += row * -(x * x + y * y);
+        }
+        let sol = ata
+            .lu()
+            .solve(&atb)
+            .ok_or_else(|| AlgoError::Degenerate("cannot fit the finger's cross-section".into()))?;
+        let origin = c + e1 * (-sol[0] / 2.0) + e2 * (-sol[1] / 2.0);
+        // Tip end: of the two ends of the cloud along the axis (the outer tenth of its length at
+        // each end), the one whose points lie closer to the axis — the tip cap narrows to nothing,
+        // while the other end is the body cut off by the cameras' field of view.
+        let taus: Vec<(f64, f64)> = points
+            .iter()
+            .map(|q| {
+                let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - origin;
+                let t = d.dot(&axis);
+                (t, (d - axis * t).norm())
+            })
+            .collect();
+        let (tlo, thi) = taus
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &(t, _)| {
+                (a.min(t), b.max(t))
+            });
+        let band = 0.1 * (thi - tlo);
+        let mean_r = |keep: &dyn Fn(f64) -> bool| {
+            let (s, n) = taus
+                .iter()
+                .filter(|(t, _)| keep(*t))
+                .fold((0.0, 0usize), |(s, n), (_, r)| (s + r, n + 1));
+            s / n.max(1) as f64
+        };
+        if mean_r(&|t| t > thi - band) > mean_r(&|t| t < tlo + band) {
+            axis = -axis;
+        }
+        let mut ez = Vector3::zeros();
+        for q in points {
+            let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - origin;
+            ez += d - axis * d.dot(&axis);
+        }
+        let ez = (ez - axis * ez.dot(&axis))
+            .try_normalize(1e-12)
+            .ok_or_else(|| {
+                AlgoError::Degenerate("the cloud surrounds its axis evenly; no scanned side".into())
+            })?;
+        let ex = axis.cross(&ez);
+        let radius_mm = points
+            .iter()
+            .map(|q| {
+                let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - origin;
+                (d - axis * d.dot(&axis)).norm()
+            })
+            .sum::<f64>()
+            / points.len() as f64;
+        Ok(CylFrame {
+            origin,
+            axis,
+            ez,
+            ex,
+            radius_mm,
+        })
+    }
+
+    /// (θ, y, r) of a world point.
+    pub fn to_cyl(&self, p: &Vector3<f64>) -> [f64; 3] {
+        let d = p - self.origin;
+        let y = d.dot(&self.axis);
+        let (x, z) = (d.dot(&self.ex), d.dot(&self.ez));
+        [x.atan2(z), y, x.hypot(z)]
+    }
+
+    pub fn to_world(&self, theta: f64, y: f64, r: f64) -> Vector3<f64> {
+        self.origin + self.axis * y + (self.ez * theta.cos() + self.ex * theta.sin()) * r
+    }
+}
+
+/// A regular (θ, y) grid over the scanned surface.
+#[derive(Clone, Debug)]
+pub struct CylGrid {
+    pub theta0: f64,
+    pub dtheta: f64,
+    pub y0: f64,
+    pub dy: f64,
+    pub nu: usize,
+    pub nv: usize,
+}
+
+impl CylGrid {
+    /// Continuous grid coordinates of (θ, y).
+    pub fn cell(&self, theta: f64, y: f64) -> (f64, f64) {
+        ((theta - self.theta0) / self.dtheta, (y - self.y0) / self.dy)
+    }
+}
+
+/// The `surface` base: the smoothed radius on a grid, meshed.
+#[derive(Clone, Debug)]
+pub struct BaseSurface {
+    pub frame: CylFrame,
+    pub grid: CylGrid,
+    /// Smoothed radius per grid vertex (NaN off the scan).
+    pub radius: Vec<f64>,
+    pub mesh: TriMesh,
+}
+
+impl BaseSurface {
+    /// Bilinear base radius at (θ, y); NaN off the scan.
+    pub fn radius_at(&self, theta: f64, y: f64) -> f64 {
+        bilinear(
+            &self.radius,
+            self.grid.nu,
+            self.grid.nv,
+            self.grid.cell(theta, y),
+        )
+    }
+}
+
+/// Bilinear interpolation of a row-major grid at continuous cell coordinates (NaN outside or
+/// next to a hole).
+pub fn bilinear(v: &[f64], nu: usize, nv: usize, (u, w): (f64, f64)) -> f64 {
+    if !(u >= 0.0 && w >= 0.0 && u <= (nu - 1) as f64 && w <= (nv - 1) as f64) {
+        return f64::NAN;
+    }
+    let (i, j) = ((u as usize).min(nu - 2), (w as usize).min(nv - 2));
+    let (fu, fw) = (u - i as f64, w - j as f64);
+    let at = |a: usize, b: usize| v[b * nu + a];
+    (at(i, j) * (1.0 - fu) + at(i + 1, j) * fu) * (1.0 - fw)
+        + (at(i, j + 1) * (1.0 - fu) + at(i + 1, j + 1) * fu) * fw
+}
+
+/// Separable normalised Gaussian smoothing of a grid with weights (0 where empty): returns
+/// Σ G·v / Σ G·w, NaN where the local weight is below `min_weight`.
+pub fn normalised_smooth(
+    sum: &[f64],
+    weight: &[f64],
+    nu: usize,
+    nv: usize,
+    sigma_cells: f64,
+    min_weight: f64,
+) -> Vec<f64> {
+    let r = (3.0 * sigma_cells).ceil().max(1.0) as isize;
+    let k: Vec<f64> = (-r..=r)
+        .map(|x| (-(x * x) as f64 / (2.0 * sigma_cells * sigma_cells)).exp())
+        .collect();
+    let pass = |src: &[f64], horizontal: bool| -> Vec<f64> {
+        let mut out = vec![0.0; src.len()];
+        out.par_chunks_mut(nu).enumerate().for_each(|(j, row)| {
+            for (i, o) in row.iter_mut().enumerate() {
+                let mut acc = 0.0;
+                for (t, kv) in k.iter().enumerate() {
+                    let off = t as isize - r;
+                    let (ii, jj) = if horizontal {
+                        (i as isize + off, j as isize)
+                    } else {
+                        (i as isize, j as isize + off)
+                    };
+                    if ii >= 0 && jj >= 0 && (ii as usize) < nu && (jj as usize) < nv {
+                        acc += kv * src[jj as usize * nu + ii as usize];
+                    }
+                }
+                *o = acc;
+            }
+        });
+        out
+    };
+    let s = pass(&pass(sum, true), false);
+    let w = pass(&pass(weight, true), false);
+    let peak: f64 = k.iter().sum::<f64>().powi(2);
+    s.iter()
+        .zip(&w)
+        .map(|(s, w)| {
+            if *w >= min_weight * peak {
+                s / w
+            } else {
+                f64::NAN
+            }
+        })
+        .collect()
+}
+
+/// Builds the smoothed base surface of a cloud.
+pub fn surface_base(points: &[[f32; 3]], p: &BaseParams) -> Result<BaseSurface, AlgoError> {
+    let frame = CylFrame::fit(points)?;
+    let cyl: Vec<[f64; 3]> = points
+        .par_iter()
+        .map(|q| frame.to_cyl(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)))
+        .collect();
+    let (mut tmin, mut tmax, mut ymin, mut ymax) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for c in &cyl {
+        tmin = tmin.min(c[0]);
+        tmax = tmax.max(c[0]);
+        ymin = ymin.min(c[1]);
+        ymax = ymax.max(c[1]);
+    }
+    let dtheta = p.cell_mm / frame.radius_mm;
+    let grid = CylGrid {
+        theta0: tmin,
+        dtheta,
+        y0: ymin,
+        dy: p.cell_mm,
+        nu: ((tmax - tmin) / dtheta).ceil() as usize + 1,
+        nv: ((ymax - ymin) / p.cell_mm).ceil() as usize + 1,
+    };
+    if grid.nu < 3 || grid.nv < 3 {
+        return Err(AlgoError::Degenerate(
+            "the cloud is too small for its base grid".into(),
+        ));
+    }
+    let n = grid.nu * grid.nv;
+    let (mut sum, mut cnt) = (vec![0.0; n], vec![0.0; n]);
+    for c in &cyl {
+        let (u, w) = grid.cell(c[0], c[1]);
+        let k =
+            (w.round() as usize).min(grid.nv - 1) * grid.nu + (u.round() as usize).min(grid.nu - 1);
+        sum[k] += c[2];
+        cnt[k] += 1.0;
+    }
+    // A grid vertex is on the scan if enough data lies within ~σ of it.
+    let radius = normalised_smooth(&sum, &cnt, grid.nu, grid.nv, p.smooth_mm / p.cell_mm, 0.25);
+    let verts: Vec<[f64; 3]> = (0..n)
+        .map(|k| {
+            let r = radius[k];
+            if !r.is_finite() {
+                return [f64::NAN; 3];
+            }
+            let (i, j) = (k % grid.nu, k / grid.nu);
+            frame
+                .to_world(
+                    grid.theta0 + i as f64 * grid.dtheta,
+                    grid.y0 + j as f64 * grid.dy,
+                    r,
+                )
+                .into()
+        })
+        .collect();
+    let mesh = TriMesh::grid(grid.nu, grid.nv, verts);
+    Ok(BaseSurface {
+        frame,
+        grid,
+        radius,
+        mesh,
+    })
+}

@@ -1,0 +1,390 @@
+//! Unwrapping a finger cloud to the rolled-equivalent plane, and rendering the print.
+//!
+//! Both methods work in the cloud's cylindrical frame ([`CylFrame`]) and share its smoothed base
+//! ([`surface_base`]), whose radial offset is each point's ridge signal:
+//! - `surface`: the base mesh is flattened by landmark MDS + stress majorisation
+//!   ([`flatten_mesh`]); any (θ, y) maps to 2D by bilinear interpolation over its base cell.
+//! - `cylinder`: Chen et al.'s cylindrical unwrapping, (θ, y) ↦ (R·θ, y) with R the mean radius.
+//!
+//! The 2D frame is then fixed by Procrustes (rotation and, if needed, reflection) against the
+//! contact-print convention: the fingertip up, and mirrored like an ink impression — the finger's
+//! +θ side (toward `axis × pad`, which a camera facing the pad sees on its right) on the print's
+//! left. Coordinates `(u, w)` are mm, u to the right, w downward.
+
+use super::base::{BaseParams, BaseSurface, bilinear, normalised_smooth, surface_base};
+use super::error::AlgoError;
+use super::flatten::{FlattenParams, Flattening, flatten_mesh};
+use nalgebra::{Matrix2, Vector2, Vector3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    Surface,
+    Cylinder,
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Method, String> {
+        match s {
+            "surface" => Ok(Method::Surface),
+            "cylinder" => Ok(Method::Cylinder),
+            other => Err(format!(
+                "unknown unwrap method {other:?} (surface, cylinder)"
+            )),
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct UnwrapParams {
+    pub method: Method,
+    pub base: BaseParams,
+    pub flatten: FlattenParams,
+    /// Print resolution.
+    pub ppi: f64,
+}
+
+impl Default for UnwrapParams {
+    fn default() -> Self {
+        UnwrapParams {
+            method: Method::Surface,
+            base: BaseParams::default(),
+            flatten: FlattenParams::default(),
+            ppi: 500.0,
+        }
+    }
+}
+
+/// A cloud unwrapped: the map from the finger to the print plane, and per-point results.
+pub struct Unwrapped {
+    pub method: Method,
+    pub base: BaseSurface,
+    /// Print-frame (u, w) of every base grid vertex, mm (NaN off the scan).
+    pub vertex_uw: Vec<[f64; 2]>,
+    /// Print-frame position of every cloud point, mm.
+    pub point_uw: Vec<[f32; 2]>,
+    /// Ridge signal of every point: radial height above the base, mm.
+    pub ridge_mm: Vec<f32>,
+    pub flattening: Option<Flattening>,
+}
+
+impl Unwrapped {
+    /// Print-frame (u, w) of a world point on or near the surface (NaN off the scan).
+    pub fn map_world(&self, p: &Vector3<f64>) -> [f64; 2] {
+        let c = self.base.frame.to_cyl(p);
+        self.map_cyl(c[0], c[1])
+    }
+
+    /// Print-frame (u, w) of cylindrical (θ, y).
+    pub fn map_cyl(&self, theta: f64, y: f64) -> [f64; 2] {
+        let g = &self.base.grid;
+        let cell = g.cell(theta, y);
+        [
+            bilinear_component(&self.vertex_uw, 0, g.nu, g.nv, cell),
+            bilinear_component(&self.vertex_uw, 1, g.nu, g.nv, cell),
+        ]
+    }
+}
+
+fn bilinear_component(v: &[[f64; 2]], k: usize, nu: usize, nv: usize, (u, w): (f64, f64)) -> f64 {
+    if !(u >= 0.0 && w >= 0.0 && u <= (nu - 1) as f64 && w <= (nv - 1) as f64) {
+        return f64::NAN;
+    }
+    let (i, j) = ((u as usize).min(nu - 2), (w as usize).min(nv - 2));
+    let (fu, fw) = (u - i as f64, w - j as f64);
+    let at = |a: usize, b: usize| v[b * nu + a][k];
+    (at(i, j) * (1.0 - fu) + at(i + 1, j) * fu) * (1.0 - fw)
+        + (at(i, j + 1) * (1.0 - fu) + at(i + 1, j + 1) * fu) * fw
+}
+
+/// Unwraps a cloud with the chosen method.
+pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, AlgoError> {
+    super::error::check_cloud(points, 6)?;
+    let mut base = surface_base(points, &p.base)?;
+    base.mesh = base.mesh.largest_component();
+    let g = base.grid.clone();
+    let on_mesh: Vec<bool> = base.mesh.vert_tris.iter().map(|t| !t.is_empty()).collect();
+    // Raw 2D per base vertex, and the reference frame (−R·θ, −y) it must be oriented to.
+    let (raw, flattening): (Vec<[f64; 2]>, Option<Flattening>) = match p.method {
+        Method::Surface => {
+            let f = flatten_mesh(&base.mesh, &p.flatten)?;
+            (f.uv.clone(), Some(f))
+        }
+        Method::Cylinder => {
+            let r = base.frame.radius_mm;
+            let uv = (0..g.nu * g.nv)
+                .map(|k| {
+                    [
+                        r * (g.theta0 + (k % g.nu) as f64 * g.dtheta),
+                        g.y0 + (k / g.nu) as f64 * g.dy,
+                    ]
+                })
+                .collect();
+            (uv, None)
+        }
+    };
+    let r = base.frame.radius_mm;
+    let reference = |k: usize| {
+        Vector2::new(
+            -(r * (g.theta0 + (k % g.nu) as f64 * g.dtheta)),
+            -(g.y0 + (k / g.nu) as f64 * g.dy),
+        )
+    };
+    let used: Vec<usize> = (0..raw.len())
+        .filter(|&k| on_mesh[k] && raw[k][0].is_finite())
+        .collect();
+    let (q, shift) = procrustes(&used, |k| Vector2::new(raw[k][0], raw[k][1]), reference);
+    let vertex_uw: Vec<[f64; 2]> = (0..raw.len())
+        .map(|k| {
+            if !(on_mesh[k] && raw[k][0].is_finite()) {
+                return [f64::NAN; 2];
+            }
+            let v = q * Vector2::new(raw[k][0], raw[k][1]) + shift;
+            [v.x, v.y]
+        })
+        .collect();
+    let mut out = Unwrapped {
+        method: p.method,
+        base,
+        vertex_uw,
+        point_uw: Vec::new(),
+        ridge_mm: Vec::new(),
+        flattening,
+    };
+    let mapped: Vec<([f32; 2], f32)> = points
+        .par_iter()
+        .map(|q| {
+            let c = out
+                .base
+                .frame
+                .to_cyl(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
+            let uw = out.map_cyl(c[0], c[1]);
+            let h = c[2] - out.base.radius_at(c[0], c[1]);
+            ([uw[0] as f32, uw[1] as f32], h as f32)
+        })
+        .collect();
+    (out.point_uw, out.ridge_mm) = mapped.into_iter().unzip();
+    Ok(out)
+}
+
+/// Orthogonal Q (rotation or reflection) and shift minimising Σ‖Q·a + s − b‖² (Kabsch in 2D,
+/// reflection allowed, since MDS's output handedness is arbitrary).
+fn procrustes(
+    idx: &[usize],
+    a: impl Fn(usize) -> Vector2<f64>,
+    b: impl Fn(usize) -> Vector2<f64>,
+) -> (Matrix2<f64>, Vector2<f64>) {
+    let n = idx.len().max(1) as f64;
+    let ca = idx.iter().fold(Vector2::zeros(), |s, &k| s + a(k)) / n;
+    let cb = idx.iter().fold(Vector2::zeros(), |s, &k| s + b(k)) / n;
+    let mut h = Matrix2::zeros();
+    for &k in idx {
+        h += (a(k) - ca) * (b(k) - cb).transpose();
+    }
+    let svd = h.svd(true, true);
+    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
+    let q = vt.transpose() * u.transpose();
+    (q, cb - q * ca)
+}
+
+/// A rendered print: 8-bit gray, ridges dark, with its placement in the print frame.
+pub struct Print {
+    pub width: u32,
+    pub height: u32,
+    pub ppi: f64,
+    /// Print-frame (u, w) of pixel (0, 0)'s centre, mm.
+    pub origin_mm: [f64; 2],
+    pub gray: Vec<u8>,
+    /// Normalised ridge signal per pixel (NaN off the print).
+    pub signal: Vec<f32>,
+}
+
+impl Print {
+    pub fn px_per_mm(&self) -> f64 {
+        self.ppi / 25.4
+    }
+
+    /// Bilinear sample of the normalised signal at print-frame (u, w) mm.
+    pub fn sample(&self, u: f64, w: f64) -> f64 {
+        let k = self.px_per_mm();
+        let (x, y) = ((u - self.origin_mm[0]) * k, (w - self.origin_mm[1]) * k);
+        let (nu, nv) = (self.width as usize, self.height as usize);
+        if !(x >= 0.0 && y >= 0.0 && x <= (nu - 1) as f64 && y <= (nv - 1) as f64) {
+            return f64::NAN;
+        }
+        let (i, j) = ((x as usize).min(nu - 2), (y as usize).min(nv - 2));
+        let (fx, fy) = (x - i as f64, y - j as f64);
+        let at = |a: usize, b: usize| self.signal[b * nu + a] as f64;
+        (at(i, j) * (1.0 - fx) + at(i + 1, j) * fx) * (1.0 - fy)
+            + (at(i, j + 1) * (1.0 - fx) + at(i + 1, j + 1) * fx) * fy
+    }
+}
+
+/// Renders the ridge signal at `ppi`: every print pixel inside the unwrapped surface is mapped
+/// back through the base grid's cells to (θ, y) and samples a ridge-height map binned from the
+/// points, so the print has no holes where the scan has none; then contrast is normalised over
+/// ~1 mm and ridges (positive height) drawn dark.
+pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Print, AlgoError> {
+    let g = &un.base.grid;
+    let frame = &un.base.frame;
+    // Ridge-height map on a fine (θ, y) grid.
+    let n_pts = points.len() as f64;
+    let covered = un.base.radius.iter().filter(|r| r.is_finite()).count() as f64 * g.dy * g.dy;
+    let spacing = (covered / n_pts).sqrt().max(1e-3);
+    let cell = 0.75 * spacing;
+    let fdt = cell / frame.radius_mm;
+    let (fnu, fnv) = (
+        ((g.nu - 1) as f64 * g.dtheta / fdt).ceil() as usize + 1,
+        ((g.nv - 1) as f64 * g.dy / cell).ceil() as usize + 1,
+    );
+    if fnu * fnv > 60_000_000 {
+        return Err(AlgoError::Degenerate(
+            "the point spacing is too fine for the ridge map".into(),
+        ));
+    }
+    let (mut sum, mut cnt) = (vec![0.0; fnu * fnv], vec![0.0; fnu * fnv]);
+    for (q, h) in points.iter().zip(&un.ridge_mm) {
+        if !h.is_finite() {
+            continue;
+        }
+        let c = frame.to_cyl(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
+        let (i, j) = (
+            ((c[0] - g.theta0) / fdt).round(),
+            ((c[1] - g.y0) / cell).round(),
+        );
+        if i >= 0.0 && j >= 0.0 && (i as usize) < fnu && (j as usize) < fnv {
+            let k = j as usize * fnu + i as usize;
+            sum[k] += *h as f64;
+            cnt[k] += 1.0;
+        }
+    }
+    let hmap = normalised_smooth(&sum, &cnt, fnu, fnv, 0.7, 0.05);
+    // Print raster over the unwrapped extent.
+    let (mut u0, mut u1, mut w0, mut w1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for v in un.vertex_uw.iter().filter(|v| v[0].is_finite()) {
+        u0 = u0.min(v[0]);
+        u1 = u1.max(v[0]);
+        w0 = w0.min(v[1]);
+        w1 = w1.max(v[1]);
+    }
+    let k = ppi / 25.4;
+    let (width, height) = (
+        ((u1 - u0) * k).ceil() as usize + 1,
+        ((w1 - w0) * k).ceil() as usize + 1,
+    );
+    let mut raw = vec![f64::NAN; width * height];
+    // Rasterise each base cell's two triangles, interpolating (θ, y).
+    for j in 0..g.nv - 1 {
+        for i in 0..g.nu - 1 {
+            let ids = [
+                j * g.nu + i,
+                j * g.nu + i + 1,
+                (j + 1) * g.nu + i,
+                (j + 1) * g.nu + i + 1,
+            ];
+            if ids.iter().any(|&v| !un.vertex_uw[v][0].is_finite()) {
+                continue;
+            }
+            let corner = |v: usize| {
+                let (a, b) = (v % g.nu, v / g.nu);
+                (
+                    Vector2::new((un.vertex_uw[v][0] - u0) * k, (un.vertex_uw[v][1] - w0) * k),
+                    Vector2::new(a as f64, b as f64),
+                )
+            };
+            let c = ids.map(corner);
+            for tri in [[c[0], c[1], c[3]], [c[0], c[3], c[2]]] {
+                raster_triangle(&tri, width, height, |px, py, grid_uv| {
+                    let th = g.theta0 + grid_uv.x * g.dtheta;
+                    let y = g.y0 + grid_uv.y * g.dy;
+                    let fi = (th - g.theta0) / fdt;
+                    let fj = (y - g.y0) / cell;
+                    raw[py * width + px] = bilinear(&hmap, fnu, fnv, (fi, fj));
+                });
+            }
+        }
+    }
+    // Local contrast normalisation over σ ≈ 0.5 mm.
+    let valid: Vec<f64> = raw
+        .iter()
+        .map(|v| if v.is_finite() { 1.0 } else { 0.0 })
+        .collect();
+    let vals: Vec<f64> = raw
+        .iter()
+        .map(|v| if v.is_finite() { *v } else { 0.0 })
+        .collect();
+    let sig = 0.5 * k;
+    let mean = normalised_smooth(&vals, &valid, width, height, sig, 0.01);
+    let sq: Vec<f64> = raw
+        .iter()
+        .zip(&mean)
+        .map(|(v, m)| if v.is_finite() { (v - m).powi(2) } else { 0.0 })
+        .collect();
+    let var = normalised_smooth(&sq, &valid, width, height, sig, 0.01);
+    let signal: Vec<f32> = (0..raw.len())
+        .map(|i| {
+            if raw[i].is_finite() && var[i] > 0.0 {
+                ((raw[i] - mean[i]) / var[i].sqrt()) as f32
+            } else {
+                f32::NAN
+            }
+        })
+        .collect();
+    let gray = signal
+        .iter()
+        .map(|s| {
+            if s.is_finite() {
+                (128.0 - 60.0 * s).round().clamp(0.0, 254.0) as u8
+            } else {
+                255
+            }
+        })
+        .collect();
+    Ok(Print {
+        width: width as u32,
+        height: height as u32,
+        ppi,
+        origin_mm: [u0, w0],
+        gray,
+        signal,
+    })
+}
+
+/// Calls `f(px, py, interpolated attribute)` for every pixel centre inside a 2D triangle given
+/// as (position, attribute) corners.
+fn raster_triangle(
+    t: &[(Vector2<f64>, Vector2<f64>); 3],
+    width: usize,
+    height: usize,
+    mut f: impl FnMut(usize, usize, Vector2<f64>),
+) {
+    let (p0, p1, p2) = (t[0].0, t[1].0, t[2].0);
+    let area = (p1 - p0).perp(&(p2 - p0));
+    if area.abs() < 1e-12 {
+        return;
+    }
+    let xmin = p0.x.min(p1.x).min(p2.x).floor().max(0.0) as usize;
+    let ymin = p0.y.min(p1.y).min(p2.y).floor().max(0.0) as usize;
+    let xmax = (p0.x.max(p1.x).max(p2.x).ceil() as usize).min(width - 1);
+    let ymax = (p0.y.max(p1.y).max(p2.y).ceil() as usize).min(height - 1);
+    for py in ymin..=ymax {
+        for px in xmin..=xmax {
+            let p = Vector2::new(px as f64, py as f64);
+            let l1 = (p2 - p1).perp(&(p - p1)) / area;
+            let l2 = (p0 - p2).perp(&(p - p2)) / area;
+            let l3 = 1.0 - l1 - l2;
+            if l1 >= -1e-9 && l2 >= -1e-9 && l3 >= -1e-9 {
+                f(px, py, t[0].1 * l1 + t[1].1 * l2 + t[2].1 * l3);
+            }
+        }
+    }
+}
