@@ -72,6 +72,30 @@ impl<'m> FastMarching<'m> {
                 }
             }
         }
+        self.march();
+        &self.dist
+    }
+
+    /// Distances from an arbitrary surface point `p` lying in or next to the triangles around
+    /// `seeds` (whose rings start with their straight-line distance to `p`).
+    pub fn distances_from_point(&mut self, p: &Vector3<f64>, seeds: &[u32]) -> &[f64] {
+        self.dist.iter_mut().for_each(|d| *d = f64::INFINITY);
+        self.accepted.iter_mut().for_each(|a| *a = false);
+        self.heap.clear();
+        for &s in seeds {
+            for v in self.rings(s, SOURCE_RINGS) {
+                let d = (self.mesh.vertex(v) - p).norm();
+                if d < self.dist[v as usize] {
+                    self.dist[v as usize] = d;
+                    self.heap.push(Entry(d, v));
+                }
+            }
+        }
+        self.march();
+        &self.dist
+    }
+
+    fn march(&mut self) {
         while let Some(Entry(d, v)) = self.heap.pop() {
             if self.accepted[v as usize] || d > self.dist[v as usize] {
                 continue;
@@ -92,7 +116,6 @@ impl<'m> FastMarching<'m> {
                 }
             }
         }
-        &self.dist
     }
 
     /// Vertices within `k` edge rings of `s` (including `s`).

@@ -129,3 +129,86 @@ pub fn pool(all: &[DecodeMetrics]) -> DecodeMetrics {
     }
     m
 }
+
+/// Unwrap distortion over grid pairs (DESIGN.md): `|d_2D − d_geo| / d_geo`.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct DistortionMetrics {
+    /// Pairs compared (both points mapped).
+    pub pairs: usize,
+    /// Grid points the unwrap could not map (off the scan).
+    pub unmapped_points: usize,
+    /// Mean over all pairs, against base-surface geodesics.
+    pub all_pairs: f64,
+    /// Mean over pairs closer than 3 mm (geodesic).
+    pub local_pairs: f64,
+    pub local_pair_count: usize,
+    /// The thesis's variant: against 3D Euclidean distances, all pairs.
+    pub euclidean_all_pairs: f64,
+}
+
+/// Distortion of 2D positions `uw` of grid points against geodesics from `sources`.
+pub fn grid_distortion(
+    sources: &[usize],
+    geodesic: &[Vec<f64>],
+    pos3d: &[[f64; 3]],
+    uw: &[[f64; 2]],
+) -> DistortionMetrics {
+    let mut m = DistortionMetrics {
+        unmapped_points: uw.iter().filter(|p| !p[0].is_finite()).count(),
+        ..Default::default()
+    };
+    let (mut all, mut local, mut euc) = (0.0, 0.0, 0.0);
+    for (k, &i) in sources.iter().enumerate() {
+        for j in 0..uw.len() {
+            let g = geodesic[k][j];
+            if j == i || !(g > 1e-6) || !uw[i][0].is_finite() || !uw[j][0].is_finite() {
+                continue;
+            }
+            let d2 = (uw[i][0] - uw[j][0]).hypot(uw[i][1] - uw[j][1]);
+            let d3 = ((0..3)
+                .map(|c| (pos3d[i][c] - pos3d[j][c]).powi(2))
+                .sum::<f64>())
+            .sqrt();
+            all += (d2 - g).abs() / g;
+            euc += (d2 - d3).abs() / d3;
+            m.pairs += 1;
+            if g < 3.0 {
+                local += (d2 - g).abs() / g;
+                m.local_pair_count += 1;
+            }
+        }
+    }
+    if m.pairs > 0 {
+        m.all_pairs = all / m.pairs as f64;
+        m.euclidean_all_pairs = euc / m.pairs as f64;
+    }
+    if m.local_pair_count > 0 {
+        m.local_pairs = local / m.local_pair_count as f64;
+    }
+    m
+}
+
+/// Normalised cross-correlation of two equally long samples (NaN pairs skipped).
+pub fn ncc(a: &[f64], b: &[f64]) -> f64 {
+    let pairs: Vec<(f64, f64)> = a
+        .iter()
+        .zip(b)
+        .filter(|(x, y)| x.is_finite() && y.is_finite())
+        .map(|(x, y)| (*x, *y))
+        .collect();
+    let n = pairs.len() as f64;
+    if n < 2.0 {
+        return f64::NAN;
+    }
+    let (ma, mb) = (
+        pairs.iter().map(|p| p.0).sum::<f64>() / n,
+        pairs.iter().map(|p| p.1).sum::<f64>() / n,
+    );
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in pairs {
+        sab += (x - ma) * (y - mb);
+        saa += (x - ma).powi(2);
+        sbb += (y - mb).powi(2);
+    }
+    sab / (saa * sbb).sqrt()
+}

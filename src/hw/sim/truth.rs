@@ -129,3 +129,118 @@ impl SimRig {
         out
     }
 }
+
+/// Base-surface geodesic distances between grid points, from a fine mesh of the analytic base
+/// surface (ridges removed), independent of the unwrap code's base mesh and flattening.
+pub struct GeodesicTruth {
+    /// Indices (into the grid) of the source points.
+    pub sources: Vec<usize>,
+    /// `dist[k][j]`: geodesic distance from `sources[k]` to grid point j, mm.
+    pub dist: Vec<Vec<f64>>,
+    /// Spacing of the analytic mesh, mm (about).
+    pub spacing_mm: f64,
+    /// The truth's own error: mean relative error against closed-form geodesics for pairs on
+    /// the developable body (unrolled straight lines), and how many pairs that used.
+    pub self_check_error: f64,
+    pub self_check_pairs: usize,
+}
+
+impl SimRig {
+    /// Geodesics from every `stride`-th grid point (in both directions) to all grid points.
+    pub fn geodesic_truth(&self, grid: &[GridPoint], stride: usize) -> GeodesicTruth {
+        use crate::algo::geodesic::FastMarching;
+        use crate::algo::mesh::TriMesh;
+        use rayon::prelude::*;
+        let base = &self.finger.base;
+        let pr = &self.params.print;
+        let params: Vec<Option<(f64, f64)>> = grid
+            .iter()
+            .map(|g| base.param_of_st(g.s_mm, g.t_mm))
+            .collect();
+        let (mut th_max, mut q_lo, mut q_hi) = (0f64, f64::INFINITY, f64::NEG_INFINITY);
+        for &(th, q) in params.iter().flatten() {
+            th_max = th_max.max(th.abs());
+            q_lo = q_lo.min(q);
+            q_hi = q_hi.max(q);
+        }
+        let spacing = 0.1;
+        let (th0, th1) = (-(th_max + 0.1), th_max + 0.1);
+        let (q0, q1) = (q_lo - 1.0, (q_hi + 1.0).min(base.q_max() - 0.05));
+        let nu = ((th1 - th0) * base.shape.a / spacing).ceil() as usize + 1;
+        let nv = ((q1 - q0) / spacing).ceil() as usize + 1;
+        let (dth, dq) = ((th1 - th0) / (nu - 1) as f64, (q1 - q0) / (nv - 1) as f64);
+        let verts: Vec<[f64; 3]> = (0..nu * nv)
+            .map(|k| {
+                let (th, q) = (th0 + (k % nu) as f64 * dth, q0 + (k / nu) as f64 * dq);
+                self.finger.to_world(&base.sample(th, q).point).into()
+            })
+            .collect();
+        let mesh = TriMesh::grid(nu, nv, verts);
+        let cell = |th: f64, q: f64| ((th - th0) / dth, (q - q0) / dq);
+        let n = pr.grid_points;
+        let pick: Vec<usize> = (0..n).filter(|i| i % stride == 0 || *i == n - 1).collect();
+        let sources: Vec<usize> = (0..grid.len())
+            .filter(|&k| {
+                let (i, j) = (
+                    ((grid[k].s_mm + pr.s_half_mm) / (2.0 * pr.s_half_mm) * (n - 1) as f64).round()
+                        as usize,
+                    ((grid[k].t_mm - pr.t_min_mm) / (pr.t_max_mm - pr.t_min_mm) * (n - 1) as f64)
+                        .round() as usize,
+                );
+                pick.contains(&i) && pick.contains(&j) && params[k].is_some()
+            })
+            .collect();
+        let dist: Vec<Vec<f64>> = sources
+            .par_iter()
+            .map(|&k| {
+                let (th, q) = params[k].unwrap();
+                let (u, w) = cell(th, q);
+                let (i, j) = ((u as usize).min(nu - 2), (w as usize).min(nv - 2));
+                let seeds = [
+                    j * nu + i,
+                    j * nu + i + 1,
+                    (j + 1) * nu + i,
+                    (j + 1) * nu + i + 1,
+                ]
+                .map(|v| v as u32);
+                let src = nalgebra::Vector3::from(grid[k].base_mm);
+                let mut fm = FastMarching::new(&mesh);
+                let d = fm.distances_from_point(&src, &seeds).to_vec();
+                params
+                    .iter()
+                    .enumerate()
+                    .map(|(t, p)| match p {
+                        _ if t == k => 0.0,
+                        Some((th, q)) => crate::algo::base::bilinear(&d, nu, nv, cell(*th, *q)),
+                        None => f64::NAN,
+                    })
+                    .collect()
+            })
+            .collect();
+        // Self-check on the developable body, away from the cap.
+        let body = base.cap_arc_mm() + 3.0;
+        let (mut err, mut cnt) = (0.0, 0usize);
+        for (k, &s) in sources.iter().enumerate() {
+            if grid[s].t_mm < body {
+                continue;
+            }
+            for (j, g) in grid.iter().enumerate() {
+                if j == s || g.t_mm < body {
+                    continue;
+                }
+                let exact = (g.s_mm - grid[s].s_mm).hypot(g.t_mm - grid[s].t_mm);
+                if exact > 1.0 && dist[k][j].is_finite() {
+                    err += (dist[k][j] - exact).abs() / exact;
+                    cnt += 1;
+                }
+            }
+        }
+        GeodesicTruth {
+            sources,
+            dist,
+            spacing_mm: spacing,
+            self_check_error: if cnt > 0 { err / cnt as f64 } else { f64::NAN },
+            self_check_pairs: cnt,
+        }
+    }
+}

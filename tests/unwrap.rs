@@ -1,0 +1,97 @@
+//! Unwrapping the default synthetic finger against ground truth (issue: unwrap stages).
+//!
+//! The cloud is the default rig's merged scan at stride 2 (~180,000 points, the thesis's scan
+//! size); the truth is the simulator's: base-surface geodesics from a fine analytic mesh, each
+//! point's true (s, t), and the ridge phase φ.
+
+use rollscan::algo::metrics::{grid_distortion, ncc};
+use rollscan::algo::unwrap::{Method, UnwrapParams, render_print, unwrap_cloud};
+use rollscan::config::Config;
+use rollscan::hw::sim::SimRig;
+use rollscan::pipeline::{Prepared, process};
+
+#[test]
+fn surface_and_cylinder_unwraps_meet_their_targets_and_keep_handedness() {
+    let cfg = Config::load(None).unwrap();
+    let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
+    let grid = rig.grid();
+    assert_eq!(grid.len(), 47 * 47, "the whole grid lies on the finger");
+    let truth = rig.geodesic_truth(&grid, 8);
+    // The truth's own error, against closed-form geodesics on the developable body.
+    assert!(
+        truth.self_check_error < 0.005,
+        "truth geodesics off by {}",
+        truth.self_check_error
+    );
+    let fs = rig.capture(0);
+    let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
+    let mut params = cfg.process_params();
+    params.merge.stride = 2;
+    let cloud = process(&fs, &prepared, &params).unwrap().cloud;
+    let pos3d: Vec<[f64; 3]> = grid.iter().map(|g| g.base_mm).collect();
+    let print_area = &cfg.file.sim.print;
+    let mut all = Vec::new();
+    for method in [Method::Surface, Method::Cylinder] {
+        let un = unwrap_cloud(
+            &cloud.points,
+            &UnwrapParams {
+                method,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let uw: Vec<[f64; 2]> = grid
+            .iter()
+            .map(|g| un.map_world(&nalgebra::Vector3::from(g.base_mm)))
+            .collect();
+        let d = grid_distortion(&truth.sources, &truth.dist, &pos3d, &uw);
+        assert_eq!(d.unmapped_points, 0, "{method:?}: {d:?}");
+        // Print fidelity: the truth print carried through the known correspondence (each
+        // point's true (s, t) and its print position) against print.png's signal.
+        let print = render_print(&cloud.points, &un, 500.0).unwrap();
+        let origin = cloud.origin.as_ref().unwrap();
+        let (mut got, mut want, mut mirrored, mut tile) = (vec![], vec![], vec![], vec![]);
+        for (k, o) in origin.iter().enumerate() {
+            let st = rig.casts[o.0 as usize].st[o.1 as usize];
+            let (s, t) = (st[0] as f64, st[1] as f64);
+            if s.abs() > print_area.s_half_mm || t < print_area.t_min_mm || t > print_area.t_max_mm
+            {
+                continue;
+            }
+            got.push(print.sample(un.point_uw[k][0] as f64, un.point_uw[k][1] as f64));
+            want.push(rig.finger.ridges.phase(s, t).0.cos());
+            mirrored.push(rig.finger.ridges.phase(-s, t).0.cos());
+            tile.push((
+                ((s + print_area.s_half_mm) / 5.0) as usize,
+                ((t - print_area.t_min_mm) / 5.0) as usize,
+            ));
+        }
+        let (n, nm) = (ncc(&got, &want), ncc(&got, &mirrored));
+        let figures = format!("{method:?}: {d:#?}\nNCC {n:.3}, mirrored {nm:.3}");
+        assert!(n >= 0.7, "{figures}");
+        assert!(nm < 0.3, "the mirrored truth matches too: {figures}");
+        let mut tiles: Vec<(usize, usize)> = tile.clone();
+        tiles.sort();
+        tiles.dedup();
+        for tk in tiles {
+            let idx: Vec<usize> = (0..tile.len()).filter(|&i| tile[i] == tk).collect();
+            if idx.len() < 500 {
+                continue; // a sliver at the area's edge
+            }
+            let a: Vec<f64> = idx.iter().map(|&i| got[i]).collect();
+            let b: Vec<f64> = idx.iter().map(|&i| want[i]).collect();
+            let t = ncc(&a, &b);
+            assert!(t >= 0.5, "5 mm tile {tk:?}: NCC {t:.3}\n{figures}");
+        }
+        all.push((method, d));
+    }
+    let (surface, cylinder) = (&all[0].1, &all[1].1);
+    assert!(
+        surface.all_pairs <= 0.05 && surface.local_pairs <= 0.02,
+        "surface: {surface:#?}"
+    );
+    assert!(
+        surface.all_pairs < cylinder.all_pairs,
+        "surface {surface:#?}\ncylinder {cylinder:#?}"
+    );
+}
