@@ -161,7 +161,7 @@ pub fn grid_distortion(
     for (k, &i) in sources.iter().enumerate() {
         for j in 0..uw.len() {
             let g = geodesic[k][j];
-            if j == i || !(g > 1e-6) || !uw[i][0].is_finite() || !uw[j][0].is_finite() {
+            if j == i || g.is_nan() || g <= 1e-6 || !uw[i][0].is_finite() || !uw[j][0].is_finite() {
                 continue;
             }
             let d2 = (uw[i][0] - uw[j][0]).hypot(uw[i][1] - uw[j][1]);
