@@ -4,10 +4,14 @@
 //! `simulate` records a frame set with ground truth; `replay` decodes recorded frame sets into scan
 //! folders. A scan folder appears whole or not at all ([`crate::output::StagingDir`]).
 
-use crate::algo::metrics::{DecodeMetrics, PixelTruth, decode_metrics, pool};
+use crate::algo::metrics::{
+    DecodeMetrics, DistortionMetrics, PixelTruth, decode_metrics, grid_distortion, ncc, pool,
+};
+use crate::algo::unwrap::{Method, Print, UnwrapParams, Unwrapped, render_print, unwrap_cloud};
 use crate::config::Config;
 use crate::hw::replay::{self, CameraTruthRef, TruthFiles};
 use crate::hw::sim::SimRig;
+use crate::hw::sim::truth::GeodesicTruth;
 use crate::output::{self, StagingDir};
 use crate::pipeline::{self, Prepared, ScanResult, StageTime};
 use crate::types::FrameSet;
@@ -30,6 +34,86 @@ pub struct Report {
     /// Present when the capture has ground truth (simulated rig or simulated frame set).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub decode: Option<DecodeReport>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub unwrap: Option<UnwrapReport>,
+}
+
+/// The unwrap section of `report.json` (docs/outputs.md).
+#[derive(Serialize)]
+pub struct UnwrapReport {
+    pub method: Method,
+    pub print: PrintReport,
+    /// Normalised stress of the flattening after landmark MDS and after refinement (surface).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stress_mds: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stress_final: Option<f64>,
+    /// Against ground truth (live simulated scans).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub distortion: Option<DistortionMetrics>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub print_ncc: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub print_ncc_mirrored: Option<f64>,
+}
+
+#[derive(Serialize)]
+pub struct PrintReport {
+    pub file: &'static str,
+    pub width_px: u32,
+    pub height_px: u32,
+    pub ppi: f64,
+}
+
+/// A cloud unwrapped and rendered.
+pub struct UnwrapOut {
+    pub unwrapped: Unwrapped,
+    pub print: Print,
+}
+
+/// Runs the unwrap stages on a cloud, timing them into `stages`.
+pub fn unwrap_and_render(
+    points: &[[f32; 3]],
+    p: &UnwrapParams,
+    stages: &mut Vec<StageTime>,
+) -> Result<UnwrapOut> {
+    let t0 = Instant::now();
+    let unwrapped = unwrap_cloud(points, p).context("unwrapping the cloud")?;
+    let t1 = Instant::now();
+    let print = render_print(points, &unwrapped, p.ppi).context("rendering the print")?;
+    stages.push(StageTime {
+        stage: format!(
+            "unwrap:{}",
+            serde_json::to_value(p.method)
+                .ok()
+                .and_then(|v| v.as_str().map(String::from))
+                .unwrap_or_default()
+        ),
+        wall_ms: (t1 - t0).as_secs_f64() * 1e3,
+    });
+    stages.push(StageTime {
+        stage: "render".into(),
+        wall_ms: t1.elapsed().as_secs_f64() * 1e3,
+    });
+    Ok(UnwrapOut { unwrapped, print })
+}
+
+fn unwrap_report(out: &UnwrapOut) -> UnwrapReport {
+    let f = out.unwrapped.flattening.as_ref();
+    UnwrapReport {
+        method: out.unwrapped.method,
+        print: PrintReport {
+            file: "print.png",
+            width_px: out.print.width,
+            height_px: out.print.height,
+            ppi: out.print.ppi,
+        },
+        stress_mds: f.map(|f| f.stress_mds),
+        stress_final: f.map(|f| f.stress_final),
+        distortion: None,
+        print_ncc: None,
+        print_ncc_mirrored: None,
+    }
 }
 
 #[derive(Serialize)]
@@ -178,6 +262,7 @@ pub fn write_scan(
     spool: &Path,
     cfg: &Config,
     result: &ScanResult,
+    unwrapped: Option<&UnwrapOut>,
     report: &Report,
 ) -> Result<PathBuf> {
     let target = spool.join(&report.scan_id);
@@ -187,6 +272,13 @@ pub fn write_scan(
     stage
         .write("cloud.ply", &ply)
         .context("writing cloud.ply")?;
+    if let Some(u) = unwrapped {
+        let p = &u.print;
+        let png = output::png_gray8(p.width, p.height, &p.gray, Some(p.ppi));
+        stage
+            .write("print.png", &png)
+            .context("writing print.png")?;
+    }
     let json = serde_json::to_vec_pretty(report).context("encoding report.json")?;
     stage
         .write("report.json", &json)
@@ -214,23 +306,71 @@ fn camera_reports(result: &ScanResult) -> Vec<CameraReport> {
 pub struct SimScanner {
     pub rig: SimRig,
     pub prepared: Prepared,
+    /// Base-surface geodesics between distortion-grid points (truth for the unwrap metrics).
+    pub geodesics: GeodesicTruth,
+    pub grid: Vec<crate::hw::sim::truth::GridPoint>,
     pub setup_ms: f64,
 }
+
+/// Every 8th grid point (both directions) is a geodesic source: 49 × 2,209 pairs.
+const GEODESIC_SOURCE_STRIDE: usize = 8;
 
 impl SimScanner {
     pub fn new(cfg: &Config, seed: Option<u64>) -> Result<SimScanner> {
         let t0 = Instant::now();
         let rig = build_sim(cfg, seed)?;
         let prepared = Prepared::new(&rig.calibration, rig.schedule.orientation);
+        let grid = rig.grid();
+        let geodesics = rig.geodesic_truth(&grid, GEODESIC_SOURCE_STRIDE);
         Ok(SimScanner {
             rig,
             prepared,
+            geodesics,
+            grid,
             setup_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
     }
 
-    /// Captures and processes scan number `n`.
-    pub fn scan(&self, cfg: &Config, n: u64) -> Result<(FrameSet, ScanResult, Report)> {
+    /// Unwrap metrics against truth: grid distortion and print correlation (also against the
+    /// mirrored truth, which a correct print must not match).
+    pub fn unwrap_truth(
+        &self,
+        cfg: &Config,
+        result: &ScanResult,
+        out: &UnwrapOut,
+        report: &mut UnwrapReport,
+    ) {
+        let pos3d: Vec<[f64; 3]> = self.grid.iter().map(|g| g.base_mm).collect();
+        let uw: Vec<[f64; 2]> = self
+            .grid
+            .iter()
+            .map(|g| out.unwrapped.map_world(&nalgebra::Vector3::from(g.base_mm)))
+            .collect();
+        report.distortion = Some(grid_distortion(
+            &self.geodesics.sources,
+            &self.geodesics.dist,
+            &pos3d,
+            &uw,
+        ));
+        let area = &cfg.file.sim.print;
+        let (mut got, mut want, mut mirrored) = (Vec::new(), Vec::new(), Vec::new());
+        for (k, o) in result.cloud.origin.iter().flatten().enumerate() {
+            let st = self.rig.casts[o.0 as usize].st[o.1 as usize];
+            let (s, t) = (st[0] as f64, st[1] as f64);
+            if s.abs() > area.s_half_mm || t < area.t_min_mm || t > area.t_max_mm {
+                continue;
+            }
+            let uw = out.unwrapped.point_uw[k];
+            got.push(out.print.sample(uw[0] as f64, uw[1] as f64));
+            want.push(self.rig.finger.ridges.phase(s, t).0.cos());
+            mirrored.push(self.rig.finger.ridges.phase(-s, t).0.cos());
+        }
+        report.print_ncc = Some(ncc(&got, &want));
+        report.print_ncc_mirrored = Some(ncc(&got, &mirrored));
+    }
+
+    /// Captures, decodes and unwraps scan number `n`.
+    pub fn scan(&self, cfg: &Config, n: u64) -> Result<(FrameSet, ScanResult, UnwrapOut, Report)> {
         let t0 = Instant::now();
         let fs = self.rig.capture(n);
         let capture_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -242,6 +382,9 @@ impl SimScanner {
                 wall_ms: capture_ms,
             },
         );
+        let out = unwrap_and_render(&result.cloud.points, &cfg.file.unwrap, &mut result.stages)?;
+        let mut unwrap = unwrap_report(&out);
+        self.unwrap_truth(cfg, &result, &out, &mut unwrap);
         let decode = Some(decode_report(&fs, &result, &sim_truth(&self.rig)));
         let report = Report {
             rollscan_version: env!("CARGO_PKG_VERSION"),
@@ -258,18 +401,71 @@ impl SimScanner {
                 points: result.cloud.len(),
             },
             decode,
+            unwrap: Some(unwrap),
         };
-        Ok((fs, result, report))
+        Ok((fs, result, out, report))
     }
 }
 
 /// `rollscan scan`: one scan on the configured rig into the spool; returns the scan folder.
 pub fn scan(cfg: &Config, seed: Option<u64>, spool: Option<&Path>) -> Result<PathBuf> {
     let scanner = SimScanner::new(cfg, seed)?;
-    let (_, result, report) = scanner.scan(cfg, 0)?;
+    let (_, result, out, report) = scanner.scan(cfg, 0)?;
     log_decode(&report);
     let spool = spool.unwrap_or(&cfg.file.output.spool_dir);
-    write_scan(spool, cfg, &result, &report)
+    write_scan(spool, cfg, &result, Some(&out), &report)
+}
+
+/// `rollscan unwrap`: unwraps a PLY cloud into a folder with print.png and report.json.
+pub fn unwrap_ply(
+    cfg: &Config,
+    ply: &Path,
+    method: Option<Method>,
+    spool: &Path,
+) -> Result<PathBuf> {
+    let t0 = Instant::now();
+    let bytes = std::fs::read(ply).with_context(|| format!("{}: cannot read", ply.display()))?;
+    let cloud =
+        crate::ply::read_ply(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", ply.display()))?;
+    let mut stages = vec![StageTime {
+        stage: "load".into(),
+        wall_ms: t0.elapsed().as_secs_f64() * 1e3,
+    }];
+    let mut p = cfg.file.unwrap;
+    if let Some(m) = method {
+        p.method = m;
+    }
+    let out = unwrap_and_render(&cloud.points, &p, &mut stages)
+        .with_context(|| format!("{}", ply.display()))?;
+    let report = Report {
+        rollscan_version: env!("CARGO_PKG_VERSION"),
+        scan_id: new_scan_id(),
+        source: Source {
+            kind: "cloud",
+            frameset: Some(ply.to_path_buf()),
+            seed: None,
+        },
+        stages,
+        cameras: Vec::new(),
+        cloud: CloudReport {
+            file: "",
+            points: cloud.len(),
+        },
+        decode: None,
+        unwrap: Some(unwrap_report(&out)),
+    };
+    let target = spool.join(&report.scan_id);
+    let stage = StagingDir::new(&target)
+        .with_context(|| format!("cannot create a folder in {}", spool.display()))?;
+    let p = &out.print;
+    stage.write(
+        "print.png",
+        &output::png_gray8(p.width, p.height, &p.gray, Some(p.ppi)),
+    )?;
+    stage.write("report.json", &serde_json::to_vec_pretty(&report)?)?;
+    stage
+        .commit()
+        .with_context(|| format!("committing {}", target.display()))
 }
 
 /// `rollscan simulate`: records capture 0 of the simulated rig, with truth, as a frame set.
@@ -304,6 +500,8 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path) -> Result<PathBuf> {
             wall_ms: load_ms,
         },
     );
+    let out = unwrap_and_render(&result.cloud.points, &cfg.file.unwrap, &mut result.stages)
+        .with_context(|| format!("{}: unwrapping failed", dir.display()))?;
     let decode = truth.as_ref().map(|t| {
         let refs: Vec<CameraTruthRef> = t
             .iter()
@@ -333,12 +531,21 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path) -> Result<PathBuf> {
             points: result.cloud.len(),
         },
         decode,
+        unwrap: Some(unwrap_report(&out)),
     };
     log_decode(&report);
-    write_scan(spool, cfg, &result, &report)
+    write_scan(spool, cfg, &result, Some(&out), &report)
 }
 
 fn log_decode(report: &Report) {
+    if let Some(d) = report.unwrap.as_ref().and_then(|u| u.distortion.as_ref()) {
+        tracing::info!(
+            "unwrap vs truth: grid error {:.2}% all pairs, {:.2}% local pairs, {:.2}% (thesis Euclidean variant)",
+            100.0 * d.all_pairs,
+            100.0 * d.local_pairs,
+            100.0 * d.euclidean_all_pairs
+        );
+    }
     if let Some(d) = &report.decode {
         let a = &d.all;
         tracing::info!(

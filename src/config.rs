@@ -6,6 +6,7 @@
 
 use crate::algo::merge::MergeParams;
 use crate::algo::phase::{DecodeParams, PatternSchedule};
+use crate::algo::unwrap::UnwrapParams;
 use crate::hw::sim::SimParams;
 use crate::pipeline::ProcessParams;
 use crate::ply::PlyEncoding;
@@ -52,6 +53,7 @@ pub struct FileConfig {
     pub patterns: PatternSchedule,
     pub decode: DecodeParams,
     pub merge: MergeParams,
+    pub unwrap: UnwrapParams,
     pub sim: SimParams,
 }
 
@@ -149,6 +151,19 @@ impl Config {
         }
         if m.stride == 0 || m.normal_span_px == 0 {
             return Err(self.invalid("merge.stride", "stride and normal_span_px must be ≥ 1"));
+        }
+        let u = &f.unwrap;
+        for (key, v) in [
+            ("unwrap.ppi", u.ppi),
+            ("unwrap.base.cell_mm", u.base.cell_mm),
+            ("unwrap.base.smooth_mm", u.base.smooth_mm),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(self.invalid(key, format!("must be > 0, not {v}")));
+            }
+        }
+        if u.flatten.landmarks < 3 {
+            return Err(self.invalid("unwrap.flatten.landmarks", "at least 3"));
         }
         if f.output.spool_dir.as_os_str().is_empty() {
             return Err(self.invalid("output.spool_dir", "must not be empty"));

@@ -56,6 +56,17 @@ enum Mode {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Unwrap a PLY point cloud (any scanner's) into a folder with print.png and report.json.
+    Unwrap {
+        /// The cloud (ASCII or binary PLY, mm; normals optional).
+        cloud: PathBuf,
+        /// surface or cylinder (overrides unwrap.method).
+        #[arg(long)]
+        method: Option<rollscan::algo::unwrap::Method>,
+        /// Output folder's parent (overrides output.spool_dir).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Time decode and triangulation on the simulated rig and report peak memory.
     Bench {
         /// Repetitions of each timed run (the median is reported).
@@ -112,6 +123,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 tracing::error!("{failed} of {} frame sets failed", dirs.len());
                 return Ok(ExitCode::FAILURE);
             }
+        }
+        Mode::Unwrap { cloud, method, out } => {
+            let spool = out.unwrap_or_else(|| cfg.file.output.spool_dir.clone());
+            let dir = rollscan::app::unwrap_ply(&cfg, &cloud, method, &spool)?;
+            println!("{}", dir.display());
         }
         Mode::Bench { repeat } => rollscan::bench::run(&cfg, repeat)?,
     }

@@ -46,7 +46,14 @@ fn scan_writes_a_complete_private_scan_folder() {
     let dir = only_scan_folder(&spool);
     let mut files = entries(&dir);
     files.sort();
-    assert_eq!(files, ["cloud.ply", "report.json"]);
+    assert_eq!(files, ["cloud.ply", "print.png", "report.json"]);
+    let print =
+        rollscan::output::read_gray_png(&std::fs::read(dir.join("print.png")).unwrap()).unwrap();
+    assert_eq!(
+        print.pixels_per_metre,
+        Some(19_685),
+        "print.png must say 500 ppi"
+    );
     use std::os::unix::fs::PermissionsExt;
     let mode = std::fs::metadata(dir.join("cloud.ply"))
         .unwrap()
@@ -329,4 +336,141 @@ fn bad_config_names_the_file_and_key() {
         "{e}"
     );
     assert!(entries(&spool).is_empty());
+}
+
+/// `rollscan unwrap` takes any PLY cloud (here a scan's own, in ASCII), and refuses bad ones
+/// with a message naming the file, writing nothing.
+#[test]
+fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
+    let t = TempDir::new("unwrap");
+    let spool = t.path().join("spool");
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "scan",
+        "--out",
+        spool.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ply = only_scan_folder(&spool).join("cloud.ply");
+    let cloud = rollscan::ply::read_ply(&std::fs::read(&ply).unwrap()).unwrap();
+    let ascii = t.path().join("cloud-ascii.ply");
+    std::fs::write(
+        &ascii,
+        rollscan::ply::ply_bytes(&cloud, rollscan::ply::PlyEncoding::Ascii),
+    )
+    .unwrap();
+    let out = t.path().join("out");
+    for method in ["surface", "cylinder"] {
+        let o = rollscan(&[
+            "unwrap",
+            ascii.to_str().unwrap(),
+            "--method",
+            method,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{method}: {}", stderr(&o));
+    }
+    assert_eq!(entries(&out).len(), 2);
+    for d in entries(&out) {
+        let r: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join(&d).join("report.json")).unwrap())
+                .unwrap();
+        assert!(out.join(&d).join("print.png").is_file());
+        assert!(
+            r["unwrap"]["print"]["width_px"].as_u64().unwrap() > 100,
+            "{r}"
+        );
+    }
+    let bad = t.path().join("bad.ply");
+    let failed = t.path().join("failed");
+    let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+        (
+            "empty",
+            rollscan::ply::ply_bytes(&Default::default(), rollscan::ply::PlyEncoding::Binary),
+            "empty",
+        ),
+        (
+            "nan",
+            {
+                let mut c = cloud.clone();
+                c.points[100][2] = f32::NAN;
+                rollscan::ply::ply_bytes(&c, rollscan::ply::PlyEncoding::Binary)
+            },
+            "non-finite",
+        ),
+        (
+            "few",
+            {
+                let c = rollscan::types::PointCloud {
+                    points: cloud.points[..4].to_vec(),
+                    ..Default::default()
+                };
+                rollscan::ply::ply_bytes(&c, rollscan::ply::PlyEncoding::Binary)
+            },
+            "at least",
+        ),
+        (
+            "plane",
+            {
+                let pts = (0..5000)
+                    .map(|i| [(i % 70) as f32 * 0.1, (i / 70) as f32 * 0.1, 1.0])
+                    .collect();
+                let c = rollscan::types::PointCloud {
+                    points: pts,
+                    ..Default::default()
+                };
+                rollscan::ply::ply_bytes(&c, rollscan::ply::PlyEncoding::Binary)
+            },
+            "plane",
+        ),
+        (
+            "line",
+            {
+                let pts = (0..5000)
+                    .map(|i| [i as f32 * 0.1, 0.5 * i as f32, 1.0])
+                    .collect();
+                let c = rollscan::types::PointCloud {
+                    points: pts,
+                    ..Default::default()
+                };
+                rollscan::ply::ply_bytes(&c, rollscan::ply::PlyEncoding::Binary)
+            },
+            "line",
+        ),
+        (
+            "truncated",
+            {
+                let b = std::fs::read(&ply).unwrap();
+                b[..b.len() - 1000].to_vec()
+            },
+            "truncated",
+        ),
+        (
+            "malformed",
+            b"ply\nformat ascii 1.0\nelement vertex two\nend_header\n".to_vec(),
+            "bad element count",
+        ),
+    ];
+    for (tag, bytes, expect) in cases {
+        std::fs::write(&bad, bytes).unwrap();
+        let o = rollscan(&[
+            "unwrap",
+            bad.to_str().unwrap(),
+            "--out",
+            failed.to_str().unwrap(),
+        ]);
+        let e = stderr(&o);
+        assert!(!o.status.success(), "{tag}: succeeded");
+        assert!(
+            e.contains("bad.ply") && e.contains(expect),
+            "{tag}: expected {expect:?} in:\n{e}"
+        );
+        assert!(
+            entries(&failed).is_empty(),
+            "{tag}: left {:?}",
+            entries(&failed)
+        );
+    }
 }
