@@ -163,7 +163,38 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
     );
     println!();
     println!(
-        "setup (ray casting the simulated finger, ray tables): {:.0} ms; rendering one capture: {:.0} ms",
+        "| unwrap (surface) | threads | points | unwrap ms | render ms | total ms (min) | stage heap peak MB |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for stride in [2u32, 1] {
+        let mut p = params;
+        p.merge.stride = stride;
+        let cloud = pipeline::process(&fs, &scanner.prepared, &p)?.cloud;
+        let (mut un, mut re, mut tot, mut heap) = (Vec::new(), Vec::new(), Vec::new(), 0);
+        for _ in 0..repeat.min(5) {
+            let base = heap_reset_peak();
+            let mut stages = Vec::new();
+            let out = crate::app::unwrap_and_render(&cloud.points, &cfg.file.unwrap, &mut stages)?;
+            heap = heap.max(heap_peak() - base);
+            drop(out);
+            let (u, r) = (stage_ms(&stages, "unwrap"), stage_ms(&stages, "render"));
+            un.push(u);
+            re.push(r);
+            tot.push(u + r);
+        }
+        println!(
+            "| merge stride {stride} | {threads} | {} | {:.0} | {:.0} | {:.0} ({:.0}) | {:.1} |",
+            cloud.len(),
+            median(un),
+            median(re),
+            median(tot.clone()),
+            min(&tot),
+            heap as f64 / MB
+        );
+    }
+    println!();
+    println!(
+        "setup (ray casting the simulated finger, ray tables, truth geodesics): {:.0} ms; rendering one capture: {:.0} ms",
         scanner.setup_ms, capture_ms
     );
     println!(

@@ -68,6 +68,7 @@ fn surface_and_cylinder_unwraps_meet_their_targets_and_keep_handedness() {
         }
         let (n, nm) = (ncc(&got, &want), ncc(&got, &mirrored));
         let figures = format!("{method:?}: {d:#?}\nNCC {n:.3}, mirrored {nm:.3}");
+        eprintln!("{figures}");
         assert!(n >= 0.7, "{figures}");
         assert!(nm < 0.3, "the mirrored truth matches too: {figures}");
         let mut tiles: Vec<(usize, usize)> = tile.clone();
