@@ -25,6 +25,18 @@ fn record(dir: &Path) -> PathBuf {
     set
 }
 
+/// One scan on the small rig into `spool`.
+fn scan_small(spool: &Path) {
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "scan",
+        "--out",
+        spool.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
 fn only_scan_folder(spool: &Path) -> PathBuf {
     let e = entries(spool);
     assert_eq!(e.len(), 1, "{e:?}");
@@ -35,14 +47,7 @@ fn only_scan_folder(spool: &Path) -> PathBuf {
 fn scan_writes_a_complete_private_scan_folder() {
     let t = TempDir::new("scan");
     let spool = t.path().join("spool");
-    let o = rollscan(&[
-        "--config",
-        &small(),
-        "scan",
-        "--out",
-        spool.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    scan_small(&spool);
     let dir = only_scan_folder(&spool);
     let mut files = entries(&dir);
     files.sort();
@@ -344,14 +349,7 @@ fn bad_config_names_the_file_and_key() {
 fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
     let t = TempDir::new("unwrap");
     let spool = t.path().join("spool");
-    let o = rollscan(&[
-        "--config",
-        &small(),
-        "scan",
-        "--out",
-        spool.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    scan_small(&spool);
     let ply = only_scan_folder(&spool).join("cloud.ply");
     let cloud = rollscan::ply::read_ply(&std::fs::read(&ply).unwrap()).unwrap();
     let ascii = t.path().join("cloud-ascii.ply");

@@ -188,15 +188,20 @@ impl BaseSurface {
 
 /// Bilinear interpolation of a row-major grid at continuous cell coordinates (NaN outside or
 /// next to a hole).
-pub fn bilinear(v: &[f64], nu: usize, nv: usize, (u, w): (f64, f64)) -> f64 {
-    if !(u >= 0.0 && w >= 0.0 && u <= (nu - 1) as f64 && w <= (nv - 1) as f64) {
+pub fn bilinear(v: &[f64], nu: usize, nv: usize, cell: (f64, f64)) -> f64 {
+    bilinear_by(nu, nv, cell, |k| v[k])
+}
+
+/// Bilinear interpolation of an `nu × nv` row-major grid whose value at index k is `at(k)`.
+pub fn bilinear_by(nu: usize, nv: usize, (u, w): (f64, f64), at: impl Fn(usize) -> f64) -> f64 {
+    if nu < 2 || nv < 2 || !(u >= 0.0 && w >= 0.0 && u <= (nu - 1) as f64 && w <= (nv - 1) as f64) {
         return f64::NAN;
     }
     let (i, j) = ((u as usize).min(nu - 2), (w as usize).min(nv - 2));
     let (fu, fw) = (u - i as f64, w - j as f64);
-    let at = |a: usize, b: usize| v[b * nu + a];
-    (at(i, j) * (1.0 - fu) + at(i + 1, j) * fu) * (1.0 - fw)
-        + (at(i, j + 1) * (1.0 - fu) + at(i + 1, j + 1) * fu) * fw
+    let v = |a: usize, b: usize| at(b * nu + a);
+    (v(i, j) * (1.0 - fu) + v(i + 1, j) * fu) * (1.0 - fw)
+        + (v(i, j + 1) * (1.0 - fu) + v(i + 1, j + 1) * fu) * fw
 }
 
 /// Separable normalised Gaussian smoothing of a grid with weights (0 where empty): returns

@@ -56,43 +56,43 @@ impl<'m> FastMarching<'m> {
 
     /// Distances (mm) from the nearest of `sources` to every vertex (∞ where unreachable).
     pub fn distances(&mut self, sources: &[u32]) -> &[f64] {
-        self.dist.iter_mut().for_each(|d| *d = f64::INFINITY);
-        self.accepted.iter_mut().for_each(|a| *a = false);
-        self.heap.clear();
-        // A point source's first-order error is largest next to it, where the wavefront is most
-        // curved; its first rings get their straight-line distance instead (the surface is flat
-        // to within (ring radius)²·κ/2 there).
+        self.reset();
         for &s in sources {
-            let ps = self.mesh.vertex(s);
-            for v in self.rings(s, SOURCE_RINGS) {
-                let d = (self.mesh.vertex(v) - ps).norm();
-                if d < self.dist[v as usize] {
-                    self.dist[v as usize] = d;
-                    self.heap.push(Entry(d, v));
-                }
-            }
+            self.seed(&self.mesh.vertex(s), s);
         }
         self.march();
         &self.dist
     }
 
     /// Distances from an arbitrary surface point `p` lying in or next to the triangles around
-    /// `seeds` (whose rings start with their straight-line distance to `p`).
+    /// `seeds`.
     pub fn distances_from_point(&mut self, p: &Vector3<f64>, seeds: &[u32]) -> &[f64] {
-        self.dist.iter_mut().for_each(|d| *d = f64::INFINITY);
-        self.accepted.iter_mut().for_each(|a| *a = false);
-        self.heap.clear();
+        self.reset();
         for &s in seeds {
-            for v in self.rings(s, SOURCE_RINGS) {
-                let d = (self.mesh.vertex(v) - p).norm();
-                if d < self.dist[v as usize] {
-                    self.dist[v as usize] = d;
-                    self.heap.push(Entry(d, v));
-                }
-            }
+            self.seed(p, s);
         }
         self.march();
         &self.dist
+    }
+
+    fn reset(&mut self) {
+        self.dist.iter_mut().for_each(|d| *d = f64::INFINITY);
+        self.accepted.iter_mut().for_each(|a| *a = false);
+        self.heap.clear();
+    }
+
+    /// Starts the front at source point `p` near vertex `s`. A point source's first-order error
+    /// is largest next to it, where the wavefront is most curved, so the first rings around `s`
+    /// get their straight-line distance to `p` instead (the surface is flat to within
+    /// (ring radius)²·κ/2 there).
+    fn seed(&mut self, p: &Vector3<f64>, s: u32) {
+        for v in self.rings(s, SOURCE_RINGS) {
+            let d = (self.mesh.vertex(v) - p).norm();
+            if d < self.dist[v as usize] {
+                self.dist[v as usize] = d;
+                self.heap.push(Entry(d, v));
+            }
+        }
     }
 
     fn march(&mut self) {

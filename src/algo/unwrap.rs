@@ -11,7 +11,9 @@
 //! +θ side (toward `axis × pad`, which a camera facing the pad sees on its right) on the print's
 //! left. Coordinates `(u, w)` are mm, u to the right, w downward.
 
-use super::base::{BaseParams, BaseSurface, bilinear, normalised_smooth, surface_base};
+use super::base::{
+    BaseParams, BaseSurface, bilinear, bilinear_by, normalised_smooth, surface_base,
+};
 use super::error::AlgoError;
 use super::flatten::{FlattenParams, Flattening, flatten_mesh};
 use nalgebra::{Matrix2, Vector2, Vector3};
@@ -83,22 +85,8 @@ impl Unwrapped {
     pub fn map_cyl(&self, theta: f64, y: f64) -> [f64; 2] {
         let g = &self.base.grid;
         let cell = g.cell(theta, y);
-        [
-            bilinear_component(&self.vertex_uw, 0, g.nu, g.nv, cell),
-            bilinear_component(&self.vertex_uw, 1, g.nu, g.nv, cell),
-        ]
+        [0, 1].map(|c| bilinear_by(g.nu, g.nv, cell, |k| self.vertex_uw[k][c]))
     }
-}
-
-fn bilinear_component(v: &[[f64; 2]], k: usize, nu: usize, nv: usize, (u, w): (f64, f64)) -> f64 {
-    if !(u >= 0.0 && w >= 0.0 && u <= (nu - 1) as f64 && w <= (nv - 1) as f64) {
-        return f64::NAN;
-    }
-    let (i, j) = ((u as usize).min(nu - 2), (w as usize).min(nv - 2));
-    let (fu, fw) = (u - i as f64, w - j as f64);
-    let at = |a: usize, b: usize| v[b * nu + a][k];
-    (at(i, j) * (1.0 - fu) + at(i + 1, j) * fu) * (1.0 - fw)
-        + (at(i, j + 1) * (1.0 - fu) + at(i + 1, j + 1) * fu) * fw
 }
 
 /// Unwraps a cloud with the chosen method.
@@ -212,15 +200,9 @@ impl Print {
     pub fn sample(&self, u: f64, w: f64) -> f64 {
         let k = self.px_per_mm();
         let (x, y) = ((u - self.origin_mm[0]) * k, (w - self.origin_mm[1]) * k);
-        let (nu, nv) = (self.width as usize, self.height as usize);
-        if !(x >= 0.0 && y >= 0.0 && x <= (nu - 1) as f64 && y <= (nv - 1) as f64) {
-            return f64::NAN;
-        }
-        let (i, j) = ((x as usize).min(nu - 2), (y as usize).min(nv - 2));
-        let (fx, fy) = (x - i as f64, y - j as f64);
-        let at = |a: usize, b: usize| self.signal[b * nu + a] as f64;
-        (at(i, j) * (1.0 - fx) + at(i + 1, j) * fx) * (1.0 - fy)
-            + (at(i, j + 1) * (1.0 - fx) + at(i + 1, j + 1) * fx) * fy
+        bilinear_by(self.width as usize, self.height as usize, (x, y), |i| {
+            self.signal[i] as f64
+        })
     }
 }
 
