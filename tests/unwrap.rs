@@ -11,7 +11,7 @@ use rollscan::hw::sim::SimRig;
 use rollscan::pipeline::{Prepared, process};
 
 #[test]
-fn surface_and_cylinder_unwraps_meet_their_targets_and_keep_handedness() {
+fn unwraps_meet_their_targets_and_keep_handedness() {
     let cfg = Config::load(None).unwrap();
     let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
     let grid = rig.grid();
@@ -31,7 +31,7 @@ fn surface_and_cylinder_unwraps_meet_their_targets_and_keep_handedness() {
     let pos3d: Vec<[f64; 3]> = grid.iter().map(|g| g.base_mm).collect();
     let print_area = &cfg.file.sim.print;
     let mut all = Vec::new();
-    for method in [Method::Surface, Method::Cylinder] {
+    for method in [Method::Surface, Method::Hull, Method::Cylinder] {
         let un = unwrap_cloud(
             &cloud.points,
             &UnwrapParams {
@@ -86,13 +86,22 @@ fn surface_and_cylinder_unwraps_meet_their_targets_and_keep_handedness() {
         }
         all.push((method, d));
     }
-    let (surface, cylinder) = (&all[0].1, &all[1].1);
+    let (surface, hull, cylinder) = (&all[0].1, &all[1].1, &all[2].1);
     assert!(
         surface.all_pairs <= 0.05 && surface.local_pairs <= 0.02,
         "surface: {surface:#?}"
     );
+    // The thesis's own figure for its hull method is 11.55% (its Euclidean variant).
+    assert!(
+        hull.all_pairs <= 0.1155 && hull.euclidean_all_pairs <= 0.1155,
+        "hull: {hull:#?}"
+    );
     assert!(
         surface.all_pairs < cylinder.all_pairs,
         "surface {surface:#?}\ncylinder {cylinder:#?}"
+    );
+    assert!(
+        hull.all_pairs < cylinder.all_pairs,
+        "hull {hull:#?}\ncylinder {cylinder:#?}"
     );
 }

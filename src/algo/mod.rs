@@ -7,6 +7,7 @@ pub mod curvature;
 pub mod error;
 pub mod flatten;
 pub mod geodesic;
+pub mod hull;
 pub mod knn;
 pub mod merge;
 pub mod mesh;

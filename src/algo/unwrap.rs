@@ -4,6 +4,8 @@
 //! ([`surface_base`]), whose radial offset is each point's ridge signal:
 //! - `surface`: the base mesh is flattened by landmark MDS + stress majorisation
 //!   ([`flatten_mesh`]); any (θ, y) maps to 2D by bilinear interpolation over its base cell.
+//! - `hull`: the thesis's method — the scan's convex hull without its closing faces, resampled on
+//!   the base grid ([`super::hull`]), flattened the same way.
 //! - `cylinder`: Chen et al.'s cylindrical unwrapping, (θ, y) ↦ (R·θ, y) with R the mean radius.
 //!
 //! The 2D frame is then fixed by Procrustes (rotation and, if needed, reflection) against the
@@ -24,6 +26,7 @@ use serde::{Deserialize, Serialize};
 #[serde(rename_all = "lowercase")]
 pub enum Method {
     Surface,
+    Hull,
     Cylinder,
 }
 
@@ -100,6 +103,25 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
     let (raw, flattening): (Vec<[f64; 2]>, Option<Flattening>) = match p.method {
         Method::Surface => {
             let f = flatten_mesh(&base.mesh, &p.flatten)?;
+            (f.uv.clone(), Some(f))
+        }
+        Method::Hull => {
+            let hr = super::hull::hull_radius(points, &base)?;
+            let verts = (0..g.nu * g.nv)
+                .map(|k| {
+                    let (th, y) = (
+                        g.theta0 + (k % g.nu) as f64 * g.dtheta,
+                        g.y0 + (k / g.nu) as f64 * g.dy,
+                    );
+                    if hr[k].is_finite() {
+                        base.frame.to_world(th, y, hr[k]).into()
+                    } else {
+                        [f64::NAN; 3]
+                    }
+                })
+                .collect();
+            let mesh = super::mesh::TriMesh::grid(g.nu, g.nv, verts).largest_component();
+            let f = flatten_mesh(&mesh, &p.flatten)?;
             (f.uv.clone(), Some(f))
         }
         Method::Cylinder => {
