@@ -7,7 +7,10 @@
 use crate::algo::metrics::{
     DecodeMetrics, DistortionMetrics, PixelTruth, decode_metrics, grid_distortion, ncc, pool,
 };
-use crate::algo::unwrap::{Method, Print, UnwrapParams, Unwrapped, render_print, unwrap_cloud};
+use crate::algo::unwrap::{
+    Method, Print, RidgeSignal, UnwrapParams, Unwrapped, curvature_signal, render_print,
+    unwrap_cloud,
+};
 use crate::config::Config;
 use crate::hw::replay::{self, CameraTruthRef, TruthFiles};
 use crate::hw::sim::SimRig;
@@ -78,8 +81,19 @@ pub fn unwrap_and_render(
     stages: &mut Vec<StageTime>,
 ) -> Result<UnwrapOut> {
     let t0 = Instant::now();
-    let unwrapped = unwrap_cloud(points, p).context("unwrapping the cloud")?;
+    let mut unwrapped = unwrap_cloud(points, p).context("unwrapping the cloud")?;
     let t1 = Instant::now();
+    if p.ridge_signal == RidgeSignal::Curvature {
+        let (h, _, ms) = curvature_signal(points, &p.knn).context("estimating curvature")?;
+        unwrapped.ridge_mm = h;
+        for (stage, wall_ms) in ["knn", "normals", "curvature"].into_iter().zip(ms) {
+            stages.push(StageTime {
+                stage: stage.into(),
+                wall_ms,
+            });
+        }
+    }
+    let t1r = Instant::now();
     let print = render_print(points, &unwrapped, p.ppi).context("rendering the print")?;
     stages.push(StageTime {
         stage: format!(
@@ -93,7 +107,7 @@ pub fn unwrap_and_render(
     });
     stages.push(StageTime {
         stage: "render".into(),
-        wall_ms: t1.elapsed().as_secs_f64() * 1e3,
+        wall_ms: t1r.elapsed().as_secs_f64() * 1e3,
     });
     Ok(UnwrapOut { unwrapped, print })
 }

@@ -47,16 +47,32 @@ impl std::str::FromStr for Method {
 #[serde(deny_unknown_fields, default)]
 pub struct UnwrapParams {
     pub method: Method,
+    /// What the print draws: the height above the smoothed base, or the mean curvature H.
+    pub ridge_signal: RidgeSignal,
+    /// Neighbourhoods for normals and curvature (the `curvature` signal).
+    pub knn: super::knn::KnnParams,
     pub base: BaseParams,
     pub flatten: FlattenParams,
     /// Print resolution.
     pub ppi: f64,
 }
 
+/// The per-point ridge signal drawn into the print (both are positive on ridge crests).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RidgeSignal {
+    /// Radial height above the smoothed base surface, mm.
+    Height,
+    /// Mean curvature H of the quadric fit (thesis §3.3–3.4), 1/mm.
+    Curvature,
+}
+
 impl Default for UnwrapParams {
     fn default() -> Self {
         UnwrapParams {
             method: Method::Surface,
+            ridge_signal: RidgeSignal::Height,
+            knn: super::knn::KnnParams::default(),
             base: BaseParams::default(),
             flatten: FlattenParams::default(),
             ppi: 500.0,
@@ -72,7 +88,8 @@ pub struct Unwrapped {
     pub vertex_uw: Vec<[f64; 2]>,
     /// Print-frame position of every cloud point, mm.
     pub point_uw: Vec<[f32; 2]>,
-    /// Ridge signal of every point: radial height above the base, mm.
+    /// Ridge signal of every point: radial height above the base (mm), or H (1/mm) once
+    /// [`curvature_signal`] has replaced it.
     pub ridge_mm: Vec<f32>,
     pub flattening: Option<Flattening>,
 }
@@ -391,4 +408,25 @@ fn raster_triangle(
             }
         }
     }
+}
+
+/// The `curvature` ridge signal: k nearest neighbours, PCA normals (outward), quadric curvature;
+/// returns each point's mean curvature H (positive on ridge crests) and the sign labels
+/// (true = ridge, thesis §3.4), with the time of each stage.
+pub fn curvature_signal(
+    points: &[[f32; 3]],
+    knn: &super::knn::KnnParams,
+) -> Result<(Vec<f32>, Vec<bool>, [f64; 3]), AlgoError> {
+    let t0 = std::time::Instant::now();
+    let nb = super::knn::find_neighbours(points, knn)?;
+    let t1 = std::time::Instant::now();
+    let normals =
+        super::normals::estimate_normals(points, &nb, &super::normals::NormalParams::default())?;
+    let t2 = std::time::Instant::now();
+    let curv = super::curvature::estimate_curvature(points, &normals, &nb)?;
+    let t3 = std::time::Instant::now();
+    let h: Vec<f32> = curv.iter().map(|c| c.mean()).collect();
+    let ridge = h.iter().map(|&v| v > 0.0).collect();
+    let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
+    Ok((h, ridge, [ms(t0, t1), ms(t1, t2), ms(t2, t3)]))
 }
