@@ -84,9 +84,9 @@ pub fn unwrap_and_render(
     let mut unwrapped = unwrap_cloud(points, p).context("unwrapping the cloud")?;
     let t1 = Instant::now();
     if p.ridge_signal == RidgeSignal::Curvature {
-        let (h, _, ms) = curvature_signal(points, &p.knn).context("estimating curvature")?;
-        unwrapped.ridge_mm = h;
-        for (stage, wall_ms) in ["knn", "normals", "curvature"].into_iter().zip(ms) {
+        let c = curvature_signal(points, &p.knn).context("estimating curvature")?;
+        unwrapped.ridge_mm = c.mean_curvature;
+        for (stage, wall_ms) in ["knn", "normals", "curvature"].into_iter().zip(c.stage_ms) {
             stages.push(StageTime {
                 stage: stage.into(),
                 wall_ms,

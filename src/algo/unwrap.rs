@@ -410,13 +410,21 @@ fn raster_triangle(
     }
 }
 
-/// The `curvature` ridge signal: k nearest neighbours, PCA normals (outward), quadric curvature;
-/// returns each point's mean curvature H (positive on ridge crests) and the sign labels
-/// (true = ridge, thesis §3.4), with the time of each stage.
+/// The `curvature` ridge signal of a cloud, with the wall time of each stage.
+pub struct CurvatureSignal {
+    /// Mean curvature H per point (positive on ridge crests), 1/mm.
+    pub mean_curvature: Vec<f32>,
+    /// Ridge (true) or valley by the sign of H (thesis §3.4).
+    pub ridge: Vec<bool>,
+    /// knn, normals, curvature, ms.
+    pub stage_ms: [f64; 3],
+}
+
+/// k nearest neighbours, PCA normals (outward), quadric curvature.
 pub fn curvature_signal(
     points: &[[f32; 3]],
     knn: &super::knn::KnnParams,
-) -> Result<(Vec<f32>, Vec<bool>, [f64; 3]), AlgoError> {
+) -> Result<CurvatureSignal, AlgoError> {
     let t0 = std::time::Instant::now();
     let nb = super::knn::find_neighbours(points, knn)?;
     let t1 = std::time::Instant::now();
@@ -426,7 +434,10 @@ pub fn curvature_signal(
     let curv = super::curvature::estimate_curvature(points, &normals, &nb)?;
     let t3 = std::time::Instant::now();
     let h: Vec<f32> = curv.iter().map(|c| c.mean()).collect();
-    let ridge = h.iter().map(|&v| v > 0.0).collect();
     let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
-    Ok((h, ridge, [ms(t0, t1), ms(t1, t2), ms(t2, t3)]))
+    Ok(CurvatureSignal {
+        ridge: h.iter().map(|&v| v > 0.0).collect(),
+        mean_curvature: h,
+        stage_ms: [ms(t0, t1), ms(t1, t2), ms(t2, t3)],
+    })
 }
