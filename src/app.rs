@@ -8,8 +8,8 @@ use crate::algo::metrics::{
     DecodeMetrics, DistortionMetrics, PixelTruth, decode_metrics, grid_distortion, ncc, pool,
 };
 use crate::algo::unwrap::{
-    Method, Print, RidgeSignal, UnwrapParams, Unwrapped, curvature_signal, render_print,
-    unwrap_cloud,
+    Method, Print, RidgeSignal, StretchMap, UnwrapParams, Unwrapped, curvature_signal,
+    render_print, render_stretch, unwrap_cloud,
 };
 use crate::config::Config;
 use crate::hw::replay::{self, CameraTruthRef, TruthFiles};
@@ -66,12 +66,56 @@ pub struct PrintReport {
     pub width_px: u32,
     pub height_px: u32,
     pub ppi: f64,
+    /// stretch.png's colour bar spans 1 ± this (areal stretch √(A₂D/A₃D)).
+    pub stretch_range: f64,
 }
 
 /// A cloud unwrapped and rendered.
 pub struct UnwrapOut {
     pub unwrapped: Unwrapped,
     pub print: Print,
+    pub stretch: StretchMap,
+}
+
+impl UnwrapOut {
+    /// Writes print.png, stretch.png and (if asked) ridges.ply into a staged folder.
+    fn write(&self, stage: &StagingDir, cfg: &Config, points: &[[f32; 3]]) -> Result<()> {
+        let p = &self.print;
+        let png = output::png_gray8(p.width, p.height, &p.gray, Some(p.ppi));
+        stage
+            .write("print.png", &png)
+            .context("writing print.png")?;
+        let s = &self.stretch;
+        let png = output::png_rgb8(s.width, s.height, &s.rgb, Some(p.ppi));
+        stage
+            .write("stretch.png", &png)
+            .context("writing stretch.png")?;
+        if cfg.file.output.ridges_ply {
+            // Thesis fig. 3.4: ridges blue, valleys red.
+            let cloud = crate::types::PointCloud {
+                points: points.to_vec(),
+                colors: Some(
+                    self.unwrapped
+                        .ridge_mm
+                        .iter()
+                        .map(|&h| {
+                            if h > 0.0 {
+                                [40, 60, 220]
+                            } else {
+                                [220, 50, 40]
+                            }
+                        })
+                        .collect(),
+                ),
+                ..Default::default()
+            };
+            let ply = crate::ply::ply_bytes(&cloud, cfg.file.output.ply);
+            stage
+                .write("ridges.ply", &ply)
+                .context("writing ridges.ply")?;
+        }
+        Ok(())
+    }
 }
 
 /// Runs the unwrap stages on a cloud, timing them into `stages`.
@@ -109,7 +153,12 @@ pub fn unwrap_and_render(
         stage: "render".into(),
         wall_ms: t1r.elapsed().as_secs_f64() * 1e3,
     });
-    Ok(UnwrapOut { unwrapped, print })
+    let stretch = render_stretch(&unwrapped, &print);
+    Ok(UnwrapOut {
+        unwrapped,
+        print,
+        stretch,
+    })
 }
 
 fn unwrap_report(out: &UnwrapOut) -> UnwrapReport {
@@ -121,6 +170,7 @@ fn unwrap_report(out: &UnwrapOut) -> UnwrapReport {
             width_px: out.print.width,
             height_px: out.print.height,
             ppi: out.print.ppi,
+            stretch_range: out.stretch.range,
         },
         stress_mds: f.map(|f| f.stress_mds),
         stress_final: f.map(|f| f.stress_final),
@@ -287,11 +337,7 @@ pub fn write_scan(
         .write("cloud.ply", &ply)
         .context("writing cloud.ply")?;
     if let Some(u) = unwrapped {
-        let p = &u.print;
-        let png = output::png_gray8(p.width, p.height, &p.gray, Some(p.ppi));
-        stage
-            .write("print.png", &png)
-            .context("writing print.png")?;
+        u.write(&stage, cfg, &result.cloud.points)?;
     }
     let json = serde_json::to_vec_pretty(report).context("encoding report.json")?;
     stage
@@ -471,11 +517,7 @@ pub fn unwrap_ply(
     let target = spool.join(&report.scan_id);
     let stage = StagingDir::new(&target)
         .with_context(|| format!("cannot create a folder in {}", spool.display()))?;
-    let p = &out.print;
-    stage.write(
-        "print.png",
-        &output::png_gray8(p.width, p.height, &p.gray, Some(p.ppi)),
-    )?;
+    out.write(&stage, cfg, &cloud.points)?;
     stage.write("report.json", &serde_json::to_vec_pretty(&report)?)?;
     stage
         .commit()

@@ -33,6 +33,8 @@ pub struct OutputParams {
     pub spool_dir: PathBuf,
     /// Encoding of cloud.ply.
     pub ply: PlyEncoding,
+    /// Also write ridges.ply: the cloud coloured by ridge (blue) and valley (red).
+    pub ridges_ply: bool,
 }
 
 impl Default for OutputParams {
@@ -40,6 +42,7 @@ impl Default for OutputParams {
         OutputParams {
             spool_dir: PathBuf::from("scans"),
             ply: PlyEncoding::Binary,
+            ridges_ply: false,
         }
     }
 }

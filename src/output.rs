@@ -143,18 +143,45 @@ impl Drop for StagingDir {
 
 /// Encodes 8-bit grayscale as PNG, with its resolution (pHYs) when `ppi` is given.
 pub fn png_gray8(width: u32, height: u32, data: &[u8], ppi: Option<f64>) -> Vec<u8> {
-    encode_png(width, height, png::BitDepth::Eight, data, ppi)
+    encode_png(
+        width,
+        height,
+        png::ColorType::Grayscale,
+        png::BitDepth::Eight,
+        data,
+        ppi,
+    )
+}
+
+/// Encodes 8-bit RGB as PNG, with its resolution when `ppi` is given.
+pub fn png_rgb8(width: u32, height: u32, rgb: &[u8], ppi: Option<f64>) -> Vec<u8> {
+    encode_png(
+        width,
+        height,
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        rgb,
+        ppi,
+    )
 }
 
 /// Encodes 16-bit grayscale as PNG (samples are stored big-endian, as PNG requires).
 pub fn png_gray16(width: u32, height: u32, data: &[u16]) -> Vec<u8> {
     let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_be_bytes()).collect();
-    encode_png(width, height, png::BitDepth::Sixteen, &bytes, None)
+    encode_png(
+        width,
+        height,
+        png::ColorType::Grayscale,
+        png::BitDepth::Sixteen,
+        &bytes,
+        None,
+    )
 }
 
 fn encode_png(
     width: u32,
     height: u32,
+    color: png::ColorType,
     depth: png::BitDepth,
     data: &[u8],
     ppi: Option<f64>,
@@ -162,7 +189,7 @@ fn encode_png(
     let mut out = Vec::new();
     {
         let mut enc = png::Encoder::new(&mut out, width, height);
-        enc.set_color(png::ColorType::Grayscale);
+        enc.set_color(color);
         enc.set_depth(depth);
         enc.set_compression(png::Compression::Fast);
         if let Some(ppi) = ppi {

@@ -105,3 +105,43 @@ fn unwraps_meet_their_targets_and_keep_handedness() {
         "hull {hull:#?}\ncylinder {cylinder:#?}"
     );
 }
+
+/// The ridge period measured in print.png matches the truth print's, measured the same way at the
+/// same place (the spiral minutiae make the local period vary: 0.37–0.47 mm across the pad).
+#[test]
+fn print_ridge_period_matches_the_truth_print() {
+    let cfg = Config::load(None).unwrap();
+    let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
+    let fs = rig.capture(0);
+    let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
+    let mut params = cfg.process_params();
+    params.merge.stride = 2;
+    let cloud = process(&fs, &prepared, &params).unwrap().cloud;
+    let un = unwrap_cloud(&cloud.points, &UnwrapParams::default()).unwrap();
+    let print = render_print(&cloud.points, &un, 500.0).unwrap();
+    let tp = rig.truth_print();
+    let truth = rollscan::algo::unwrap::Print {
+        width: tp.width,
+        height: tp.height,
+        ppi: tp.ppi,
+        origin_mm: [0.0, 0.0],
+        gray: tp.gray.clone(),
+        signal: tp.gray.iter().map(|&g| 127.5 - g as f32).collect(),
+    };
+    let k = tp.ppi / 25.4;
+    let core = rig.finger.ridges.core_mm;
+    for (ds, dt) in [(-5.0, 6.0), (5.0, 6.0), (-4.0, -4.0), (4.0, 4.0)] {
+        let (s, t) = (core[0] + ds, core[1] + dt);
+        let (_, base) = rig.finger.surface_point_st(s, t).unwrap();
+        let got = rollscan::algo::metrics::ridge_period_mm(&print, un.map_world(&base), 2.5)
+            .expect("window inside the print");
+        let px = rig.st_to_print(s, t);
+        let want = rollscan::algo::metrics::ridge_period_mm(&truth, [px[0] / k, px[1] / k], 2.5)
+            .expect("window inside the truth print");
+        eprintln!("ridge period at ({s:.1}, {t:.1}): print {got:.4} mm, truth print {want:.4} mm");
+        assert!(
+            (got - want).abs() / want < 0.05,
+            "at (s, t) = ({s:.1}, {t:.1}): print {got:.4} mm, truth print {want:.4} mm"
+        );
+    }
+}

@@ -212,3 +212,81 @@ pub fn ncc(a: &[f64], b: &[f64]) -> f64 {
     }
     sab / (saa * sbb).sqrt()
 }
+
+/// The dominant ridge period (mm) of a print signal in a square window of `size_mm` centred at
+/// print-frame `(u, w)` mm: the direction across the ridges from the window's structure tensor,
+/// then the peak of the windowed power spectrum along that direction (±10°), over periods
+/// 0.3–0.8 mm, refined by a parabola through the peak. `None` if the window leaves the print.
+pub fn ridge_period_mm(
+    print: &crate::algo::unwrap::Print,
+    centre: [f64; 2],
+    size_mm: f64,
+) -> Option<f64> {
+    let k = print.px_per_mm();
+    let half = (0.5 * size_mm * k) as isize;
+    let (cx, cy) = (
+        ((centre[0] - print.origin_mm[0]) * k) as isize,
+        ((centre[1] - print.origin_mm[1]) * k) as isize,
+    );
+    let w = print.width as isize;
+    let at = |x: isize, y: isize| -> Option<f64> {
+        if x < 0 || y < 0 || x >= w || y >= print.height as isize {
+            return None;
+        }
+        let v = print.signal[(y * w + x) as usize];
+        v.is_finite().then_some(v as f64)
+    };
+    let (mut jxx, mut jxy, mut jyy) = (0.0, 0.0, 0.0);
+    let mut samples = Vec::new();
+    for y in cy - half..cy + half {
+        for x in cx - half..cx + half {
+            let v = at(x, y)?;
+            let gx = 0.5 * (at(x + 1, y)? - at(x - 1, y)?);
+            let gy = 0.5 * (at(x, y + 1)? - at(x, y - 1)?);
+            jxx += gx * gx;
+            jxy += gx * gy;
+            jyy += gy * gy;
+            // A Hann window against leakage from the window's edges.
+            let (fx, fy) = (
+                (x - cx + half) as f64 / (2 * half) as f64,
+                (y - cy + half) as f64 / (2 * half) as f64,
+            );
+            let wgt = (std::f64::consts::PI * fx).sin().powi(2)
+                * (std::f64::consts::PI * fy).sin().powi(2);
+            samples.push(((x - cx) as f64 / k, (y - cy) as f64 / k, v * wgt));
+        }
+    }
+    let across = 0.5 * (2.0 * jxy).atan2(jxx - jyy);
+    let step = 0.002;
+    let periods: Vec<f64> = (0..=250).map(|i| 0.3 + i as f64 * step).collect();
+    let power: Vec<f64> = periods
+        .iter()
+        .map(|&p| {
+            (-2..=2)
+                .map(|a| {
+                    let th = across + (a as f64 * 5.0).to_radians();
+                    let (kx, ky) = (
+                        std::f64::consts::TAU / p * th.cos(),
+                        std::f64::consts::TAU / p * th.sin(),
+                    );
+                    let (mut re, mut im) = (0.0, 0.0);
+                    for &(x, y, v) in &samples {
+                        let (sn, cs) = (kx * x + ky * y).sin_cos();
+                        re += v * cs;
+                        im += v * sn;
+                    }
+                    re * re + im * im
+                })
+                .sum()
+        })
+        .collect();
+    let i = (1..power.len() - 1).max_by(|&a, &b| power[a].total_cmp(&power[b]))?;
+    let (a, b, c) = (power[i - 1], power[i], power[i + 1]);
+    let denom = a - 2.0 * b + c;
+    let shift = if denom.abs() > 0.0 {
+        (0.5 * (a - c) / denom).clamp(-1.0, 1.0)
+    } else {
+        0.0
+    };
+    Some(periods[i] + shift * step)
+}

@@ -441,3 +441,145 @@ pub fn curvature_signal(
         stage_ms: [ms(t0, t1), ms(t1, t2), ms(t2, t3)],
     })
 }
+
+/// `stretch.png`: the local areal stretch √(A₂D/A₃D) of the unwrap over the scanned surface
+/// (thesis fig. 4.2), on the print's raster, with a colour bar.
+pub struct StretchMap {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+    /// The colour bar spans 1 ± this.
+    pub range: f64,
+}
+
+/// Blue (compressed) → white (isometric) → red (stretched).
+fn stretch_colour(v: f64, range: f64) -> [u8; 3] {
+    let x = ((v - 1.0) / range).clamp(-1.0, 1.0);
+    let (r, g, b) = if x < 0.0 {
+        (1.0 + x, 1.0 + x, 1.0)
+    } else {
+        (1.0, 1.0 - x, 1.0 - x)
+    };
+    [(r * 255.0) as u8, (g * 255.0) as u8, (b * 255.0) as u8]
+}
+
+/// 3 × 5 digit glyphs for the colour bar's labels ("0"–"9", ".", "%", "+", "-").
+fn glyph(c: char) -> [u8; 5] {
+    match c {
+        '0' => [7, 5, 5, 5, 7],
+        '1' => [2, 6, 2, 2, 7],
+        '2' => [7, 1, 7, 4, 7],
+        '3' => [7, 1, 7, 1, 7],
+        '4' => [5, 5, 7, 1, 1],
+        '5' => [7, 4, 7, 1, 7],
+        '6' => [7, 4, 7, 5, 7],
+        '7' => [7, 1, 1, 1, 1],
+        '8' => [7, 5, 7, 5, 7],
+        '9' => [7, 5, 7, 1, 7],
+        '.' => [0, 0, 0, 0, 2],
+        '%' => [5, 1, 2, 4, 5],
+        '+' => [0, 2, 7, 2, 0],
+        '-' => [0, 0, 7, 0, 0],
+        _ => [0; 5],
+    }
+}
+
+pub fn render_stretch(un: &Unwrapped, print: &Print) -> StretchMap {
+    let g = &un.base.grid;
+    let k = print.px_per_mm();
+    let (pw, ph) = (print.width as usize, print.height as usize);
+    let bar = 72usize;
+    let (w, h) = (pw + bar, ph.max(120));
+    let mut value = vec![f64::NAN; pw * ph];
+    let verts = &un.base.mesh.verts;
+    let mut stretches = Vec::new();
+    for j in 0..g.nv - 1 {
+        for i in 0..g.nu - 1 {
+            let ids = [
+                j * g.nu + i,
+                j * g.nu + i + 1,
+                (j + 1) * g.nu + i,
+                (j + 1) * g.nu + i + 1,
+            ];
+            if ids
+                .iter()
+                .any(|&v| !un.vertex_uw[v][0].is_finite() || !verts[v][0].is_finite())
+            {
+                continue;
+            }
+            for t in [[ids[0], ids[1], ids[3]], [ids[0], ids[3], ids[2]]] {
+                let p3 = t.map(|v| Vector3::from(verts[v]));
+                let a3 = 0.5 * (p3[1] - p3[0]).cross(&(p3[2] - p3[0])).norm();
+                let q = t.map(|v| {
+                    Vector2::new(
+                        (un.vertex_uw[v][0] - print.origin_mm[0]) * k,
+                        (un.vertex_uw[v][1] - print.origin_mm[1]) * k,
+                    )
+                });
+                let a2 = 0.5 * (q[1] - q[0]).perp(&(q[2] - q[0])).abs() / (k * k);
+                if a3 <= 0.0 {
+                    continue;
+                }
+                let s = (a2 / a3).sqrt();
+                stretches.push((s - 1.0).abs());
+                let tri = [
+                    (q[0], Vector2::zeros()),
+                    (q[1], Vector2::zeros()),
+                    (q[2], Vector2::zeros()),
+                ];
+                raster_triangle(&tri, pw, ph, |x, y, _| value[y * pw + x] = s);
+            }
+        }
+    }
+    stretches.sort_by(|a, b| a.total_cmp(b));
+    let p99 = stretches
+        .get(stretches.len() * 99 / 100)
+        .copied()
+        .unwrap_or(0.0);
+    let range = (p99 * 1.05).max(0.02);
+    let mut rgb = vec![255u8; w * h * 3];
+    for y in 0..ph {
+        for x in 0..pw {
+            let v = value[y * pw + x];
+            if v.is_finite() {
+                rgb[(y * w + x) * 3..(y * w + x) * 3 + 3]
+                    .copy_from_slice(&stretch_colour(v, range));
+            }
+        }
+    }
+    // Colour bar: 1 + range at the top, 1 − range at the bottom, labelled in percent.
+    let (bx, by0, by1) = (pw + 8, 16usize, h - 16);
+    for y in by0..by1 {
+        let v = 1.0 + range * (1.0 - 2.0 * (y - by0) as f64 / (by1 - by0 - 1) as f64);
+        for x in bx..bx + 12 {
+            rgb[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&stretch_colour(v, range));
+        }
+    }
+    let mut label = |text: &str, x0: usize, y0: usize| {
+        for (n, c) in text.chars().enumerate() {
+            for (row, bits) in glyph(c).iter().enumerate() {
+                for col in 0..3 {
+                    if bits >> (2 - col) & 1 == 1 {
+                        for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                            let (x, y) = (x0 + n * 8 + col * 2 + dx, y0 + row * 2 + dy);
+                            if x < w && y < h {
+                                rgb[(y * w + x) * 3..(y * w + x) * 3 + 3]
+                                    .copy_from_slice(&[0, 0, 0]);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    };
+    let pct = format!("{:.1}%", 100.0 * range);
+    label(&format!("+{pct}"), bx - 4, 2);
+    label(&format!("-{pct}"), bx - 4, h - 12);
+    label("0", bx + 16, (by0 + by1) / 2 - 5);
+    StretchMap {
+        width: w as u32,
+        height: h as u32,
+        rgb,
+        range,
+    }
+}
