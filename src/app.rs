@@ -58,6 +58,9 @@ pub struct UnwrapReport {
     pub print_ncc: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub print_ncc_mirrored: Option<f64>,
+    /// Four minutiae pairs' distances in 3D, on the surface and in the print (thesis table 4.1).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub minutiae_pairs: Option<Vec<crate::hw::sim::truth::MinutiaPair>>,
 }
 
 #[derive(Serialize)]
@@ -177,6 +180,7 @@ fn unwrap_report(out: &UnwrapOut) -> UnwrapReport {
         distortion: None,
         print_ncc: None,
         print_ncc_mirrored: None,
+        minutiae_pairs: None,
     }
 }
 
@@ -369,6 +373,7 @@ pub struct SimScanner {
     /// Base-surface geodesics between distortion-grid points (truth for the unwrap metrics).
     pub geodesics: GeodesicTruth,
     pub grid: Vec<crate::hw::sim::truth::GridPoint>,
+    pub minutiae_pairs: Vec<crate::hw::sim::truth::MinutiaPair>,
     pub setup_ms: f64,
 }
 
@@ -382,7 +387,9 @@ impl SimScanner {
         let prepared = Prepared::new(&rig.calibration, rig.schedule.orientation);
         let grid = rig.grid();
         let geodesics = rig.geodesic_truth(&grid, GEODESIC_SOURCE_STRIDE);
+        let minutiae_pairs = rig.minutiae_pairs();
         Ok(SimScanner {
+            minutiae_pairs,
             rig,
             prepared,
             geodesics,
@@ -425,6 +432,26 @@ impl SimScanner {
             want.push(self.rig.finger.ridges.phase(s, t).0.cos());
             mirrored.push(self.rig.finger.ridges.phase(-s, t).0.cos());
         }
+        let ridges = &self.rig.finger.ridges;
+        let pairs = self
+            .minutiae_pairs
+            .iter()
+            .map(|p| {
+                let at = |k: usize| {
+                    let m = &ridges.minutiae[k];
+                    self.rig
+                        .finger
+                        .surface_point_st(m.s_mm, m.t_mm)
+                        .map_or([f64::NAN; 2], |(_, b)| out.unwrapped.map_world(&b))
+                };
+                let (a, b) = (at(p.a), at(p.b));
+                crate::hw::sim::truth::MinutiaPair {
+                    print_mm: (a[0] - b[0]).hypot(a[1] - b[1]),
+                    ..p.clone()
+                }
+            })
+            .collect();
+        report.minutiae_pairs = Some(pairs);
         report.print_ncc = Some(ncc(&got, &want));
         report.print_ncc_mirrored = Some(ncc(&got, &mirrored));
     }

@@ -51,7 +51,10 @@ fn scan_writes_a_complete_private_scan_folder() {
     let dir = only_scan_folder(&spool);
     let mut files = entries(&dir);
     files.sort();
-    assert_eq!(files, ["cloud.ply", "print.png", "report.json", "stretch.png"]);
+    assert_eq!(
+        files,
+        ["cloud.ply", "print.png", "report.json", "stretch.png"]
+    );
     let print =
         rollscan::output::read_gray_png(&std::fs::read(dir.join("print.png")).unwrap()).unwrap();
     assert_eq!(

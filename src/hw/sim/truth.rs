@@ -145,20 +145,24 @@ pub struct GeodesicTruth {
     pub self_check_pairs: usize,
 }
 
-impl SimRig {
-    /// Geodesics from every `stride`-th grid point (in both directions) to all grid points.
-    pub fn geodesic_truth(&self, grid: &[GridPoint], stride: usize) -> GeodesicTruth {
-        use crate::algo::geodesic::FastMarching;
-        use crate::algo::mesh::TriMesh;
-        use rayon::prelude::*;
-        let base = &self.finger.base;
-        let pr = &self.params.print;
-        let params: Vec<Option<(f64, f64)>> = grid
-            .iter()
-            .map(|g| base.param_of_st(g.s_mm, g.t_mm))
-            .collect();
+/// A fine (θ, q) mesh of the analytic base surface covering given rolled-domain points, for
+/// truth geodesics.
+pub struct TruthMesh {
+    mesh: crate::algo::mesh::TriMesh,
+    nu: usize,
+    nv: usize,
+    th0: f64,
+    q0: f64,
+    dth: f64,
+    dq: f64,
+}
+
+impl TruthMesh {
+    /// Spacing 0.1 mm, covering the (θ, q) range of `params` with a margin.
+    pub fn new(rig: &SimRig, params: &[(f64, f64)]) -> TruthMesh {
+        let base = &rig.finger.base;
         let (mut th_max, mut q_lo, mut q_hi) = (0f64, f64::INFINITY, f64::NEG_INFINITY);
-        for &(th, q) in params.iter().flatten() {
+        for &(th, q) in params {
             th_max = th_max.max(th.abs());
             q_lo = q_lo.min(q);
             q_hi = q_hi.max(q);
@@ -172,11 +176,127 @@ impl SimRig {
         let verts: Vec<[f64; 3]> = (0..nu * nv)
             .map(|k| {
                 let (th, q) = (th0 + (k % nu) as f64 * dth, q0 + (k / nu) as f64 * dq);
-                self.finger.to_world(&base.sample(th, q).point).into()
+                rig.finger.to_world(&base.sample(th, q).point).into()
             })
             .collect();
-        let mesh = TriMesh::grid(nu, nv, verts);
-        let cell = |th: f64, q: f64| ((th - th0) / dth, (q - q0) / dq);
+        TruthMesh {
+            mesh: crate::algo::mesh::TriMesh::grid(nu, nv, verts),
+            nu,
+            nv,
+            th0,
+            q0,
+            dth,
+            dq,
+        }
+    }
+
+    fn cell(&self, th: f64, q: f64) -> (f64, f64) {
+        ((th - self.th0) / self.dth, (q - self.q0) / self.dq)
+    }
+
+    /// Geodesic distances from the base point `src` at (θ, q) to each target (θ, q).
+    pub fn distances(
+        &self,
+        src: (f64, f64),
+        src_world: &nalgebra::Vector3<f64>,
+        targets: &[Option<(f64, f64)>],
+    ) -> Vec<f64> {
+        let (u, w) = self.cell(src.0, src.1);
+        let (i, j) = ((u as usize).min(self.nu - 2), (w as usize).min(self.nv - 2));
+        let nu = self.nu;
+        let seeds = [
+            j * nu + i,
+            j * nu + i + 1,
+            (j + 1) * nu + i,
+            (j + 1) * nu + i + 1,
+        ]
+        .map(|v| v as u32);
+        let mut fm = crate::algo::geodesic::FastMarching::new(&self.mesh);
+        let d = fm.distances_from_point(src_world, &seeds).to_vec();
+        targets
+            .iter()
+            .map(|t| match t {
+                Some((th, q)) => {
+                    crate::algo::base::bilinear(&d, self.nu, self.nv, self.cell(*th, *q))
+                }
+                None => f64::NAN,
+            })
+            .collect()
+    }
+}
+
+/// One row of the minutiae-pair table (thesis table 4.1).
+#[derive(Clone, Debug, Serialize)]
+pub struct MinutiaPair {
+    pub a: usize,
+    pub b: usize,
+    /// Between the two minutiae's base points, mm.
+    pub euclidean_3d_mm: f64,
+    pub geodesic_mm: f64,
+    /// In the print (filled by the caller), mm.
+    pub print_mm: f64,
+}
+
+impl SimRig {
+    /// Four minutiae pairs like the thesis's table 4.1: the four minutiae nearest the core, each
+    /// with its nearest other minutia, with their 3D and geodesic distances.
+    pub fn minutiae_pairs(&self) -> Vec<MinutiaPair> {
+        use rayon::prelude::*;
+        let m = &self.finger.ridges.minutiae;
+        let core = self.finger.ridges.core_mm;
+        let d2 = |a: usize, b: usize| (m[a].s_mm - m[b].s_mm).hypot(m[a].t_mm - m[b].t_mm);
+        let mut order: Vec<usize> = (0..m.len()).collect();
+        order.sort_by(|&a, &b| {
+            let da = (m[a].s_mm - core[0]).hypot(m[a].t_mm - core[1]);
+            let db = (m[b].s_mm - core[0]).hypot(m[b].t_mm - core[1]);
+            da.total_cmp(&db)
+        });
+        let mut pairs: Vec<(usize, usize)> = Vec::new();
+        for &a in order.iter().take(4) {
+            if let Some(b) = (0..m.len())
+                .filter(|&b| b != a)
+                .min_by(|&x, &y| d2(a, x).total_cmp(&d2(a, y)))
+            {
+                pairs.push((a, b));
+            }
+        }
+        let params: Vec<Option<(f64, f64)>> = m
+            .iter()
+            .map(|x| self.finger.base.param_of_st(x.s_mm, x.t_mm))
+            .collect();
+        let mesh = TruthMesh::new(self, &params.iter().flatten().copied().collect::<Vec<_>>());
+        let base_point = |k: usize| {
+            self.finger
+                .surface_point_st(m[k].s_mm, m[k].t_mm)
+                .map(|(_, b)| b)
+        };
+        pairs
+            .par_iter()
+            .filter_map(|&(a, b)| {
+                let (pa, pb) = (base_point(a)?, base_point(b)?);
+                let g = mesh.distances(params[a]?, &pa, &[params[b]])[0];
+                Some(MinutiaPair {
+                    a,
+                    b,
+                    euclidean_3d_mm: (pa - pb).norm(),
+                    geodesic_mm: g,
+                    print_mm: f64::NAN,
+                })
+            })
+            .collect()
+    }
+
+    /// Geodesics from every `stride`-th grid point (in both directions) to all grid points.
+    pub fn geodesic_truth(&self, grid: &[GridPoint], stride: usize) -> GeodesicTruth {
+        use rayon::prelude::*;
+        let base = &self.finger.base;
+        let pr = &self.params.print;
+        let params: Vec<Option<(f64, f64)>> = grid
+            .iter()
+            .map(|g| base.param_of_st(g.s_mm, g.t_mm))
+            .collect();
+        let mesh = TruthMesh::new(self, &params.iter().flatten().copied().collect::<Vec<_>>());
+        let spacing = 0.1;
         let n = pr.grid_points;
         let pick: Vec<usize> = (0..n).filter(|i| i % stride == 0 || *i == n - 1).collect();
         let sources: Vec<usize> = (0..grid.len())
@@ -193,28 +313,13 @@ impl SimRig {
         let dist: Vec<Vec<f64>> = sources
             .par_iter()
             .map(|&k| {
-                let (th, q) = params[k].unwrap();
-                let (u, w) = cell(th, q);
-                let (i, j) = ((u as usize).min(nu - 2), (w as usize).min(nv - 2));
-                let seeds = [
-                    j * nu + i,
-                    j * nu + i + 1,
-                    (j + 1) * nu + i,
-                    (j + 1) * nu + i + 1,
-                ]
-                .map(|v| v as u32);
-                let src = nalgebra::Vector3::from(grid[k].base_mm);
-                let mut fm = FastMarching::new(&mesh);
-                let d = fm.distances_from_point(&src, &seeds).to_vec();
-                params
-                    .iter()
-                    .enumerate()
-                    .map(|(t, p)| match p {
-                        _ if t == k => 0.0,
-                        Some((th, q)) => crate::algo::base::bilinear(&d, nu, nv, cell(*th, *q)),
-                        None => f64::NAN,
-                    })
-                    .collect()
+                let mut d = mesh.distances(
+                    params[k].unwrap(),
+                    &nalgebra::Vector3::from(grid[k].base_mm),
+                    &params,
+                );
+                d[k] = 0.0;
+                d
             })
             .collect();
         // Self-check on the developable body, away from the cap.
