@@ -14,7 +14,7 @@ use crate::algo::unwrap::{
 use crate::config::Config;
 use crate::hw::replay::{self, CameraTruthRef, TruthFiles};
 use crate::hw::sim::SimRig;
-use crate::hw::sim::truth::GeodesicTruth;
+use crate::hw::sim::truth::{MinutiaPair, UnwrapTruth};
 use crate::output::{self, StagingDir};
 use crate::pipeline::{self, Prepared, ScanResult, StageTime};
 use crate::types::FrameSet;
@@ -366,96 +366,76 @@ fn camera_reports(result: &ScanResult) -> Vec<CameraReport> {
         .collect()
 }
 
+/// Unwrap metrics against truth: grid distortion against base-surface geodesics, the minutiae
+/// pairs, and the print's correlation with the truth signal at every cloud point in the print
+/// area (and with the mirrored truth, which a correct print must not match). `st` gives a cloud
+/// point's true (s, t) from its origin (camera, pixel); `signal(s, t)` is the truth print.
+pub fn unwrap_metrics(
+    truth: &UnwrapTruth,
+    cloud: &crate::types::PointCloud,
+    out: &UnwrapOut,
+    st: impl Fn(u16, u32) -> [f32; 2],
+    signal: impl Fn(f64, f64) -> f64,
+    report: &mut UnwrapReport,
+) {
+    let map = |p: &[f64; 3]| out.unwrapped.map_world(&nalgebra::Vector3::from(*p));
+    let pos3d: Vec<[f64; 3]> = truth.grid.iter().map(|g| g.base_mm).collect();
+    let uw: Vec<[f64; 2]> = pos3d.iter().map(map).collect();
+    let g = &truth.geodesics;
+    report.distortion = Some(grid_distortion(&g.sources, &g.dist, &pos3d, &uw));
+    report.minutiae_pairs = Some(
+        truth
+            .minutiae_pairs
+            .iter()
+            .map(|p| {
+                let (a, b) = (map(&p.a_base_mm), map(&p.b_base_mm));
+                MinutiaPair {
+                    print_mm: (a[0] - b[0]).hypot(a[1] - b[1]),
+                    ..p.clone()
+                }
+            })
+            .collect(),
+    );
+    let (mut got, mut want, mut mirrored) = (Vec::new(), Vec::new(), Vec::new());
+    for (k, o) in cloud.origin.iter().flatten().enumerate() {
+        let [s, t] = st(o.0, o.1).map(|v| v as f64);
+        if !(s.abs() <= truth.s_half_mm && t >= truth.t_min_mm && t <= truth.t_max_mm) {
+            continue;
+        }
+        let p = out.unwrapped.point_uw[k];
+        got.push(out.print.sample(p[0] as f64, p[1] as f64));
+        want.push(signal(s, t));
+        mirrored.push(signal(-s, t));
+    }
+    report.print_ncc = Some(ncc(&got, &want));
+    report.print_ncc_mirrored = Some(ncc(&got, &mirrored));
+}
+
 /// Everything a scan job needs once: the config's rig, built and prepared.
 pub struct SimScanner {
     pub rig: SimRig,
     pub prepared: Prepared,
-    /// Base-surface geodesics between distortion-grid points (truth for the unwrap metrics).
-    pub geodesics: GeodesicTruth,
-    pub grid: Vec<crate::hw::sim::truth::GridPoint>,
-    pub minutiae_pairs: Vec<crate::hw::sim::truth::MinutiaPair>,
+    /// Truth for the unwrap metrics (grid, its geodesics, minutiae pairs).
+    pub truth: UnwrapTruth,
     pub setup_ms: f64,
 }
-
-/// Every 8th grid point (both directions) is a geodesic source: 49 × 2,209 pairs.
-const GEODESIC_SOURCE_STRIDE: usize = 8;
 
 impl SimScanner {
     pub fn new(cfg: &Config, seed: Option<u64>) -> Result<SimScanner> {
         let t0 = Instant::now();
         let rig = build_sim(cfg, seed)?;
         let prepared = Prepared::new(&rig.calibration, rig.schedule.orientation);
-        let grid = rig.grid();
-        let geodesics = rig.geodesic_truth(&grid, GEODESIC_SOURCE_STRIDE);
-        let minutiae_pairs = rig.minutiae_pairs();
+        let truth = rig.unwrap_truth();
         Ok(SimScanner {
-            minutiae_pairs,
             rig,
             prepared,
-            geodesics,
-            grid,
+            truth,
             setup_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
     }
 
     /// Unwrap metrics against truth: grid distortion and print correlation (also against the
     /// mirrored truth, which a correct print must not match).
-    pub fn unwrap_truth(
-        &self,
-        cfg: &Config,
-        result: &ScanResult,
-        out: &UnwrapOut,
-        report: &mut UnwrapReport,
-    ) {
-        let pos3d: Vec<[f64; 3]> = self.grid.iter().map(|g| g.base_mm).collect();
-        let uw: Vec<[f64; 2]> = self
-            .grid
-            .iter()
-            .map(|g| out.unwrapped.map_world(&nalgebra::Vector3::from(g.base_mm)))
-            .collect();
-        report.distortion = Some(grid_distortion(
-            &self.geodesics.sources,
-            &self.geodesics.dist,
-            &pos3d,
-            &uw,
-        ));
-        let area = &cfg.file.sim.print;
-        let (mut got, mut want, mut mirrored) = (Vec::new(), Vec::new(), Vec::new());
-        for (k, o) in result.cloud.origin.iter().flatten().enumerate() {
-            let st = self.rig.casts[o.0 as usize].st[o.1 as usize];
-            let (s, t) = (st[0] as f64, st[1] as f64);
-            if s.abs() > area.s_half_mm || t < area.t_min_mm || t > area.t_max_mm {
-                continue;
-            }
-            let uw = out.unwrapped.point_uw[k];
-            got.push(out.print.sample(uw[0] as f64, uw[1] as f64));
-            want.push(self.rig.finger.ridges.phase(s, t).0.cos());
-            mirrored.push(self.rig.finger.ridges.phase(-s, t).0.cos());
-        }
-        let ridges = &self.rig.finger.ridges;
-        let pairs = self
-            .minutiae_pairs
-            .iter()
-            .map(|p| {
-                let at = |k: usize| {
-                    let m = &ridges.minutiae[k];
-                    self.rig
-                        .finger
-                        .surface_point_st(m.s_mm, m.t_mm)
-                        .map_or([f64::NAN; 2], |(_, b)| out.unwrapped.map_world(&b))
-                };
-                let (a, b) = (at(p.a), at(p.b));
-                crate::hw::sim::truth::MinutiaPair {
-                    print_mm: (a[0] - b[0]).hypot(a[1] - b[1]),
-                    ..p.clone()
-                }
-            })
-            .collect();
-        report.minutiae_pairs = Some(pairs);
-        report.print_ncc = Some(ncc(&got, &want));
-        report.print_ncc_mirrored = Some(ncc(&got, &mirrored));
-    }
-
     /// Captures, decodes and unwraps scan number `n`.
     pub fn scan(&self, cfg: &Config, n: u64) -> Result<(FrameSet, ScanResult, UnwrapOut, Report)> {
         let t0 = Instant::now();
@@ -471,7 +451,16 @@ impl SimScanner {
         );
         let out = unwrap_and_render(&result.cloud.points, &cfg.file.unwrap, &mut result.stages)?;
         let mut unwrap = unwrap_report(&out);
-        self.unwrap_truth(cfg, &result, &out, &mut unwrap);
+        let casts = &self.rig.casts;
+        let ridges = &self.rig.finger.ridges;
+        unwrap_metrics(
+            &self.truth,
+            &result.cloud,
+            &out,
+            |c, i| casts[c as usize].st[i as usize],
+            |s, t| ridges.phase(s, t).0.cos(),
+            &mut unwrap,
+        );
         let decode = Some(decode_report(&fs, &result, &sim_truth(&self.rig)));
         let report = Report {
             rollscan_version: env!("CARGO_PKG_VERSION"),
@@ -561,6 +550,7 @@ pub fn simulate(cfg: &Config, seed: Option<u64>, out: &Path) -> Result<PathBuf> 
         print_png: output::png_gray8(print.width, print.height, &print.gray, Some(print.ppi)),
         minutiae_json: serde_json::to_vec_pretty(&rig.minutiae())?,
         grid_json: serde_json::to_vec_pretty(&rig.grid())?,
+        unwrap_json: serde_json::to_vec(&rig.unwrap_truth())?,
         cameras: sim_truth(&rig),
     };
     Ok(replay::write_frameset(out, &fs, Some(&truth))?)
@@ -616,6 +606,28 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path) -> Result<PathBuf> {
         decode,
         unwrap: Some(unwrap_report(&out)),
     };
+    let mut report = report;
+    if let (Some(cams), Some((ut, print))) = (&truth, replay::read_unwrap_truth(&set)?)
+        && let Some(u) = report.unwrap.as_mut()
+    {
+        // The truth print, sampled at (s, t): ridges are dark, so the signal is 127.5 − gray.
+        let k = print
+            .pixels_per_metre
+            .map_or(500.0 / 25.4, |p| p as f64 / 1000.0);
+        let (w, h) = (print.width as usize, print.height as usize);
+        let signal = |s: f64, t: f64| {
+            let (x, y) = ((ut.s_half_mm - s) * k - 0.5, (t - ut.t_min_mm) * k - 0.5);
+            crate::algo::base::bilinear_by(w, h, (x, y), |i| 127.5 - print.samples8[i] as f64)
+        };
+        unwrap_metrics(
+            &ut,
+            &result.cloud,
+            &out,
+            |c, i| cams[c as usize].st[i as usize],
+            signal,
+            u,
+        );
+    }
     log_decode(&report);
     write_scan(spool, cfg, &result, Some(&out), &report)
 }

@@ -145,6 +145,26 @@ fn replay_of_a_recording_reproduces_the_direct_scan_exactly() {
         r["decode"]["all"]["decoded_fraction"].as_f64().unwrap() > 0.9,
         "{r}"
     );
+    // The unwrap truth travels too: the replay reports the live scan's distortion exactly, and a
+    // print correlation (against the recorded truth print) close to the live one (against φ).
+    let live: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(only_scan_folder(&direct).join("report.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(r["unwrap"]["distortion"], live["unwrap"]["distortion"]);
+    assert_eq!(
+        r["unwrap"]["minutiae_pairs"],
+        live["unwrap"]["minutiae_pairs"]
+    );
+    let (a, b) = (
+        r["unwrap"]["print_ncc"].as_f64().unwrap(),
+        live["unwrap"]["print_ncc"].as_f64().unwrap(),
+    );
+    assert!((a - b).abs() < 0.03, "replayed NCC {a}, live {b}");
+    assert!(
+        r["unwrap"]["print_ncc_mirrored"].as_f64().unwrap() < 0.3,
+        "{r}"
+    );
 }
 
 /// Edits the manifest of a copy of `set` with `edit`, replays it, and checks the failure.

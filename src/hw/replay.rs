@@ -109,6 +109,8 @@ pub struct TruthEntry {
     pub print: String,
     pub minutiae: String,
     pub grid: String,
+    /// Truth for the unwrap metrics (print area, grid, geodesics, minutiae pairs), JSON.
+    pub unwrap: String,
     pub cameras: Vec<CameraTruthFiles>,
 }
 
@@ -168,6 +170,7 @@ pub struct TruthFiles<'a> {
     pub print_png: Vec<u8>,
     pub minutiae_json: Vec<u8>,
     pub grid_json: Vec<u8>,
+    pub unwrap_json: Vec<u8>,
     pub cameras: Vec<CameraTruthRef<'a>>,
 }
 
@@ -224,6 +227,9 @@ pub fn write_frameset(
                 .write("truth/minutiae.json", &t.minutiae_json)
                 .map_err(io)?;
             stage.write("truth/grid.json", &t.grid_json).map_err(io)?;
+            stage
+                .write("truth/unwrap.json", &t.unwrap_json)
+                .map_err(io)?;
             let mut cams = Vec::new();
             for (cam, ct) in fs.calibration.cameras.iter().zip(&t.cameras) {
                 let (w, h) = (cam.model.width as usize, cam.model.height as usize);
@@ -266,6 +272,7 @@ pub fn write_frameset(
                 print: "truth/print.png".into(),
                 minutiae: "truth/minutiae.json".into(),
                 grid: "truth/grid.json".into(),
+                unwrap: "truth/unwrap.json".into(),
                 cameras: cams,
             })
         }
@@ -565,4 +572,22 @@ pub fn read_camera_truth(set: &LoadedFrameSet) -> Result<Option<Vec<CameraTruth>
         });
     }
     Ok(Some(out))
+}
+
+/// Reads a simulated set's unwrap truth and truth print: the print as (width, height, ppi, gray).
+pub fn read_unwrap_truth(
+    set: &LoadedFrameSet,
+) -> Result<Option<(crate::hw::sim::truth::UnwrapTruth, crate::output::GrayPng)>, FrameSetError> {
+    let Some(t) = &set.manifest.truth else {
+        return Ok(None);
+    };
+    let path = inside(&set.dir, &t.unwrap, "truth.unwrap")?;
+    let truth = serde_json::from_slice(&read_file(&path)?).map_err(|e| FrameSetError::File {
+        path: path.clone(),
+        why: format!("not valid unwrap truth: {e}"),
+    })?;
+    let ppath = inside(&set.dir, &t.print, "truth.print")?;
+    let print = output::read_gray_png(&read_file(&ppath)?)
+        .map_err(|why| FrameSetError::File { path: ppath, why })?;
+    Ok(Some((truth, print)))
 }

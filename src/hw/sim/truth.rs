@@ -8,7 +8,7 @@
 
 use super::SimRig;
 use super::ridges::Minutia;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Pixels per millimetre for a resolution in pixels per inch.
 pub fn ppmm(ppi: f64) -> f64 {
@@ -25,7 +25,7 @@ pub struct TruthPrint {
 }
 
 /// A point of the distortion grid.
-#[derive(Clone, Copy, Debug, Serialize)]
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
 pub struct GridPoint {
     pub s_mm: f64,
     pub t_mm: f64,
@@ -132,15 +132,18 @@ impl SimRig {
 
 /// Base-surface geodesic distances between grid points, from a fine mesh of the analytic base
 /// surface (ridges removed), independent of the unwrap code's base mesh and flattening.
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct GeodesicTruth {
     /// Indices (into the grid) of the source points.
     pub sources: Vec<usize>,
-    /// `dist[k][j]`: geodesic distance from `sources[k]` to grid point j, mm.
+    /// `dist[k][j]`: geodesic distance from `sources[k]` to grid point j, mm (JSON null: none).
+    #[serde(deserialize_with = "nan_as_null::rows")]
     pub dist: Vec<Vec<f64>>,
     /// Spacing of the analytic mesh, mm (about).
     pub spacing_mm: f64,
     /// The truth's own error: mean relative error against closed-form geodesics for pairs on
     /// the developable body (unrolled straight lines), and how many pairs that used.
+    #[serde(deserialize_with = "nan_as_null::value")]
     pub self_check_error: f64,
     pub self_check_pairs: usize,
 }
@@ -226,14 +229,18 @@ impl TruthMesh {
 }
 
 /// One row of the minutiae-pair table (thesis table 4.1).
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct MinutiaPair {
     pub a: usize,
     pub b: usize,
+    /// The minutiae's base-surface points, world mm.
+    pub a_base_mm: [f64; 3],
+    pub b_base_mm: [f64; 3],
     /// Between the two minutiae's base points, mm.
     pub euclidean_3d_mm: f64,
     pub geodesic_mm: f64,
-    /// In the print (filled by the caller), mm.
+    /// In the print (filled by the caller), mm (JSON null until then).
+    #[serde(deserialize_with = "nan_as_null::value")]
     pub print_mm: f64,
 }
 
@@ -278,6 +285,8 @@ impl SimRig {
                 Some(MinutiaPair {
                     a,
                     b,
+                    a_base_mm: pa.into(),
+                    b_base_mm: pb.into(),
                     euclidean_3d_mm: (pa - pb).norm(),
                     geodesic_mm: g,
                     print_mm: f64::NAN,
@@ -347,5 +356,52 @@ impl SimRig {
             self_check_error: if cnt > 0 { err / cnt as f64 } else { f64::NAN },
             self_check_pairs: cnt,
         }
+    }
+}
+
+/// Everything the unwrap metrics need from the simulator, recorded with simulated frame sets
+/// (`truth/unwrap.json`) so a replay reports the same metrics as the live scan.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct UnwrapTruth {
+    /// The print area: s ∈ ±s_half_mm, t ∈ [t_min_mm, t_max_mm].
+    pub s_half_mm: f64,
+    pub t_min_mm: f64,
+    pub t_max_mm: f64,
+    pub grid: Vec<GridPoint>,
+    pub geodesics: GeodesicTruth,
+    pub minutiae_pairs: Vec<MinutiaPair>,
+}
+
+impl SimRig {
+    /// Every 8th grid point (both directions) is a geodesic source: 49 × 2,209 pairs.
+    pub fn unwrap_truth(&self) -> UnwrapTruth {
+        let grid = self.grid();
+        let geodesics = self.geodesic_truth(&grid, 8);
+        let p = &self.params.print;
+        UnwrapTruth {
+            s_half_mm: p.s_half_mm,
+            t_min_mm: p.t_min_mm,
+            t_max_mm: p.t_max_mm,
+            grid,
+            geodesics,
+            minutiae_pairs: self.minutiae_pairs(),
+        }
+    }
+}
+
+/// serde_json writes NaN as null; these read it back as NaN.
+mod nan_as_null {
+    use serde::{Deserialize, Deserializer};
+
+    pub fn value<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+
+    pub fn rows<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Vec<f64>>, D::Error> {
+        let rows = Vec::<Vec<Option<f64>>>::deserialize(d)?;
+        Ok(rows
+            .into_iter()
+            .map(|r| r.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+            .collect())
     }
 }
