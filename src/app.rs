@@ -164,6 +164,13 @@ pub fn unwrap_and_render(
     })
 }
 
+impl UnwrapReport {
+    /// The report of an unwrap with no truth metrics yet.
+    pub fn empty(out: &UnwrapOut) -> UnwrapReport {
+        unwrap_report(out)
+    }
+}
+
 fn unwrap_report(out: &UnwrapOut) -> UnwrapReport {
     let f = out.unwrapped.flattening.as_ref();
     UnwrapReport {

@@ -193,6 +193,40 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
         );
     }
     println!();
+    println!("| k | normal variation (stride 2 cloud) | curvature-signal print NCC vs truth |");
+    println!("|---|---|---|");
+    {
+        use crate::algo::{knn, normals};
+        let mut p = params;
+        p.merge.stride = 2;
+        let cloud = pipeline::process(&fs, &scanner.prepared, &p)?.cloud;
+        for k in [6usize, 9, 12, 16, 24, 32] {
+            let nb = knn::find_neighbours(&cloud.points, &knn::KnnParams { k })?;
+            let n =
+                normals::estimate_normals(&cloud.points, &nb, &normals::NormalParams::default())?;
+            let var = normals::normal_variation(&n, &nb);
+            let mut u = cfg.file.unwrap;
+            u.ridge_signal = crate::algo::unwrap::RidgeSignal::Curvature;
+            u.knn.k = k;
+            let out = crate::app::unwrap_and_render(&cloud.points, &u, &mut Vec::new())?;
+            let mut rep = crate::app::UnwrapReport::empty(&out);
+            let casts = &scanner.rig.casts;
+            let ridges = &scanner.rig.finger.ridges;
+            crate::app::unwrap_metrics(
+                &scanner.truth,
+                &cloud,
+                &out,
+                |c, i| casts[c as usize].st[i as usize],
+                |s, t| ridges.phase(s, t).0.cos(),
+                &mut rep,
+            );
+            println!(
+                "| {k} | {var:.2e} | {:.3} |",
+                rep.print_ncc.unwrap_or(f64::NAN)
+            );
+        }
+    }
+    println!();
     println!(
         "setup (ray casting the simulated finger, ray tables, truth geodesics): {:.0} ms; rendering one capture: {:.0} ms",
         scanner.setup_ms, capture_ms
