@@ -169,6 +169,25 @@ pub fn estimate_normals(
     Ok(out)
 }
 
+/// The thesis's neighbourhood-size criterion (§3.2, fig. 3.2): the variance of the dot product
+/// between each point's normal and its neighbours' normals. Too small a k is dominated by noise;
+/// too large a k smooths across ridges.
+pub fn normal_variation(normals: &[[f32; 3]], nb: &Neighbours) -> f64 {
+    let (mut sum, mut sq, mut n) = (0.0, 0.0, 0usize);
+    for i in 0..normals.len() {
+        for &j in nb.of(i) {
+            let d = (0..3)
+                .map(|c| normals[i][c] as f64 * normals[j as usize][c] as f64)
+                .sum::<f64>();
+            sum += d;
+            sq += d * d;
+            n += 1;
+        }
+    }
+    let m = sum / n.max(1) as f64;
+    sq / n.max(1) as f64 - m * m
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -237,23 +256,4 @@ mod tests {
             );
         }
     }
-}
-
-/// The thesis's neighbourhood-size criterion (§3.2, fig. 3.2): the variance of the dot product
-/// between each point's normal and its neighbours' normals. Too small a k is dominated by noise;
-/// too large a k smooths across ridges.
-pub fn normal_variation(normals: &[[f32; 3]], nb: &Neighbours) -> f64 {
-    let (mut sum, mut sq, mut n) = (0.0, 0.0, 0usize);
-    for i in 0..normals.len() {
-        for &j in nb.of(i) {
-            let d = (0..3)
-                .map(|c| normals[i][c] as f64 * normals[j as usize][c] as f64)
-                .sum::<f64>();
-            sum += d;
-            sq += d * d;
-            n += 1;
-        }
-    }
-    let m = sum / n.max(1) as f64;
-    sq / n.max(1) as f64 - m * m
 }
