@@ -145,3 +145,73 @@ fn print_ridge_period_matches_the_truth_print() {
         );
     }
 }
+
+/// On the scanned finger (not just analytic shapes) no PCA normal points inward, and the stress
+/// refinement beats plain landmark MDS on local distances.
+#[test]
+fn finger_normals_point_outward_and_refinement_beats_plain_mds() {
+    use rollscan::algo::knn::{KnnParams, find_neighbours};
+    use rollscan::algo::normals::{NormalParams, estimate_normals};
+    let cfg = Config::load(None).unwrap();
+    let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
+    let fs = rig.capture(0);
+    let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
+    let mut params = cfg.process_params();
+    params.merge.stride = 2;
+    let cloud = process(&fs, &prepared, &params).unwrap().cloud;
+    let nb = find_neighbours(&cloud.points, &KnnParams::default()).unwrap();
+    let normals = estimate_normals(&cloud.points, &nb, &NormalParams::default()).unwrap();
+    // Against the true base normal under each point. Inside the print area none may point
+    // inward; beyond it, on the scan's ragged outer rim, a handful do (reported, not asserted).
+    let area = &cfg.file.sim.print;
+    let (mut inside, mut rim, mut inside_n) = (0usize, 0usize, 0usize);
+    for (o, n) in cloud.origin.as_ref().unwrap().iter().zip(&normals) {
+        let t = rig.casts[o.0 as usize].base_normal[o.1 as usize];
+        let st = rig.casts[o.0 as usize].st[o.1 as usize];
+        let in_area = (st[0] as f64).abs() <= area.s_half_mm
+            && (st[1] as f64) >= area.t_min_mm
+            && (st[1] as f64) <= area.t_max_mm;
+        let inward = t[0] * n[0] + t[1] * n[1] + t[2] * n[2] < 0.0;
+        inside_n += in_area as usize;
+        match (in_area, inward) {
+            (true, true) => inside += 1,
+            (false, true) => rim += 1,
+            _ => {}
+        }
+    }
+    eprintln!(
+        "inward normals: {inside} of {inside_n} in the print area, {rim} of {} outside it",
+        normals.len() - inside_n
+    );
+    assert_eq!(
+        inside, 0,
+        "{inside} of {inside_n} normals in the print area point into the finger"
+    );
+
+    let grid = rig.grid();
+    let truth = rig.geodesic_truth(&grid, 8);
+    let pos3d: Vec<[f64; 3]> = grid.iter().map(|g| g.base_mm).collect();
+    let local = |sweeps: usize| {
+        let mut p = UnwrapParams::default();
+        p.flatten.smacof_sweeps = sweeps;
+        let un = unwrap_cloud(&cloud.points, &p).unwrap();
+        let uw: Vec<[f64; 2]> = grid
+            .iter()
+            .map(|g| un.map_world(&nalgebra::Vector3::from(g.base_mm)))
+            .collect();
+        grid_distortion(&truth.sources, &truth.dist, &pos3d, &uw)
+    };
+    let (plain, refined) = (
+        local(0),
+        local(UnwrapParams::default().flatten.smacof_sweeps),
+    );
+    eprintln!("plain MDS {plain:#?}\nrefined {refined:#?}");
+    assert!(
+        refined.local_pairs < plain.local_pairs,
+        "plain {plain:#?}\nrefined {refined:#?}"
+    );
+    assert!(
+        refined.all_pairs < plain.all_pairs,
+        "plain {plain:#?}\nrefined {refined:#?}"
+    );
+}

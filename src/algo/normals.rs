@@ -122,6 +122,10 @@ impl Axis {
     }
 }
 
+/// A neighbourhood is a surface patch when its middle spread exceeds its smallest this many
+/// times (eigenvalue ratio; a flat patch with noise has a ratio of (extent/noise)²).
+const PLANARITY: f64 = 4.0;
+
 /// Estimates a unit normal per point from its neighbourhood.
 pub fn estimate_normals(
     points: &[[f32; 3]],
@@ -138,7 +142,11 @@ pub fn estimate_normals(
         let q = points[i];
         Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
     };
-    let out: Vec<[f32; 3]> = (0..points.len())
+    // Pass 1: PCA normal per point, and whether its neighbourhood is a surface patch at all.
+    // Where the sampling is stripe-like (the dark ridge flanks at the edge of the lit region
+    // leave single rows of points), the two smallest spreads are alike and the "normal" could
+    // lie anywhere across the stripe.
+    let first: Vec<([f32; 3], bool)> = (0..points.len())
         .into_par_iter()
         .map(|i| {
             let pi = v(i);
@@ -153,7 +161,8 @@ pub fn estimate_normals(
                 let d = v(j as usize) - c;
                 cov += d * d.transpose();
             }
-            let mut n = sorted_eigen(cov, c).axes[0];
+            let e = sorted_eigen(cov, c);
+            let mut n = e.axes[0];
             let flip = match p.orientation {
                 Orientation::Outward => n.dot(&axis.outward(&pi)) < 0.0,
                 Orientation::Viewpoint { point_mm, away } => {
@@ -163,7 +172,54 @@ pub fn estimate_normals(
             if flip {
                 n = -n;
             }
-            [n.x as f32, n.y as f32, n.z as f32]
+            let planar = e.eigenvalues[1] > PLANARITY * e.eigenvalues[0];
+            ([n.x as f32, n.y as f32, n.z as f32], planar)
+        })
+        .collect();
+    // Pass 2: a non-planar neighbourhood grows ring by ring through the neighbour graph (up to
+    // four rings) until it spans a patch, and takes that patch's normal.
+    let out: Vec<[f32; 3]> = (0..points.len())
+        .into_par_iter()
+        .map(|i| {
+            if first[i].1 {
+                return first[i].0;
+            }
+            let mut set: Vec<u32> = std::iter::once(i as u32)
+                .chain(nb.of(i).iter().copied())
+                .collect();
+            let mut frontier = set.clone();
+            for _ in 0..3 {
+                let mut next = Vec::new();
+                for &f in &frontier {
+                    for &j in nb.of(f as usize) {
+                        if !set.contains(&j) && !next.contains(&j) {
+                            next.push(j);
+                        }
+                    }
+                }
+                set.extend_from_slice(&next);
+                frontier = next;
+                let e = pca(set.iter().map(|&j| {
+                    let q = points[j as usize];
+                    [q[0] as f64, q[1] as f64, q[2] as f64]
+                }));
+                if e.eigenvalues[1] > PLANARITY * e.eigenvalues[0] {
+                    let mut n = e.axes[0];
+                    let old = first[i].0;
+                    let pi = v(i);
+                    let flip = match p.orientation {
+                        Orientation::Outward => n.dot(&axis.outward(&pi)) < 0.0,
+                        Orientation::Viewpoint { .. } => {
+                            n.dot(&Vector3::new(old[0] as f64, old[1] as f64, old[2] as f64)) < 0.0
+                        }
+                    };
+                    if flip {
+                        n = -n;
+                    }
+                    return [n.x as f32, n.y as f32, n.z as f32];
+                }
+            }
+            first[i].0
         })
         .collect();
     Ok(out)
