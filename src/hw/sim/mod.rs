@@ -6,6 +6,7 @@
 
 pub mod finger;
 pub mod params;
+pub mod projector;
 pub mod render;
 pub mod ridges;
 pub mod rng;
