@@ -5,3 +5,4 @@ pub mod projector;
 pub mod protocol;
 pub mod replay;
 pub mod sim;
+pub mod v4l2;
