@@ -5,6 +5,7 @@
 //! ([`algo::phase`]), triangulated ([`algo::triangulate`]) and merged ([`algo::merge`]) into a
 //! [`types::PointCloud`]; [`pipeline`] runs those stages and [`app`] writes the scan folder.
 
+pub mod acquire;
 pub mod algo;
 pub mod app;
 pub mod bench;

@@ -4,6 +4,7 @@
 //! [`SimParams`], casts every camera's rays once, and then renders any number of captures of the
 //! configured pattern schedule with exact per-pixel ground truth ([`truth`]).
 
+pub mod camera;
 pub mod finger;
 pub mod params;
 pub mod projector;
@@ -14,7 +15,7 @@ pub mod truth;
 
 use crate::algo::camera::Pinhole;
 use crate::algo::phase::PatternSchedule;
-use crate::types::{Device, FrameSet, RigCalibration};
+use crate::types::{Device, Frame, FrameSet, RigCalibration};
 use finger::{Base, Finger, Shape};
 use nalgebra::{Rotation3, Vector3};
 pub use params::SimParams;
@@ -186,27 +187,13 @@ impl SimRig {
 
     /// Renders capture number `scan` (which, with the seed, keys the sensor noise).
     pub fn capture(&self, scan: u64) -> FrameSet {
-        let r = &self.params.render;
         let n_pat = self.lights.len();
-        let frames = self
-            .casts
-            .iter()
-            .enumerate()
-            .map(|(ci, cast)| {
+        let frames = (0..self.casts.len())
+            .map(|ci| {
                 (0..n_pat)
                     .map(|k| {
                         let sequence = scan * n_pat as u64 + k as u64;
-                        let ts = sequence * r.frame_period_us;
-                        let key = render::noise_key(self.params.seed, scan, ci, k);
-                        render::render_frame(
-                            cast,
-                            &self.lights[k],
-                            self.schedule.orientation,
-                            r,
-                            key,
-                            sequence,
-                            ts,
-                        )
+                        self.render(ci, Some(k), scan, sequence)
                     })
                     .collect()
             })
@@ -216,6 +203,34 @@ impl SimRig {
             schedule: self.schedule.clone(),
             frames,
         }
+    }
+
+    /// One frame of camera `camera` while the projector shows `pattern` (None: blank), with the
+    /// noise of capture `scan`; frame `sequence` of the camera.
+    pub fn render(&self, camera: usize, pattern: Option<usize>, scan: u64, sequence: u64) -> Frame {
+        let r = &self.params.render;
+        let dark;
+        let (light, k) = match pattern.filter(|&k| k < self.lights.len()) {
+            Some(k) => (&self.lights[k], k),
+            None => {
+                dark = PatternLight::dark();
+                (&dark, usize::MAX >> 1)
+            }
+        };
+        let key = render::noise_key(self.params.seed, scan, camera, k);
+        render::render_frame(
+            &self.casts[camera],
+            light,
+            self.schedule.orientation,
+            r,
+            key,
+            sequence,
+            sequence * r.frame_period_us,
+        )
+    }
+
+    pub fn pattern_count(&self) -> usize {
+        self.lights.len()
     }
 }
 

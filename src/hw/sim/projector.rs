@@ -33,6 +33,8 @@ pub struct DeviceState {
     pub running: bool,
     pub blanked: bool,
     pub led_on: bool,
+    /// The pattern on the DMD (None while blank): what the simulated cameras see.
+    pub shown: Option<u8>,
 }
 
 /// The device thread; stops when dropped or when the host closes its end.
@@ -97,6 +99,11 @@ impl SimProjectorDevice {
             stop,
             thread: Some(thread),
         }
+    }
+
+    /// The live state, shared with simulated cameras (they render what it shows).
+    pub fn shared(&self) -> Arc<Mutex<DeviceState>> {
+        self.state.clone()
     }
 
     pub fn state(&self) -> DeviceState {
@@ -197,13 +204,18 @@ fn handle(
             s.running = false;
             true
         }
-        Op::ShowPattern => {
-            s.blanked = false;
-            true
-        }
+        Op::ShowPattern => match p.first() {
+            Some(&k) if k < s.patterns.max(1) || s.patterns == 0 => {
+                s.blanked = false;
+                s.shown = Some(k);
+                true
+            }
+            _ => false,
+        },
         Op::Blank => {
             s.blanked = true;
             s.running = false;
+            s.shown = None;
             true
         }
         Op::Led => match p.get(2) {

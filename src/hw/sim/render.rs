@@ -242,6 +242,14 @@ impl PatternLight {
         PatternLight { start, table }
     }
 
+    /// No light at all (a blanked projector).
+    pub fn dark() -> PatternLight {
+        PatternLight {
+            start: 0.0,
+            table: Vec::new(),
+        }
+    }
+
     #[inline]
     pub fn at(&self, c: f32) -> f32 {
         let x = (c as f64 - self.start) * LIGHT_SUBSTEPS;
