@@ -445,6 +445,13 @@ impl SimScanner {
     /// mirrored truth, which a correct print must not match).
     /// Captures, decodes and unwraps scan number `n`.
     pub fn scan(&self, cfg: &Config, n: u64) -> Result<(FrameSet, ScanResult, UnwrapOut, Report)> {
+        let (fs, result) = self.capture_and_decode(cfg, n)?;
+        let (result, out, report) = self.unwrap_and_report(cfg, &fs, result)?;
+        Ok((fs, result, out, report))
+    }
+
+    /// The first half of a scan: capture number `n` and decode it to a cloud.
+    pub fn capture_and_decode(&self, cfg: &Config, n: u64) -> Result<(FrameSet, ScanResult)> {
         let t0 = Instant::now();
         let fs = self.rig.capture(n);
         let capture_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -456,6 +463,16 @@ impl SimScanner {
                 wall_ms: capture_ms,
             },
         );
+        Ok((fs, result))
+    }
+
+    /// The second half: unwrap, render and measure against truth.
+    pub fn unwrap_and_report(
+        &self,
+        cfg: &Config,
+        fs: &FrameSet,
+        mut result: ScanResult,
+    ) -> Result<(ScanResult, UnwrapOut, Report)> {
         let out = unwrap_and_render(&result.cloud.points, &cfg.file.unwrap, &mut result.stages)?;
         let mut unwrap = unwrap_report(&out);
         let casts = &self.rig.casts;
@@ -468,7 +485,7 @@ impl SimScanner {
             |s, t| ridges.phase(s, t).0.cos(),
             &mut unwrap,
         );
-        let decode = Some(decode_report(&fs, &result, &sim_truth(&self.rig)));
+        let decode = Some(decode_report(fs, &result, &sim_truth(&self.rig)));
         let report = Report {
             rollscan_version: env!("CARGO_PKG_VERSION"),
             scan_id: new_scan_id(),
@@ -486,7 +503,7 @@ impl SimScanner {
             decode,
             unwrap: Some(unwrap),
         };
-        Ok((fs, result, out, report))
+        Ok((result, out, report))
     }
 }
 
@@ -497,6 +514,48 @@ pub fn scan(cfg: &Config, seed: Option<u64>, spool: Option<&Path>) -> Result<Pat
     log_decode(&report);
     let spool = spool.unwrap_or(&cfg.file.output.spool_dir);
     write_scan(spool, cfg, &result, Some(&out), &report)
+}
+
+/// `rollscan scan --count N`: N scans on the simulated rig through the two-stage pipeline
+/// (capture + decode of scan n+1 overlaps unwrap + write of scan n). A failed scan is logged and
+/// counted; the others proceed. Returns the scan folders written and the number that failed.
+pub fn scan_many(
+    cfg: &Config,
+    seed: Option<u64>,
+    spool: Option<&Path>,
+    count: u64,
+) -> Result<(Vec<PathBuf>, usize)> {
+    let scanner = std::sync::Arc::new(SimScanner::new(cfg, seed)?);
+    let cfg = std::sync::Arc::new(cfg.clone());
+    let spool = spool.unwrap_or(&cfg.file.output.spool_dir).to_path_buf();
+    let (s1, c1) = (scanner.clone(), cfg.clone());
+    let (s2, c2) = (scanner, cfg);
+    let outcomes = pipeline::staged(
+        0..count,
+        move |n| {
+            s1.capture_and_decode(&c1, n)
+                .map_err(|e| format!("scan {n}: {e:#}"))
+        },
+        move |(fs, result)| {
+            let (result, out, report) = s2
+                .unwrap_and_report(&c2, &fs, result)
+                .map_err(|e| format!("{e:#}"))?;
+            log_decode(&report);
+            write_scan(&spool, &c2, &result, Some(&out), &report).map_err(|e| format!("{e:#}"))
+        },
+        1,
+    );
+    let (mut dirs, mut failed) = (Vec::new(), 0);
+    for o in outcomes {
+        match o {
+            Ok(d) => dirs.push(d),
+            Err(e) => {
+                tracing::error!("{e}");
+                failed += 1;
+            }
+        }
+    }
+    Ok((dirs, failed))
 }
 
 /// `rollscan unwrap`: unwraps a PLY cloud into a folder with print.png and report.json.

@@ -38,6 +38,10 @@ enum Mode {
         /// Spool folder (overrides output.spool_dir).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Number of scans (successive captures of the rig, with fresh sensor noise), run through
+        /// the two-stage pipeline.
+        #[arg(long, default_value_t = 1)]
+        count: u64,
     },
     /// Record one capture of the simulated rig, with ground truth, as a frame set folder.
     Simulate {
@@ -99,9 +103,20 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<ExitCode> {
     let cfg = rollscan::config::Config::load(cli.config.as_deref())?;
     match cli.mode {
-        Mode::Scan { seed, out } => {
-            let dir = rollscan::app::scan(&cfg, seed, out.as_deref())?;
-            println!("{}", dir.display());
+        Mode::Scan { seed, out, count } => {
+            if count == 1 {
+                let dir = rollscan::app::scan(&cfg, seed, out.as_deref())?;
+                println!("{}", dir.display());
+            } else {
+                let (dirs, failed) = rollscan::app::scan_many(&cfg, seed, out.as_deref(), count)?;
+                for d in &dirs {
+                    println!("{}", d.display());
+                }
+                if failed > 0 {
+                    tracing::error!("{failed} of {count} scans failed");
+                    return Ok(ExitCode::FAILURE);
+                }
+            }
         }
         Mode::Simulate { out, seed } => {
             let dir = rollscan::app::simulate(&cfg, seed, &out)?;

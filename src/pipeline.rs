@@ -181,3 +181,121 @@ pub fn process(
         stages,
     })
 }
+
+/// Runs jobs through two stages on their own threads, joined by bounded channels (capacity
+/// `capacity`), so job n+1's first stage overlaps job n's second; results come back in job order.
+/// A stage's error travels down the channel as data: a failed job is reported and the next one
+/// proceeds. Backpressure: the first stage blocks when `capacity` results wait for the second.
+/// The consumer takes an iterator, which ends when every job is done (the channels close).
+pub fn staged<J, A, B, FA, FB, I>(
+    jobs: I,
+    first: FA,
+    second: FB,
+    capacity: usize,
+) -> impl Iterator<Item = Result<B, String>>
+where
+    I: IntoIterator<Item = J> + Send + 'static,
+    J: Send + 'static,
+    A: Send + 'static,
+    B: Send + 'static,
+    FA: Fn(J) -> Result<A, String> + Send + 'static,
+    FB: Fn(A) -> Result<B, String> + Send + 'static,
+{
+    let (tx_a, rx_a) = crossbeam_channel::bounded::<Result<A, String>>(capacity);
+    let (tx_b, rx_b) = crossbeam_channel::bounded::<Result<B, String>>(capacity);
+    std::thread::spawn(move || {
+        for j in jobs {
+            if tx_a.send(first(j)).is_err() {
+                return; // the consumer went away
+            }
+        }
+    });
+    std::thread::spawn(move || {
+        for a in rx_a {
+            if tx_b.send(a.and_then(&second)).is_err() {
+                return;
+            }
+        }
+    });
+    rx_b.into_iter()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crossbeam_channel::bounded;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::time::Duration;
+
+    #[test]
+    fn a_failed_job_is_reported_and_the_next_proceeds_in_order() {
+        let out: Vec<Result<u32, String>> = staged(
+            0..6u32,
+            |j| {
+                if j == 3 {
+                    Err(format!("scan {j}: camera timeout"))
+                } else {
+                    Ok(j * 10)
+                }
+            },
+            |a| Ok(a + 1),
+            1,
+        )
+        .collect();
+        assert_eq!(
+            out,
+            vec![
+                Ok(1),
+                Ok(11),
+                Ok(21),
+                Err("scan 3: camera timeout".into()),
+                Ok(41),
+                Ok(51)
+            ]
+        );
+    }
+
+    /// Job 1's first stage runs while job 0 is still in the second stage (the second stage of job
+    /// 0 waits to hear that job 1 has started; without overlap it would wait forever), and the
+    /// first stage never runs more than capacity + 2 jobs ahead.
+    #[test]
+    fn stages_overlap_with_bounded_lead() {
+        let (started_tx, started_rx) = bounded::<u32>(16);
+        let started = Arc::new(AtomicUsize::new(0));
+        let finished = Arc::new(AtomicUsize::new(0));
+        let max_lead = Arc::new(AtomicUsize::new(0));
+        let (s1, f1, m1) = (started.clone(), finished.clone(), max_lead.clone());
+        let out: Vec<Result<u32, String>> = staged(
+            0..8u32,
+            move |j| {
+                let s = s1.fetch_add(1, Ordering::SeqCst) + 1;
+                m1.fetch_max(s - f1.load(Ordering::SeqCst), Ordering::SeqCst);
+                let _ = started_tx.send(j);
+                Ok(j)
+            },
+            move |a| {
+                if a == 0 {
+                    // Wait for job 1 to start its first stage.
+                    loop {
+                        match started_rx.recv_timeout(Duration::from_secs(10)) {
+                            Ok(1) => break,
+                            Ok(_) => continue,
+                            Err(_) => return Err("no overlap: job 1 never started".into()),
+                        }
+                    }
+                }
+                finished.fetch_add(1, Ordering::SeqCst);
+                Ok(a)
+            },
+            1,
+        )
+        .collect();
+        assert!(out.iter().all(|r| r.is_ok()), "{out:?}");
+        assert!(
+            max_lead.load(Ordering::SeqCst) <= 1 + 2 + 1,
+            "lead {}",
+            max_lead.load(Ordering::SeqCst)
+        );
+    }
+}

@@ -495,3 +495,39 @@ fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
         );
     }
 }
+
+/// `scan --count 3` runs three captures through the two-stage pipeline: three complete scan
+/// folders, each a different capture (fresh sensor noise), all measured against truth.
+#[test]
+fn several_scans_run_through_the_pipeline() {
+    let t = TempDir::new("many");
+    let spool = t.path().join("spool");
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "scan",
+        "--count",
+        "3",
+        "--out",
+        spool.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let mut dirs = entries(&spool);
+    dirs.sort();
+    assert_eq!(dirs.len(), 3, "{dirs:?}");
+    let clouds: Vec<Vec<u8>> = dirs
+        .iter()
+        .map(|d| std::fs::read(spool.join(d).join("cloud.ply")).unwrap())
+        .collect();
+    assert!(
+        clouds[0] != clouds[1] && clouds[1] != clouds[2],
+        "captures repeat"
+    );
+    for d in &dirs {
+        let r: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(spool.join(d).join("report.json")).unwrap())
+                .unwrap();
+        assert_eq!(r["decode"]["all"]["fringe_order_errors"], 0, "{d}: {r}");
+        assert!(r["unwrap"]["print_ncc"].as_f64().unwrap() > 0.5, "{d}: {r}");
+    }
+}
