@@ -193,7 +193,7 @@ fn unwrap_report(out: &UnwrapOut) -> UnwrapReport {
 
 #[derive(Serialize)]
 pub struct Source {
-    /// "simulated" (a live capture on the simulated rig) or "replay".
+    /// "simulated" (a live capture on the simulated rig), "replay" or "cloud" (`rollscan unwrap`).
     pub kind: &'static str,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub frameset: Option<PathBuf>,
