@@ -110,18 +110,23 @@ mod tests {
     use serialport::{SerialPort, TTYPort};
     use std::sync::Arc;
 
+    /// The small simulated rig and a pseudo-terminal pair (host end with a short read timeout).
+    fn small_rig_and_pty() -> (Arc<SimRig>, TTYPort, TTYPort) {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/small-rig.toml");
+        let cfg = crate::config::Config::load(Some(&path)).unwrap();
+        let rig = Arc::new(SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap());
+        let (mut host, dev_port) = TTYPort::pair().unwrap();
+        host.set_timeout(Duration::from_millis(5)).unwrap();
+        (rig, host, dev_port)
+    }
+
     /// Hardware in the loop: the real driver over a real pseudo-terminal steps the simulated
     /// projector, the simulated cameras render what it shows, and the capture equals the
     /// simulator's direct one bit for bit; the projector ends blanked.
     #[test]
     fn stepped_capture_over_a_pty_equals_the_direct_capture() {
-        let cfg = crate::config::Config::load(Some(
-            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/small-rig.toml"),
-        ))
-        .unwrap();
-        let rig = Arc::new(SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap());
-        let (mut host, dev_port) = TTYPort::pair().unwrap();
-        host.set_timeout(Duration::from_millis(5)).unwrap();
+        let (rig, host, dev_port) = small_rig_and_pty();
         let device = SimProjectorDevice::spawn(dev_port, Faults::default());
         let (mut link, _) =
             ProjectorLink::open(host, "pty", Duration::from_millis(300), 2).unwrap();
@@ -167,13 +172,7 @@ mod tests {
 
     #[test]
     fn a_projector_error_fails_the_capture_and_still_blanks() {
-        let cfg = crate::config::Config::load(Some(
-            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/small-rig.toml"),
-        ))
-        .unwrap();
-        let rig = Arc::new(SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap());
-        let (mut host, dev_port) = TTYPort::pair().unwrap();
-        host.set_timeout(Duration::from_millis(5)).unwrap();
+        let (rig, host, dev_port) = small_rig_and_pty();
         let device = SimProjectorDevice::spawn(
             dev_port,
             Faults {

@@ -10,10 +10,21 @@ use rollscan::config::Config;
 use rollscan::hw::sim::SimRig;
 use rollscan::pipeline::{Prepared, process};
 
-#[test]
-fn unwraps_meet_their_targets_and_keep_handedness() {
+/// The default rig, its finger and its scan merged at stride 2 (~180,000 points).
+fn scanned_finger() -> (Config, SimRig, rollscan::types::PointCloud) {
     let cfg = Config::load(None).unwrap();
     let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
+    let fs = rig.capture(0);
+    let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
+    let mut params = cfg.process_params();
+    params.merge.stride = 2;
+    let cloud = process(&fs, &prepared, &params).unwrap().cloud;
+    (cfg, rig, cloud)
+}
+
+#[test]
+fn unwraps_meet_their_targets_and_keep_handedness() {
+    let (cfg, rig, cloud) = scanned_finger();
     let grid = rig.grid();
     assert_eq!(grid.len(), 47 * 47, "the whole grid lies on the finger");
     let truth = rig.geodesic_truth(&grid, 8);
@@ -23,11 +34,6 @@ fn unwraps_meet_their_targets_and_keep_handedness() {
         "truth geodesics off by {}",
         truth.self_check_error
     );
-    let fs = rig.capture(0);
-    let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
-    let mut params = cfg.process_params();
-    params.merge.stride = 2;
-    let cloud = process(&fs, &prepared, &params).unwrap().cloud;
     let pos3d: Vec<[f64; 3]> = grid.iter().map(|g| g.base_mm).collect();
     let print_area = &cfg.file.sim.print;
     let mut all = Vec::new();
@@ -110,13 +116,7 @@ fn unwraps_meet_their_targets_and_keep_handedness() {
 /// same place (the spiral minutiae make the local period vary: 0.37–0.47 mm across the pad).
 #[test]
 fn print_ridge_period_matches_the_truth_print() {
-    let cfg = Config::load(None).unwrap();
-    let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
-    let fs = rig.capture(0);
-    let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
-    let mut params = cfg.process_params();
-    params.merge.stride = 2;
-    let cloud = process(&fs, &prepared, &params).unwrap().cloud;
+    let (_, rig, cloud) = scanned_finger();
     let un = unwrap_cloud(&cloud.points, &UnwrapParams::default()).unwrap();
     let print = render_print(&cloud.points, &un, 500.0).unwrap();
     let tp = rig.truth_print();
@@ -152,13 +152,7 @@ fn print_ridge_period_matches_the_truth_print() {
 fn finger_normals_point_outward_and_refinement_beats_plain_mds() {
     use rollscan::algo::knn::{KnnParams, find_neighbours};
     use rollscan::algo::normals::{NormalParams, estimate_normals};
-    let cfg = Config::load(None).unwrap();
-    let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
-    let fs = rig.capture(0);
-    let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
-    let mut params = cfg.process_params();
-    params.merge.stride = 2;
-    let cloud = process(&fs, &prepared, &params).unwrap().cloud;
+    let (cfg, rig, cloud) = scanned_finger();
     let nb = find_neighbours(&cloud.points, &KnnParams::default()).unwrap();
     let normals = estimate_normals(&cloud.points, &nb, &NormalParams::default()).unwrap();
     // Against the true base normal under each point. Inside the print area none may point
