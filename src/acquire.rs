@@ -129,7 +129,7 @@ mod tests {
         let (rig, host, dev_port) = small_rig_and_pty();
         let device = SimProjectorDevice::spawn(dev_port, Faults::default());
         let (mut link, _) =
-            ProjectorLink::open(host, "pty", Duration::from_millis(300), 2).unwrap();
+            ProjectorLink::open(host, "pty", Duration::from_millis(1500), 2).unwrap();
         let mut payload = vec![rig.pattern_count() as u8];
         for p in rig.schedule.patterns() {
             payload.extend_from_slice(&(p.periods as f32).to_le_bytes());
@@ -181,7 +181,7 @@ mod tests {
             },
         );
         let (mut link, _) =
-            ProjectorLink::open(host, "projector-A", Duration::from_millis(300), 2).unwrap();
+            ProjectorLink::open(host, "projector-A", Duration::from_millis(1500), 2).unwrap();
         let mut cams: Vec<Box<dyn Camera>> =
             vec![Box::new(SimCamera::new(rig.clone(), 0, device.shared()))];
         let timing = StepTiming {

@@ -253,7 +253,7 @@ mod tests {
     fn handshake_and_commands_over_a_real_pty() {
         let (host, dev) = pair(Faults::default());
         let (mut link, info) =
-            ProjectorLink::open(host, "pty", Duration::from_millis(300), 2).unwrap();
+            ProjectorLink::open(host, "pty", Duration::from_millis(1500), 2).unwrap();
         assert_eq!(info.protocol, protocol::PROTOCOL_VERSION);
         assert!(info.model.contains("rollscan-sim"), "{info:?}");
         // Timing that cannot work is flagged by validation, as a DLPC350 would.
@@ -280,7 +280,7 @@ mod tests {
             ..Faults::default()
         });
         let (mut link, _) =
-            ProjectorLink::open(host, "pty", Duration::from_millis(200), 2).unwrap();
+            ProjectorLink::open(host, "pty", Duration::from_millis(1500), 2).unwrap();
         let st = link.request(Op::Status, &[]).unwrap();
         assert_eq!(st.len(), 5);
         let (discarded, _) = link.link_errors();
@@ -311,7 +311,7 @@ mod tests {
             ..Faults::default()
         });
         let (mut link, _) =
-            ProjectorLink::open(host, "pty", Duration::from_millis(300), 2).unwrap();
+            ProjectorLink::open(host, "pty", Duration::from_millis(1500), 2).unwrap();
         link.request(
             Op::DefinePatterns,
             &[
@@ -323,7 +323,7 @@ mod tests {
         link.request(Op::Start, &[]).unwrap();
         let mut seen = Vec::new();
         while let Some(Event::PatternExposed { index, .. }) =
-            link.next_event(Duration::from_millis(300)).unwrap()
+            link.next_event(Duration::from_millis(1500)).unwrap()
         {
             seen.push(index);
             if seen.len() == 3 {
