@@ -110,6 +110,11 @@ mod tests {
     use serialport::{SerialPort, TTYPort};
     use std::sync::Arc;
 
+    const TIMING: StepTiming = StepTiming {
+        settle: Duration::from_millis(1),
+        frame_timeout: Duration::from_millis(100),
+    };
+
     /// The small simulated rig and a pseudo-terminal pair (host end with a short read timeout).
     fn small_rig_and_pty() -> (Arc<SimRig>, TTYPort, TTYPort) {
         let path =
@@ -140,16 +145,12 @@ mod tests {
         let mut cams: Vec<Box<dyn Camera>> = (0..rig.casts.len())
             .map(|i| Box::new(SimCamera::new(rig.clone(), i, device.shared())) as Box<dyn Camera>)
             .collect();
-        let timing = StepTiming {
-            settle: Duration::from_millis(1),
-            frame_timeout: Duration::from_millis(100),
-        };
         let fs = acquire_stepped(
             &mut link,
             &mut cams,
             &rig.schedule,
             &rig.calibration,
-            &timing,
+            &TIMING,
         )
         .unwrap();
         assert!(
@@ -164,7 +165,7 @@ mod tests {
             &mut cams,
             &rig.schedule,
             &rig.calibration,
-            &timing,
+            &TIMING,
         )
         .unwrap();
         assert!(fs1 == rig.capture(1));
@@ -184,16 +185,12 @@ mod tests {
             ProjectorLink::open(host, "projector-A", Duration::from_millis(1500), 2).unwrap();
         let mut cams: Vec<Box<dyn Camera>> =
             vec![Box::new(SimCamera::new(rig.clone(), 0, device.shared()))];
-        let timing = StepTiming {
-            settle: Duration::from_millis(1),
-            frame_timeout: Duration::from_millis(100),
-        };
         let e = acquire_stepped(
             &mut link,
             &mut cams,
             &rig.schedule,
             &rig.calibration,
-            &timing,
+            &TIMING,
         )
         .unwrap_err();
         assert!(

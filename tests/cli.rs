@@ -366,6 +366,15 @@ fn bad_config_names_the_file_and_key() {
     assert!(entries(&spool).is_empty());
 }
 
+/// A binary PLY of bare points.
+fn binary_ply(points: Vec<[f32; 3]>) -> Vec<u8> {
+    let c = rollscan::types::PointCloud {
+        points,
+        ..Default::default()
+    };
+    rollscan::ply::ply_bytes(&c, rollscan::ply::PlyEncoding::Binary)
+}
+
 /// `rollscan unwrap` takes any PLY cloud (here a scan's own, in ASCII), and refuses bad ones
 /// with a message naming the file, writing nothing.
 #[test]
@@ -438,11 +447,7 @@ fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
                 let pts = (0..5000)
                     .map(|i| [(i % 70) as f32 * 0.1, (i / 70) as f32 * 0.1, 1.0])
                     .collect();
-                let c = rollscan::types::PointCloud {
-                    points: pts,
-                    ..Default::default()
-                };
-                rollscan::ply::ply_bytes(&c, rollscan::ply::PlyEncoding::Binary)
+                binary_ply(pts)
             },
             "plane",
         ),
@@ -452,11 +457,7 @@ fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
                 let pts = (0..5000)
                     .map(|i| [i as f32 * 0.1, 0.5 * i as f32, 1.0])
                     .collect();
-                let c = rollscan::types::PointCloud {
-                    points: pts,
-                    ..Default::default()
-                };
-                rollscan::ply::ply_bytes(&c, rollscan::ply::PlyEncoding::Binary)
+                binary_ply(pts)
             },
             "line",
         ),

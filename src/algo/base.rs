@@ -158,6 +158,16 @@ pub struct CylGrid {
 }
 
 impl CylGrid {
+    /// Every cell as its four corner vertex indices: (i, j), (i+1, j), (i, j+1), (i+1, j+1).
+    pub fn cells(&self) -> impl Iterator<Item = [usize; 4]> + '_ {
+        (0..self.nv.saturating_sub(1)).flat_map(move |j| {
+            (0..self.nu.saturating_sub(1)).map(move |i| {
+                let k = j * self.nu + i;
+                [k, k + 1, k + self.nu, k + self.nu + 1]
+            })
+        })
+    }
+
     /// Continuous grid coordinates of (θ, y).
     pub fn cell(&self, theta: f64, y: f64) -> (f64, f64) {
         ((theta - self.theta0) / self.dtheta, (y - self.y0) / self.dy)

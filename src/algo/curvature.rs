@@ -140,20 +140,8 @@ mod tests {
     #[test]
     fn sphere_has_mean_curvature_one_over_r() {
         for r in [2.0, 8.0] {
-            let ga = std::f64::consts::PI * (3.0 - 5f64.sqrt());
             let n = 6000;
-            let pts: Vec<[f32; 3]> = (0..n)
-                .map(|i| {
-                    let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
-                    let rho = (1.0 - z * z).sqrt();
-                    let a = ga * i as f64;
-                    [
-                        (r * rho * a.cos()) as f32,
-                        (r * rho * a.sin()) as f32,
-                        (r * z) as f32,
-                    ]
-                })
-                .collect();
+            let pts = crate::algo::test_shapes::fibonacci_sphere(n, r);
             let c = curvatures(&pts, 12);
             let mean_h = c.iter().map(|c| c.mean() as f64).sum::<f64>() / n as f64;
             assert!(

@@ -16,3 +16,24 @@ pub mod normals;
 pub mod phase;
 pub mod triangulate;
 pub mod unwrap;
+
+/// Analytic test shapes shared by the algorithms' unit tests.
+#[cfg(test)]
+pub(crate) mod test_shapes {
+    /// `n` points on a sphere of radius `r` (Fibonacci lattice: near-uniform, deterministic).
+    pub fn fibonacci_sphere(n: usize, r: f64) -> Vec<[f32; 3]> {
+        let ga = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        (0..n)
+            .map(|i| {
+                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let rho = (1.0 - z * z).sqrt();
+                let a = ga * i as f64;
+                [
+                    (r * rho * a.cos()) as f32,
+                    (r * rho * a.sin()) as f32,
+                    (r * z) as f32,
+                ]
+            })
+            .collect()
+    }
+}

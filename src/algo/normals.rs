@@ -249,23 +249,6 @@ mod tests {
     use super::*;
     use crate::algo::knn::{KnnParams, find_neighbours};
 
-    /// Seeded points on a sphere of radius r (Fibonacci lattice, slightly jittered).
-    pub fn sphere(n: usize, r: f64) -> Vec<[f32; 3]> {
-        let ga = std::f64::consts::PI * (3.0 - 5f64.sqrt());
-        (0..n)
-            .map(|i| {
-                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
-                let rho = (1.0 - z * z).sqrt();
-                let a = ga * i as f64;
-                [
-                    (r * rho * a.cos()) as f32,
-                    (r * rho * a.sin()) as f32,
-                    (r * z) as f32,
-                ]
-            })
-            .collect()
-    }
-
     #[test]
     fn plane_gives_a_constant_normal() {
         // A tilted planar patch inside a 3D cloud (a box face), the rest of the box far away.
@@ -299,7 +282,7 @@ mod tests {
 
     #[test]
     fn sphere_normals_are_unit_radial_and_outward() {
-        let pts = sphere(4000, 8.0);
+        let pts = crate::algo::test_shapes::fibonacci_sphere(4000, 8.0);
         let nb = find_neighbours(&pts, &KnnParams::default()).unwrap();
         let n = estimate_normals(&pts, &nb, &NormalParams::default()).unwrap();
         for (p, ni) in pts.iter().zip(&n) {

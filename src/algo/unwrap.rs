@@ -304,34 +304,26 @@ pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Pri
     );
     let mut raw = vec![f64::NAN; width * height];
     // Rasterise each base cell's two triangles, interpolating (θ, y).
-    for j in 0..g.nv - 1 {
-        for i in 0..g.nu - 1 {
-            let ids = [
-                j * g.nu + i,
-                j * g.nu + i + 1,
-                (j + 1) * g.nu + i,
-                (j + 1) * g.nu + i + 1,
-            ];
-            if ids.iter().any(|&v| !un.vertex_uw[v][0].is_finite()) {
-                continue;
-            }
-            let corner = |v: usize| {
-                let (a, b) = (v % g.nu, v / g.nu);
-                (
-                    Vector2::new((un.vertex_uw[v][0] - u0) * k, (un.vertex_uw[v][1] - w0) * k),
-                    Vector2::new(a as f64, b as f64),
-                )
-            };
-            let c = ids.map(corner);
-            for tri in [[c[0], c[1], c[3]], [c[0], c[3], c[2]]] {
-                raster_triangle(&tri, width, height, |px, py, grid_uv| {
-                    let th = g.theta0 + grid_uv.x * g.dtheta;
-                    let y = g.y0 + grid_uv.y * g.dy;
-                    let fi = (th - g.theta0) / fdt;
-                    let fj = (y - g.y0) / cell;
-                    raw[py * width + px] = bilinear(&hmap, fnu, fnv, (fi, fj));
-                });
-            }
+    for ids in g.cells() {
+        if ids.iter().any(|&v| !un.vertex_uw[v][0].is_finite()) {
+            continue;
+        }
+        let corner = |v: usize| {
+            let (a, b) = (v % g.nu, v / g.nu);
+            (
+                Vector2::new((un.vertex_uw[v][0] - u0) * k, (un.vertex_uw[v][1] - w0) * k),
+                Vector2::new(a as f64, b as f64),
+            )
+        };
+        let c = ids.map(corner);
+        for tri in [[c[0], c[1], c[3]], [c[0], c[3], c[2]]] {
+            raster_triangle(&tri, width, height, |px, py, grid_uv| {
+                let th = g.theta0 + grid_uv.x * g.dtheta;
+                let y = g.y0 + grid_uv.y * g.dy;
+                let fi = (th - g.theta0) / fdt;
+                let fj = (y - g.y0) / cell;
+                raw[py * width + px] = bilinear(&hmap, fnu, fnv, (fi, fj));
+            });
         }
     }
     // Local contrast normalisation over σ ≈ 0.5 mm.
@@ -493,42 +485,34 @@ pub fn render_stretch(un: &Unwrapped, print: &Print) -> StretchMap {
     let mut value = vec![f64::NAN; pw * ph];
     let verts = &un.base.mesh.verts;
     let mut stretches = Vec::new();
-    for j in 0..g.nv - 1 {
-        for i in 0..g.nu - 1 {
-            let ids = [
-                j * g.nu + i,
-                j * g.nu + i + 1,
-                (j + 1) * g.nu + i,
-                (j + 1) * g.nu + i + 1,
-            ];
-            if ids
-                .iter()
-                .any(|&v| !un.vertex_uw[v][0].is_finite() || !verts[v][0].is_finite())
-            {
+    for ids in g.cells() {
+        if ids
+            .iter()
+            .any(|&v| !un.vertex_uw[v][0].is_finite() || !verts[v][0].is_finite())
+        {
+            continue;
+        }
+        for t in [[ids[0], ids[1], ids[3]], [ids[0], ids[3], ids[2]]] {
+            let p3 = t.map(|v| Vector3::from(verts[v]));
+            let a3 = 0.5 * (p3[1] - p3[0]).cross(&(p3[2] - p3[0])).norm();
+            let q = t.map(|v| {
+                Vector2::new(
+                    (un.vertex_uw[v][0] - print.origin_mm[0]) * k,
+                    (un.vertex_uw[v][1] - print.origin_mm[1]) * k,
+                )
+            });
+            let a2 = 0.5 * (q[1] - q[0]).perp(&(q[2] - q[0])).abs() / (k * k);
+            if a3 <= 0.0 {
                 continue;
             }
-            for t in [[ids[0], ids[1], ids[3]], [ids[0], ids[3], ids[2]]] {
-                let p3 = t.map(|v| Vector3::from(verts[v]));
-                let a3 = 0.5 * (p3[1] - p3[0]).cross(&(p3[2] - p3[0])).norm();
-                let q = t.map(|v| {
-                    Vector2::new(
-                        (un.vertex_uw[v][0] - print.origin_mm[0]) * k,
-                        (un.vertex_uw[v][1] - print.origin_mm[1]) * k,
-                    )
-                });
-                let a2 = 0.5 * (q[1] - q[0]).perp(&(q[2] - q[0])).abs() / (k * k);
-                if a3 <= 0.0 {
-                    continue;
-                }
-                let s = (a2 / a3).sqrt();
-                stretches.push((s - 1.0).abs());
-                let tri = [
-                    (q[0], Vector2::zeros()),
-                    (q[1], Vector2::zeros()),
-                    (q[2], Vector2::zeros()),
-                ];
-                raster_triangle(&tri, pw, ph, |x, y, _| value[y * pw + x] = s);
-            }
+            let s = (a2 / a3).sqrt();
+            stretches.push((s - 1.0).abs());
+            let tri = [
+                (q[0], Vector2::zeros()),
+                (q[1], Vector2::zeros()),
+                (q[2], Vector2::zeros()),
+            ];
+            raster_triangle(&tri, pw, ph, |x, y, _| value[y * pw + x] = s);
         }
     }
     stretches.sort_by(|a, b| a.total_cmp(b));
