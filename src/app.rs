@@ -339,10 +339,16 @@ pub fn write_scan(
     result: &ScanResult,
     unwrapped: Option<&UnwrapOut>,
     report: &Report,
+    frames: Option<&FrameSet>,
 ) -> Result<PathBuf> {
     let target = spool.join(&report.scan_id);
     let stage = StagingDir::new(&target)
         .with_context(|| format!("cannot create a scan folder in {}", spool.display()))?;
+    if let Some(fs) = frames {
+        // Inside the staged folder, so the recording appears with the scan or not at all.
+        replay::write_frameset(&stage.path().join("frames"), fs, None)
+            .context("recording the frame set")?;
+    }
     let ply = crate::ply::ply_bytes(&result.cloud, cfg.file.output.ply);
     stage
         .write("cloud.ply", &ply)
@@ -420,7 +426,7 @@ pub fn unwrap_metrics(
 
 /// Everything a scan job needs once: the config's rig, built and prepared.
 pub struct SimScanner {
-    pub rig: SimRig,
+    pub rig: std::sync::Arc<SimRig>,
     pub prepared: Prepared,
     /// Truth for the unwrap metrics (grid, its geodesics, minutiae pairs).
     pub truth: UnwrapTruth,
@@ -434,7 +440,7 @@ impl SimScanner {
         let prepared = Prepared::new(&rig.calibration, rig.schedule.orientation);
         let truth = rig.unwrap_truth();
         Ok(SimScanner {
-            rig,
+            rig: std::sync::Arc::new(rig),
             prepared,
             truth,
             setup_ms: t0.elapsed().as_secs_f64() * 1e3,
@@ -513,7 +519,7 @@ pub fn scan(cfg: &Config, seed: Option<u64>, spool: Option<&Path>) -> Result<Pat
     let (_, result, out, report) = scanner.scan(cfg, 0)?;
     log_decode(&report);
     let spool = spool.unwrap_or(&cfg.file.output.spool_dir);
-    write_scan(spool, cfg, &result, Some(&out), &report)
+    write_scan(spool, cfg, &result, Some(&out), &report, None)
 }
 
 /// `rollscan scan --count N`: N scans on the simulated rig through the two-stage pipeline
@@ -541,7 +547,8 @@ pub fn scan_many(
                 .unwrap_and_report(&c2, &fs, result)
                 .map_err(|e| format!("{e:#}"))?;
             log_decode(&report);
-            write_scan(&spool, &c2, &result, Some(&out), &report).map_err(|e| format!("{e:#}"))
+            write_scan(&spool, &c2, &result, Some(&out), &report, None)
+                .map_err(|e| format!("{e:#}"))
         },
         1,
     );
@@ -695,7 +702,7 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path) -> Result<PathBuf> {
         );
     }
     log_decode(&report);
-    write_scan(spool, cfg, &result, Some(&out), &report)
+    write_scan(spool, cfg, &result, Some(&out), &report, None)
 }
 
 fn log_decode(report: &Report) {
@@ -718,6 +725,70 @@ fn log_decode(report: &Report) {
             a.ridge_amplitude_ratio
         );
     }
+}
+
+/// How the daemon processes captures: the prepared calibration and, on the simulated rig, the
+/// truth its scans are measured against.
+pub enum Processor {
+    Sim(std::sync::Arc<SimScanner>),
+    Hardware(Box<Prepared>),
+}
+
+/// Decodes, unwraps and writes one capture into a scan folder in `spool` (with its frame set
+/// under frames/ when `record`); returns the folder.
+pub fn process_capture(
+    cfg: &Config,
+    processor: &Processor,
+    fs: &FrameSet,
+    capture_ms: f64,
+    spool: &Path,
+    record: bool,
+) -> Result<PathBuf> {
+    let capture = StageTime {
+        stage: "capture".into(),
+        wall_ms: capture_ms,
+    };
+    let prepared = match processor {
+        Processor::Sim(s) => &s.prepared,
+        Processor::Hardware(p) => p,
+    };
+    let mut result =
+        pipeline::process(fs, prepared, &cfg.process_params()).context("decoding failed")?;
+    result.stages.insert(0, capture);
+    let (result, out, report) = match processor {
+        Processor::Sim(s) => s.unwrap_and_report(cfg, fs, result)?,
+        Processor::Hardware(_) => {
+            let out = unwrap_and_render(&result.cloud.points, &cfg.file.unwrap, &mut result.stages)
+                .context("unwrapping failed")?;
+            let report = Report {
+                rollscan_version: env!("CARGO_PKG_VERSION"),
+                scan_id: new_scan_id(),
+                source: Source {
+                    kind: "hardware",
+                    frameset: None,
+                    seed: None,
+                },
+                stages: result.stages.clone(),
+                cameras: camera_reports(&result),
+                cloud: CloudReport {
+                    file: "cloud.ply",
+                    points: result.cloud.len(),
+                },
+                decode: None,
+                unwrap: Some(unwrap_report(&out)),
+            };
+            (result, out, report)
+        }
+    };
+    log_decode(&report);
+    write_scan(
+        spool,
+        cfg,
+        &result,
+        Some(&out),
+        &report,
+        record.then_some(fs),
+    )
 }
 
 #[cfg(test)]

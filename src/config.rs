@@ -16,13 +16,94 @@ use std::path::{Path, PathBuf};
 /// The built-in configuration: the simulated rig.
 pub const BUILTIN_SIM: &str = include_str!("../config/sim.toml");
 
-/// Which rig `scan` drives.
+/// Which rig `scan` and `daemon` drive.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum RigKind {
     /// The simulated projector and cameras of `[sim]`.
     #[default]
     Sim,
+    /// The serial projector of `[projector]` and the V4L2 cameras of `[[cameras]]`, calibrated
+    /// by the file `calibration`.
+    Hardware,
+}
+
+/// `[projector]`: the serial link.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProjectorParams {
+    /// Serial device (hardware rig; the simulated rig makes its own pseudo-terminal).
+    pub device: PathBuf,
+    pub baud: u32,
+    /// Longest wait for each reply, ms.
+    pub reply_timeout_ms: u64,
+    /// Extra attempts of an idempotent command whose reply was lost.
+    pub retries: u32,
+}
+
+impl Default for ProjectorParams {
+    fn default() -> Self {
+        ProjectorParams {
+            device: PathBuf::from("/dev/ttyUSB0"),
+            baud: 115_200,
+            reply_timeout_ms: 200,
+            retries: 2,
+        }
+    }
+}
+
+/// One `[[cameras]]` entry: a V4L2 camera of the hardware rig.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraParams {
+    /// The camera's id in the calibration file.
+    pub id: String,
+    /// Device path, best a stable /dev/v4l/by-id/… link.
+    pub device: PathBuf,
+    #[serde(default = "default_format")]
+    pub format: crate::hw::v4l2::PixelFormat,
+    #[serde(default = "default_fps")]
+    pub fps: u32,
+    #[serde(default)]
+    pub exposure_us: Option<u32>,
+    #[serde(default)]
+    pub gain: Option<i64>,
+}
+
+fn default_format() -> crate::hw::v4l2::PixelFormat {
+    crate::hw::v4l2::PixelFormat::Grey
+}
+
+fn default_fps() -> u32 {
+    60
+}
+
+/// `[daemon]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DaemonParams {
+    /// The control socket (`rollscan ctl`), created mode 0660.
+    pub socket: PathBuf,
+    /// Scans that may wait for the scanner; a trigger beyond this is refused, not dropped.
+    pub queue: usize,
+    /// Scan when the projector's presence sensor reports a finger.
+    pub finger_trigger: bool,
+    /// Ignore further finger-present events this long after one triggered a scan, ms.
+    pub finger_holdoff_ms: u64,
+    /// Also write each scan's frame set (frames/ in the scan folder) for replay.
+    pub record_frames: bool,
+}
+
+impl Default for DaemonParams {
+    fn default() -> Self {
+        DaemonParams {
+            socket: PathBuf::from("/run/rollscan/control.sock"),
+            queue: 2,
+            finger_trigger: true,
+            finger_holdoff_ms: 2000,
+            record_frames: false,
+        }
+    }
 }
 
 /// `[output]`.
@@ -52,7 +133,14 @@ impl Default for OutputParams {
 #[serde(deny_unknown_fields, default)]
 pub struct FileConfig {
     pub rig: RigKind,
+    /// Hardware rig: the calibration file (TOML: `[projector]` and `[[cameras]]` device
+    /// entries, as a frame set's manifest.toml holds them).
+    pub calibration: PathBuf,
     pub output: OutputParams,
+    pub acquire: crate::acquire::AcquireParams,
+    pub projector: ProjectorParams,
+    pub cameras: Vec<CameraParams>,
+    pub daemon: DaemonParams,
     pub patterns: PatternSchedule,
     pub decode: DecodeParams,
     pub merge: MergeParams,
@@ -167,6 +255,65 @@ impl Config {
         }
         if u.flatten.landmarks < 3 {
             return Err(self.invalid("unwrap.flatten.landmarks", "at least 3"));
+        }
+        let a = &f.acquire;
+        if a.exposure_us == 0 || a.period_us == 0 {
+            return Err(self.invalid(
+                "acquire.exposure_us",
+                "exposure_us and period_us must be > 0",
+            ));
+        }
+        if a.exposure_us > a.period_us {
+            return Err(self.invalid(
+                "acquire.exposure_us",
+                format!(
+                    "{} µs is longer than acquire.period_us ({} µs)",
+                    a.exposure_us, a.period_us
+                ),
+            ));
+        }
+        if a.frame_timeout_ms == 0 || a.switch_timeout_ms == 0 {
+            return Err(self.invalid(
+                "acquire.frame_timeout_ms",
+                "frame_timeout_ms and switch_timeout_ms must be > 0",
+            ));
+        }
+        if a.retries > 10 {
+            return Err(self.invalid("acquire.retries", "at most 10"));
+        }
+        let p = &f.projector;
+        if p.baud == 0 || p.reply_timeout_ms == 0 {
+            return Err(self.invalid("projector.baud", "baud and reply_timeout_ms must be > 0"));
+        }
+        if p.retries > 10 {
+            return Err(self.invalid("projector.retries", "at most 10"));
+        }
+        let d = &f.daemon;
+        if d.queue == 0 {
+            return Err(self.invalid("daemon.queue", "at least 1"));
+        }
+        if d.socket.as_os_str().is_empty() {
+            return Err(self.invalid("daemon.socket", "must not be empty"));
+        }
+        if f.rig == RigKind::Hardware {
+            if f.calibration.as_os_str().is_empty() {
+                return Err(
+                    self.invalid("calibration", "the hardware rig needs a calibration file")
+                );
+            }
+            if f.cameras.is_empty() {
+                return Err(self.invalid("cameras", "the hardware rig needs at least one camera"));
+            }
+            let mut ids: Vec<&str> = f.cameras.iter().map(|c| c.id.as_str()).collect();
+            ids.sort();
+            if let Some(w) = ids.windows(2).find(|w| w[0] == w[1]) {
+                return Err(self.invalid("cameras", format!("duplicate camera id {:?}", w[0])));
+            }
+        }
+        for (i, c) in f.cameras.iter().enumerate() {
+            if c.fps == 0 {
+                return Err(self.invalid(&format!("cameras[{i}].fps"), "must be > 0"));
+            }
         }
         if f.output.spool_dir.as_os_str().is_empty() {
             return Err(self.invalid("output.spool_dir", "must not be empty"));

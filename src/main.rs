@@ -71,6 +71,21 @@ enum Mode {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Run the scanner service: scan on finger present or `rollscan ctl scan` until SIGTERM.
+    Daemon {
+        /// Control socket (overrides daemon.socket).
+        #[arg(long)]
+        socket: Option<PathBuf>,
+    },
+    /// Talk to a running daemon: status | scan | trigger | inject FAULT… | clear.
+    Ctl {
+        /// Control socket (overrides daemon.socket).
+        #[arg(long)]
+        socket: Option<PathBuf>,
+        /// The command and its arguments.
+        #[arg(required = true, trailing_var_arg = true, allow_hyphen_values = true)]
+        command: Vec<String>,
+    },
     /// Time decode and triangulation on the simulated rig and report peak memory.
     Bench {
         /// Repetitions of each timed run (the median is reported).
@@ -90,6 +105,7 @@ fn main() -> ExitCode {
         .with_max_level(level)
         .with_writer(std::io::stderr)
         .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match run(cli) {
         Ok(code) => code,
@@ -143,6 +159,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let spool = out.unwrap_or_else(|| cfg.file.output.spool_dir.clone());
             let dir = rollscan::app::unwrap_ply(&cfg, &cloud, method, &spool)?;
             println!("{}", dir.display());
+        }
+        Mode::Daemon { socket } => rollscan::daemon::run(cfg, socket)?,
+        Mode::Ctl { socket, command } => {
+            let socket = socket.unwrap_or_else(|| cfg.file.daemon.socket.clone());
+            if !rollscan::daemon::ctl(&socket, &command)? {
+                return Ok(ExitCode::FAILURE);
+            }
         }
         Mode::Bench { repeat } => rollscan::bench::run(&cfg, repeat)?,
     }

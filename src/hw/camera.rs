@@ -4,12 +4,15 @@ use super::v4l2::{CameraError, V4l2Camera};
 use crate::types::Frame;
 use std::time::Duration;
 
-/// A streaming grayscale camera.
-pub trait Camera {
+/// A streaming grayscale camera. `Send` so each camera can be drained on its own thread.
+pub trait Camera: Send {
     /// The device name used in messages and files.
     fn id(&self) -> String;
+    /// Free-running (false) or exposing one frame per hardware trigger pulse (true).
+    fn set_triggered(&mut self, on: bool) -> Result<(), CameraError>;
     fn start(&mut self) -> Result<(), CameraError>;
-    /// The next frame exposed after the call, within `timeout`.
+    /// The next frame, within `timeout`: free-running, the next one exposed; triggered, the one
+    /// exposed on the next pulse.
     fn grab(&mut self, timeout: Duration) -> Result<Frame, CameraError>;
     fn stop(&mut self);
 }
@@ -17,6 +20,9 @@ pub trait Camera {
 impl Camera for V4l2Camera {
     fn id(&self) -> String {
         self.path().display().to_string()
+    }
+    fn set_triggered(&mut self, on: bool) -> Result<(), CameraError> {
+        V4l2Camera::set_triggered(self, on)
     }
     fn start(&mut self) -> Result<(), CameraError> {
         V4l2Camera::start(self, 4)

@@ -102,6 +102,11 @@ impl<P: Read + Write> ProjectorLink<P> {
         Ok((link, info))
     }
 
+    /// The device name used in messages.
+    pub fn device(&self) -> &str {
+        &self.device
+    }
+
     fn malformed(&self, op: Op, why: &str) -> ProjectorError {
         ProjectorError::Malformed {
             device: self.device.clone(),
@@ -130,7 +135,7 @@ impl<P: Read + Write> ProjectorLink<P> {
                 device: self.device.clone(),
                 source,
             })?;
-            if let Some(reply) = self.wait_reply(self.seq, op as u8 | 0x80)? {
+            if let Some(reply) = self.wait(self.seq, op as u8 | 0x80, false)? {
                 let Some((&st, rest)) = reply.split_first() else {
                     return Err(self.malformed(op, "empty reply"));
                 };
@@ -152,9 +157,14 @@ impl<P: Read + Write> ProjectorLink<P> {
         })
     }
 
-    /// Reads until the reply (`seq`, `op`) arrives or the timeout passes; queues events and drops
-    /// stale replies.
-    fn wait_reply(&mut self, seq: u8, op: u8) -> Result<Option<Vec<u8>>, ProjectorError> {
+    /// Reads until the reply (`seq`, `op`) arrives (or, with `events_only`, the next event) or
+    /// the timeout passes; queues events and drops stale replies.
+    fn wait(
+        &mut self,
+        seq: u8,
+        op: u8,
+        events_only: bool,
+    ) -> Result<Option<Vec<u8>>, ProjectorError> {
         let deadline = Instant::now() + self.timeout;
         let mut buf = [0u8; 256];
         loop {
@@ -162,6 +172,9 @@ impl<P: Read + Write> ProjectorLink<P> {
                 if f.seq == 0 {
                     if let Some(e) = parse_event(&f) {
                         self.events.push_back(e);
+                        if events_only {
+                            return Ok(None);
+                        }
                     }
                 } else if f.seq == seq && f.op == op {
                     return Ok(Some(f.payload));
@@ -197,7 +210,7 @@ impl<P: Read + Write> ProjectorLink<P> {
         }
         let saved = self.timeout;
         self.timeout = timeout;
-        let r = self.wait_reply(0, 0xFF); // no reply has seq 0 and op 0xFF: collects events only
+        let r = self.wait(0, 0xFF, true); // no reply has seq 0 and op 0xFF
         self.timeout = saved;
         r?;
         Ok(self.events.pop_front())
@@ -256,7 +269,10 @@ mod tests {
             ProjectorLink::open(host, "pty", Duration::from_millis(1500), 2).unwrap();
         assert_eq!(info.protocol, protocol::PROTOCOL_VERSION);
         assert!(info.model.contains("rollscan-sim"), "{info:?}");
-        // Timing that cannot work is flagged by validation, as a DLPC350 would.
+        // One pattern (1 period, no shift, vertical, 8 bit), then timing that cannot work is
+        // flagged by validation, as a DLPC350 would.
+        link.request(Op::DefinePatterns, &[1, 0, 0, 128, 63, 0, 0, 0, 0, 0, 8])
+            .unwrap();
         link.request(Op::SetTiming, &[50, 0, 0, 0, 0x10, 0x27, 0, 0])
             .unwrap(); // 50 µs exposure
         let bits = link.request(Op::Validate, &[]).unwrap();

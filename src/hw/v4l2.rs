@@ -192,6 +192,47 @@ impl V4l2Camera {
         &self.path
     }
 
+    /// Switches external triggering on or off. V4L2 has no standard trigger control; industrial
+    /// cameras expose a private one named like "Trigger Mode" (0 free-run, 1 triggered), which
+    /// this finds by name. Without one, the camera must be wired and set up for its trigger
+    /// outside rollscan, or the rig run with `acquire.sync = "software"`.
+    pub fn set_triggered(&mut self, on: bool) -> Result<(), CameraError> {
+        let controls = self
+            .device
+            .query_controls()
+            .map_err(|source| CameraError::Ioctl {
+                device: self.path.clone(),
+                what: "VIDIOC_QUERYCTRL",
+                source,
+            })?;
+        let Some(c) = controls
+            .iter()
+            .find(|c| c.name.to_ascii_lowercase().contains("trigger"))
+        else {
+            if !on {
+                return Ok(()); // free-running is what a camera without the control does
+            }
+            return Err(CameraError::Ioctl {
+                device: self.path.clone(),
+                what: "trigger mode",
+                source: std::io::Error::other(
+                    "no trigger control; use acquire.sync = \"software\" or set the camera's \
+                     trigger up outside rollscan",
+                ),
+            });
+        };
+        self.device
+            .set_control(v4l::control::Control {
+                id: c.id,
+                value: v4l::control::Value::Integer(on as i64),
+            })
+            .map_err(|source| CameraError::Ioctl {
+                device: self.path.clone(),
+                what: "trigger mode",
+                source,
+            })
+    }
+
     /// Starts mmap streaming with `buffers` buffers.
     pub fn start(&mut self, buffers: u32) -> Result<(), CameraError> {
         let s =

@@ -1,0 +1,698 @@
+//! `rollscan daemon`: the scanner service.
+//!
+//! Three threads and two bounded channels (the one place besides [`crate::pipeline`] with
+//! threads):
+//!
+//! ```text
+//!  control socket ─┐                    capture thread                 processing thread
+//!  finger present ─┴─► scan queue ──► (owns projector + cameras) ──► decode, unwrap, write
+//!                     (daemon.queue)    acquire with retries     (1)   scan folder, reply
+//! ```
+//!
+//! Scan N+1 is captured while scan N is processed; the capture thread blocks when the processor
+//! is one capture behind (backpressure), and a trigger beyond `daemon.queue` waiting scans is
+//! refused with a reply saying so, never dropped. A failed scan is reported to its requester
+//! and logged, and the next one proceeds. SIGINT/SIGTERM: stop taking triggers, finish the
+//! capture and processing in flight, fail what is still queued, blank the projector and switch
+//! its LED off, close the cameras, remove the socket, exit 0. Under systemd: READY, STATUS,
+//! WATCHDOG (while the capture thread is alive) and STOPPING notifications.
+
+use crate::acquire::Capture;
+use crate::app::{Processor, SimScanner, process_capture};
+use crate::config::{Config, RigKind};
+use crate::hw::projector::Event;
+use crate::hw::protocol::Op;
+use crate::hw::rig::Rig;
+use crate::hw::sim::SimRig;
+use crate::hw::sim::projector::{Faults, SimShared};
+use crate::notify::Notifier;
+use crate::pipeline::Prepared;
+use anyhow::{Context, Result, bail};
+use crossbeam_channel::{Receiver, Sender, TryRecvError, TrySendError, bounded};
+use serde::Serialize;
+use std::io::{BufRead, BufReader, Write};
+use std::os::unix::fs::PermissionsExt;
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+/// What started a scan.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Trigger {
+    /// `rollscan ctl scan`.
+    Control,
+    /// The projector's finger-present event.
+    Finger,
+}
+
+struct ScanRequest {
+    number: u64,
+    trigger: Trigger,
+    queued: Instant,
+    reply: Option<Sender<Outcome>>,
+}
+
+/// The result of one scan, as `rollscan ctl scan` prints it.
+#[derive(Clone, Debug, Serialize)]
+pub struct Outcome {
+    pub ok: bool,
+    pub scan: u64,
+    pub trigger: Trigger,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub folder: Option<PathBuf>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    /// Capture attempts (1 when nothing was retried).
+    pub attempts: u32,
+    pub capture_ms: f64,
+    /// From the trigger to the scan folder (print.png included) being committed.
+    pub latency_ms: f64,
+}
+
+/// `rollscan ctl status`.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Status {
+    /// "idle", "capturing" or "processing" (capturing wins when both run).
+    pub state: &'static str,
+    pub capturing: bool,
+    pub processing: bool,
+    pub rig: &'static str,
+    pub projector: String,
+    pub cameras: Vec<String>,
+    pub uptime_s: f64,
+    pub queued: usize,
+    pub scans_ok: u64,
+    pub scans_failed: u64,
+    /// Capture attempts retried (lost or stale frames, timeouts).
+    pub capture_retries: u64,
+    /// Triggers refused because the queue was full.
+    pub triggers_refused: u64,
+    pub last_scan: Option<PathBuf>,
+    pub last_error: Option<String>,
+    /// Serial link diagnostics: bytes discarded while resynchronising, corrupt frames.
+    pub link_discarded_bytes: usize,
+    pub link_bad_frames: usize,
+    /// Resident memory of the daemon, KiB.
+    pub rss_kib: u64,
+}
+
+struct Shared {
+    status: Mutex<Status>,
+    shutdown: AtomicBool,
+    started: Instant,
+    next_number: AtomicU64,
+    /// The capture thread's last sign of life, ms since `started` (for the watchdog).
+    heartbeat_ms: AtomicU64,
+    /// The simulated devices, for fault injection.
+    sim: Mutex<Option<(Arc<SimShared>, Arc<SimRig>)>>,
+    notifier: Notifier,
+    queue: usize,
+}
+
+impl Shared {
+    fn status(&self) -> MutexGuard<'_, Status> {
+        self.status.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn beat(&self) {
+        self.heartbeat_ms
+            .store(self.started.elapsed().as_millis() as u64, Ordering::Relaxed);
+    }
+
+    /// Updates the status and tells systemd.
+    fn set(&self, f: impl FnOnce(&mut Status)) {
+        let line = {
+            let mut s = self.status();
+            f(&mut s);
+            s.state = if s.capturing {
+                "capturing"
+            } else if s.processing {
+                "processing"
+            } else {
+                "idle"
+            };
+            format!(
+                "STATUS={}; {} ok, {} failed, {} queued",
+                s.state, s.scans_ok, s.scans_failed, s.queued
+            )
+        };
+        self.notifier.notify(&line);
+    }
+
+    /// Queues a scan; Err says why not (queue full, stopping).
+    fn enqueue(
+        &self,
+        tx: &Sender<ScanRequest>,
+        trigger: Trigger,
+        reply: Option<Sender<Outcome>>,
+    ) -> Result<u64, String> {
+        if self.shutdown.load(Ordering::SeqCst) {
+            return Err("the daemon is stopping".into());
+        }
+        let number = self.next_number.fetch_add(1, Ordering::SeqCst);
+        let req = ScanRequest {
+            number,
+            trigger,
+            queued: Instant::now(),
+            reply,
+        };
+        match tx.try_send(req) {
+            Ok(()) => {
+                self.set(|s| s.queued += 1);
+                Ok(number)
+            }
+            Err(TrySendError::Full(_)) => {
+                self.set(|s| s.triggers_refused += 1);
+                Err(format!(
+                    "busy: {} scans already waiting (daemon.queue = {}); trigger refused",
+                    self.queue, self.queue
+                ))
+            }
+            Err(TrySendError::Disconnected(_)) => Err("the daemon is stopping".into()),
+        }
+    }
+}
+
+fn rss_kib() -> u64 {
+    std::fs::read_to_string("/proc/self/statm")
+        .ok()
+        .and_then(|s| s.split_whitespace().nth(1)?.parse::<u64>().ok())
+        .map_or(0, |pages| pages * 4)
+}
+
+/// Runs the daemon until SIGINT/SIGTERM. `socket` overrides `daemon.socket`.
+pub fn run(cfg: Config, socket: Option<PathBuf>) -> Result<()> {
+    let cfg = Arc::new(cfg);
+    let socket = socket.unwrap_or_else(|| cfg.file.daemon.socket.clone());
+    let spool = cfg.file.output.spool_dir.clone();
+    std::fs::create_dir_all(&spool)
+        .with_context(|| format!("output.spool_dir {}: cannot create", spool.display()))?;
+    let notifier = Notifier::from_env();
+    let (processor, sim_rig) = match cfg.file.rig {
+        RigKind::Sim => {
+            let scanner = Arc::new(SimScanner::new(&cfg, None)?);
+            let rig = scanner.rig.clone();
+            (Processor::Sim(scanner), Some(rig))
+        }
+        RigKind::Hardware => (
+            Processor::Hardware(Box::new(Prepared::new(
+                &crate::hw::rig::read_calibration(&cfg.file.calibration)?,
+                cfg.file.patterns.orientation,
+            ))),
+            None,
+        ),
+    };
+    let rig = Rig::open(&cfg, sim_rig.clone())?;
+    tracing::info!(
+        "projector {}: {} firmware {}.{}.{}, protocol {}",
+        rig.link.device(),
+        rig.info.model,
+        rig.info.firmware[0],
+        rig.info.firmware[1],
+        rig.info.firmware[2],
+        rig.info.protocol
+    );
+    let listener = bind_socket(&socket)?;
+    let shared = Arc::new(Shared {
+        status: Mutex::new(Status {
+            state: "idle",
+            rig: match cfg.file.rig {
+                RigKind::Sim => "sim",
+                RigKind::Hardware => "hardware",
+            },
+            projector: format!(
+                "{}: {} {}.{}.{}",
+                rig.link.device(),
+                rig.info.model,
+                rig.info.firmware[0],
+                rig.info.firmware[1],
+                rig.info.firmware[2]
+            ),
+            cameras: rig.cameras.iter().map(|c| c.id()).collect(),
+            ..Status::default()
+        }),
+        shutdown: AtomicBool::new(false),
+        started: Instant::now(),
+        next_number: AtomicU64::new(1),
+        heartbeat_ms: AtomicU64::new(0),
+        sim: Mutex::new(rig.sim.as_ref().map(|s| (s.shared(), s.rig.clone()))),
+        notifier,
+        queue: cfg.file.daemon.queue,
+    });
+    {
+        let sh = shared.clone();
+        ctrlc::set_handler(move || {
+            if !sh.shutdown.swap(true, Ordering::SeqCst) {
+                tracing::info!("stop requested: finishing the scan in flight");
+            }
+        })
+        .context("installing the SIGINT/SIGTERM handler")?;
+    }
+    let (req_tx, req_rx) = bounded::<ScanRequest>(cfg.file.daemon.queue);
+    let (proc_tx, proc_rx) = bounded::<(ScanRequest, Capture)>(1);
+
+    let capture = {
+        let (cfg, sh, tx) = (cfg.clone(), shared.clone(), req_tx.clone());
+        std::thread::Builder::new()
+            .name("capture".into())
+            .spawn(move || capture_loop(&cfg, rig, sim_rig, &sh, &req_rx, &tx, proc_tx))?
+    };
+    let processing = {
+        let (cfg, sh) = (cfg.clone(), shared.clone());
+        std::thread::Builder::new()
+            .name("processing".into())
+            .spawn(move || process_loop(&cfg, &processor, &spool, &sh, proc_rx))?
+    };
+    let control = {
+        let sh = shared.clone();
+        std::thread::Builder::new()
+            .name("control".into())
+            .spawn(move || control_loop(listener, &sh, &req_tx))?
+    };
+    tracing::info!("ready: control socket {}", socket.display());
+    shared.notifier.notify("READY=1\nSTATUS=idle");
+
+    let watchdog = Notifier::watchdog_interval();
+    let tick = watchdog.map_or(Duration::from_millis(100), |w| {
+        (w / 4).min(Duration::from_millis(100))
+    });
+    let mut last_ping = Instant::now();
+    while !shared.shutdown.load(Ordering::SeqCst) {
+        std::thread::sleep(tick);
+        if (capture.is_finished() || processing.is_finished())
+            && !shared.shutdown.load(Ordering::SeqCst)
+        {
+            shared.shutdown.store(true, Ordering::SeqCst);
+            let _ = std::fs::remove_file(&socket);
+            bail!("a daemon thread stopped unexpectedly");
+        }
+        if let Some(w) = watchdog
+            && last_ping.elapsed() >= w / 2
+        {
+            // Ping only while the capture thread is alive (not stuck in a device call).
+            let age = shared.started.elapsed().as_millis() as u64
+                - shared.heartbeat_ms.load(Ordering::Relaxed);
+            if Duration::from_millis(age) < w {
+                shared.notifier.notify("WATCHDOG=1");
+                last_ping = Instant::now();
+            }
+        }
+    }
+    shared.notifier.notify("STOPPING=1\nSTATUS=stopping");
+    let r = capture.join();
+    let p = processing.join();
+    let _ = control.join();
+    let _ = std::fs::remove_file(&socket);
+    if r.is_err() || p.is_err() {
+        bail!("a daemon thread panicked");
+    }
+    let s = shared.status().clone();
+    tracing::info!(
+        "stopped: {} scans ok, {} failed",
+        s.scans_ok,
+        s.scans_failed
+    );
+    Ok(())
+}
+
+/// Binds the control socket (mode 0660), refusing to steal one a live daemon listens on.
+fn bind_socket(path: &Path) -> Result<UnixListener> {
+    if let Some(dir) = path.parent()
+        && !dir.as_os_str().is_empty()
+        && !dir.exists()
+    {
+        std::fs::create_dir_all(dir).with_context(|| {
+            format!("daemon.socket {}: cannot create its folder", path.display())
+        })?;
+    }
+    if path.exists() {
+        if UnixStream::connect(path).is_ok() {
+            bail!(
+                "daemon.socket {}: another rollscan daemon is listening there",
+                path.display()
+            );
+        }
+        std::fs::remove_file(path).with_context(|| {
+            format!(
+                "daemon.socket {}: cannot remove the stale socket",
+                path.display()
+            )
+        })?;
+    }
+    let l = UnixListener::bind(path)
+        .with_context(|| format!("daemon.socket {}: cannot bind", path.display()))?;
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o660))
+        .with_context(|| format!("daemon.socket {}: cannot set mode 0660", path.display()))?;
+    l.set_nonblocking(true)?;
+    Ok(l)
+}
+
+fn fail(sh: &Shared, req: ScanRequest, error: String, attempts: u32) {
+    tracing::error!("scan {} failed: {error}", req.number);
+    let outcome = Outcome {
+        ok: false,
+        scan: req.number,
+        trigger: req.trigger,
+        folder: None,
+        error: Some(error.clone()),
+        attempts,
+        capture_ms: 0.0,
+        latency_ms: req.queued.elapsed().as_secs_f64() * 1e3,
+    };
+    sh.set(|s| {
+        s.scans_failed += 1;
+        s.last_error = Some(error);
+    });
+    if let Some(r) = req.reply {
+        let _ = r.send(outcome);
+    }
+}
+
+fn capture_loop(
+    cfg: &Config,
+    mut rig: Rig,
+    sim_rig: Option<Arc<SimRig>>,
+    sh: &Shared,
+    req_rx: &Receiver<ScanRequest>,
+    req_tx: &Sender<ScanRequest>,
+    proc_tx: Sender<(ScanRequest, Capture)>,
+) {
+    let holdoff = Duration::from_millis(cfg.file.daemon.finger_holdoff_ms);
+    let mut last_finger: Option<Instant> = None;
+    let mut link_warned = false;
+    while !sh.shutdown.load(Ordering::SeqCst) {
+        sh.beat();
+        match req_rx.try_recv() {
+            Ok(req) => {
+                capture_one(cfg, &mut rig, &sim_rig, sh, req, &proc_tx);
+                continue;
+            }
+            Err(TryRecvError::Disconnected) => break,
+            Err(TryRecvError::Empty) => {}
+        }
+        // Idle: listen for the presence sensor.
+        match rig.link.next_event(Duration::from_millis(20)) {
+            Ok(Some(Event::FingerPresent(true))) => {
+                let held = last_finger.is_some_and(|t| t.elapsed() < holdoff);
+                if cfg.file.daemon.finger_trigger && !held {
+                    last_finger = Some(Instant::now());
+                    match sh.enqueue(req_tx, Trigger::Finger, None) {
+                        Ok(n) => tracing::info!("finger present: scan {n} queued"),
+                        Err(e) => tracing::warn!("finger present: {e}"),
+                    }
+                }
+            }
+            Ok(_) => link_warned = false,
+            Err(e) => {
+                if !link_warned {
+                    tracing::warn!("{e}");
+                    link_warned = true;
+                }
+                std::thread::sleep(Duration::from_millis(200));
+            }
+        }
+    }
+    // Stopping: what is queued and not started fails with a reply; the capture in flight (if
+    // any) has finished above and its processing finishes on the other thread.
+    while let Ok(req) = req_rx.try_recv() {
+        sh.set(|s| s.queued = s.queued.saturating_sub(1));
+        fail(sh, req, "the daemon is stopping".into(), 0);
+    }
+    drop(proc_tx);
+    let Rig {
+        link, cameras, sim, ..
+    } = rig;
+    drop(link); // blanks the projector and switches its LED off
+    drop(cameras);
+    if let Some(s) = sim {
+        let st = s.device.state();
+        tracing::info!(
+            "simulated projector at exit: blanked {}, LED {}, sequence {}",
+            st.blanked,
+            if st.led_on { "on" } else { "off" },
+            if st.running { "running" } else { "stopped" }
+        );
+    }
+}
+
+fn capture_one(
+    cfg: &Config,
+    rig: &mut Rig,
+    sim_rig: &Option<Arc<SimRig>>,
+    sh: &Shared,
+    req: ScanRequest,
+    proc_tx: &Sender<(ScanRequest, Capture)>,
+) {
+    sh.set(|s| {
+        s.queued = s.queued.saturating_sub(1);
+        s.capturing = true;
+    });
+    tracing::info!("scan {}: capturing ({:?})", req.number, req.trigger);
+    let reopened = if rig.link_broken {
+        tracing::info!("reopening the rig after a link failure");
+        match Rig::open(cfg, sim_rig.clone()) {
+            Ok(r) => {
+                *rig = r;
+                *sh.sim.lock().unwrap_or_else(|e| e.into_inner()) =
+                    rig.sim.as_ref().map(|s| (s.shared(), s.rig.clone()));
+                Ok(())
+            }
+            Err(e) => Err(e),
+        }
+    } else if rig.broken {
+        tracing::info!("reopening the cameras");
+        rig.recover(cfg)
+    } else {
+        Ok(())
+    };
+    let result = match reopened {
+        Ok(()) => rig.capture(cfg).map_err(|e| format!("{e}")),
+        Err(e) => Err(format!("{e:#}")),
+    };
+    let (discarded, bad) = rig.link.link_errors();
+    sh.set(|s| {
+        s.capturing = false;
+        s.link_discarded_bytes = discarded;
+        s.link_bad_frames = bad;
+    });
+    match result {
+        Ok(c) => {
+            sh.set(|s| s.capture_retries += (c.attempts - 1) as u64);
+            sh.beat();
+            // Blocks while the processor is a capture behind: backpressure, not a drop.
+            if let Err(e) = proc_tx.send((req, c)) {
+                let (req, _) = e.into_inner();
+                fail(sh, req, "the processing thread stopped".into(), 0);
+            }
+        }
+        Err(e) => fail(sh, req, e, cfg.file.acquire.retries + 1),
+    }
+}
+
+fn process_loop(
+    cfg: &Config,
+    processor: &Processor,
+    spool: &Path,
+    sh: &Shared,
+    rx: Receiver<(ScanRequest, Capture)>,
+) {
+    for (req, cap) in rx {
+        sh.set(|s| s.processing = true);
+        let r = process_capture(
+            cfg,
+            processor,
+            &cap.frames,
+            cap.wall_ms,
+            spool,
+            cfg.file.daemon.record_frames,
+        );
+        sh.set(|s| s.processing = false);
+        match r {
+            Ok(folder) => {
+                let latency_ms = req.queued.elapsed().as_secs_f64() * 1e3;
+                tracing::info!(
+                    "scan {} ok: {} ({} attempt(s), capture {:.0} ms, trigger to print {:.0} ms)",
+                    req.number,
+                    folder.display(),
+                    cap.attempts,
+                    cap.wall_ms,
+                    latency_ms
+                );
+                let outcome = Outcome {
+                    ok: true,
+                    scan: req.number,
+                    trigger: req.trigger,
+                    folder: Some(folder.clone()),
+                    error: None,
+                    attempts: cap.attempts,
+                    capture_ms: cap.wall_ms,
+                    latency_ms,
+                };
+                sh.set(|s| {
+                    s.scans_ok += 1;
+                    s.last_scan = Some(folder);
+                });
+                if let Some(r) = req.reply {
+                    let _ = r.send(outcome);
+                }
+            }
+            Err(e) => fail(sh, req, format!("{e:#}"), cap.attempts),
+        }
+    }
+}
+
+fn control_loop(listener: UnixListener, sh: &Arc<Shared>, tx: &Sender<ScanRequest>) {
+    while !sh.shutdown.load(Ordering::SeqCst) {
+        match listener.accept() {
+            Ok((stream, _)) => {
+                let (sh, tx) = (sh.clone(), tx.clone());
+                let _ = std::thread::Builder::new()
+                    .name("control-conn".into())
+                    .spawn(move || {
+                        if let Err(e) = serve(stream, &sh, &tx) {
+                            tracing::debug!("control connection: {e}");
+                        }
+                    });
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            Err(e) => {
+                tracing::warn!("control socket: {e}");
+                std::thread::sleep(Duration::from_millis(200));
+            }
+        }
+    }
+}
+
+fn reply_json(stream: &mut UnixStream, v: &serde_json::Value) -> std::io::Result<()> {
+    let mut line = serde_json::to_vec(v)?;
+    line.push(b'\n');
+    stream.write_all(&line)
+}
+
+fn err_json(e: impl std::fmt::Display) -> serde_json::Value {
+    serde_json::json!({ "ok": false, "error": e.to_string() })
+}
+
+/// One control connection: one command line in, one JSON line out.
+fn serve(mut stream: UnixStream, sh: &Shared, tx: &Sender<ScanRequest>) -> std::io::Result<()> {
+    stream.set_nonblocking(false)?;
+    stream.set_read_timeout(Some(Duration::from_secs(5)))?;
+    let mut line = String::new();
+    BufReader::new(&stream).read_line(&mut line)?;
+    let words: Vec<&str> = line.split_whitespace().collect();
+    let v = match words.as_slice() {
+        ["status"] => {
+            let mut s = sh.status().clone();
+            s.uptime_s = sh.started.elapsed().as_secs_f64();
+            s.rss_kib = rss_kib();
+            serde_json::json!({ "ok": true, "status": s })
+        }
+        ["scan"] => {
+            let (rtx, rrx) = bounded(1);
+            match sh.enqueue(tx, Trigger::Control, Some(rtx)) {
+                Ok(_) => match rrx.recv() {
+                    Ok(o) => serde_json::to_value(&o)?,
+                    Err(_) => err_json("the daemon stopped before the scan finished"),
+                },
+                Err(e) => err_json(e),
+            }
+        }
+        ["trigger"] => match sh.enqueue(tx, Trigger::Control, None) {
+            Ok(n) => serde_json::json!({ "ok": true, "scan": n, "queued": true }),
+            Err(e) => err_json(e),
+        },
+        ["inject", rest @ ..] => match inject(sh, rest) {
+            Ok(what) => serde_json::json!({ "ok": true, "injected": what }),
+            Err(e) => err_json(e),
+        },
+        ["clear"] => match inject(sh, &["clear"]) {
+            Ok(_) => serde_json::json!({ "ok": true }),
+            Err(e) => err_json(e),
+        },
+        _ => err_json(format!(
+            "unknown command {:?} (status, scan, trigger, inject FAULT…, clear)",
+            line.trim()
+        )),
+    };
+    reply_json(&mut stream, &v)
+}
+
+/// The faults `rollscan ctl inject` knows (simulated rig only); docs/testing.md lists them.
+pub const FAULTS: &str = "garbage N | drop-reply N | silent | error OP | late-switch MS | \
+                          finger | drop-frame CAMERA N | camera-timeout CAMERA | \
+                          camera-gone CAMERA | clear";
+
+fn inject(sh: &Shared, words: &[&str]) -> Result<String, String> {
+    let guard = sh.sim.lock().unwrap_or_else(|e| e.into_inner());
+    let Some((dev, rig)) = guard.as_ref() else {
+        return Err("fault injection needs the simulated rig (rig = \"sim\")".into());
+    };
+    let num = |w: Option<&&str>| -> Result<u64, String> {
+        w.ok_or("a number is missing")?
+            .parse()
+            .map_err(|_| format!("not a number: {:?}", w.unwrap_or(&"")))
+    };
+    let camera = |w: Option<&&str>| -> Result<usize, String> {
+        let id = w.ok_or("a camera id is missing")?;
+        rig.calibration
+            .cameras
+            .iter()
+            .position(|c| c.id == *id)
+            .ok_or_else(|| format!("no camera {id:?} on the simulated rig"))
+    };
+    let mut f = dev.faults();
+    match words {
+        ["clear"] => *f = Faults::default(),
+        ["garbage", n] => f.garbage_before_replies += num(Some(n))? as u32,
+        ["drop-reply", n] => f.drop_replies += num(Some(n))? as u32,
+        ["silent"] => f.silent = true,
+        ["error", op] => {
+            f.error_on = Some(
+                (0u8..=0xFF)
+                    .filter_map(Op::from_u8)
+                    .find(|o| format!("{o:?}").eq_ignore_ascii_case(op))
+                    .ok_or_else(|| format!("no projector command {op:?}"))?,
+            )
+        }
+        ["late-switch", ms] => f.late_switch_us = num(Some(ms))? * 1000,
+        ["finger"] => f.finger_events += 1,
+        ["drop-frame", cam, n] => {
+            f.cameras.entry(camera(Some(cam))?).or_default().drop_frames += num(Some(n))? as u32
+        }
+        ["camera-timeout", cam] => f.cameras.entry(camera(Some(cam))?).or_default().timeout = true,
+        ["camera-gone", cam] => f.cameras.entry(camera(Some(cam))?).or_default().gone = true,
+        _ => {
+            return Err(format!(
+                "unknown fault {:?}; faults: {FAULTS}",
+                words.join(" ")
+            ));
+        }
+    }
+    tracing::warn!("fault injected: {}", words.join(" "));
+    Ok(words.join(" "))
+}
+
+/// `rollscan ctl`: sends one command to a running daemon and prints its JSON reply; Ok(false)
+/// when the daemon answered with `"ok": false`.
+pub fn ctl(socket: &Path, command: &[String]) -> Result<bool> {
+    let mut s = UnixStream::connect(socket).with_context(|| {
+        format!(
+            "daemon.socket {}: cannot connect (is the daemon running?)",
+            socket.display()
+        )
+    })?;
+    s.write_all(format!("{}\n", command.join(" ")).as_bytes())?;
+    let mut reply = String::new();
+    BufReader::new(&s)
+        .read_line(&mut reply)
+        .with_context(|| format!("{}: no reply", socket.display()))?;
+    let v: serde_json::Value = serde_json::from_str(reply.trim())
+        .with_context(|| format!("{}: malformed reply {reply:?}", socket.display()))?;
+    println!("{}", serde_json::to_string_pretty(&v)?);
+    Ok(v.get("ok").and_then(|b| b.as_bool()) == Some(true))
+}
