@@ -134,7 +134,7 @@ impl Default for OutputParams {
 pub struct FileConfig {
     pub rig: RigKind,
     /// Hardware rig: the calibration file (TOML: `[projector]` and `[[cameras]]` device
-    /// entries, as a frame set's manifest.toml holds them).
+    /// entries, as a frame set's frameset.toml holds them).
     pub calibration: PathBuf,
     pub output: OutputParams,
     pub acquire: crate::acquire::AcquireParams,

@@ -624,7 +624,8 @@ fn serve(mut stream: UnixStream, sh: &Shared, tx: &Sender<ScanRequest>) -> std::
 
 /// The faults `rollscan ctl inject` knows (simulated rig only); docs/testing.md lists them.
 pub const FAULTS: &str = "garbage N | drop-reply N | silent | error OP | late-switch MS | \
-                          finger | drop-frame CAMERA N | camera-timeout CAMERA | \
+                          finger | drop-frame CAMERA N | lossy CAMERA K | \
+                          camera-timeout CAMERA | \
                           camera-gone CAMERA | clear";
 
 fn inject(sh: &Shared, words: &[&str]) -> Result<String, String> {
@@ -663,6 +664,9 @@ fn inject(sh: &Shared, words: &[&str]) -> Result<String, String> {
         ["finger"] => f.finger_events += 1,
         ["drop-frame", cam, n] => {
             f.cameras.entry(camera(Some(cam))?).or_default().drop_frames += num(Some(n))? as u32
+        }
+        ["lossy", cam, k] => {
+            f.cameras.entry(camera(Some(cam))?).or_default().drop_every = num(Some(k))? as u32
         }
         ["camera-timeout", cam] => f.cameras.entry(camera(Some(cam))?).or_default().timeout = true,
         ["camera-gone", cam] => f.cameras.entry(camera(Some(cam))?).or_default().gone = true,

@@ -23,7 +23,7 @@ use std::time::Duration;
 const PORT_READ_TIMEOUT: Duration = Duration::from_millis(5);
 
 /// The calibration file of a hardware rig: the device entries of a frame set manifest (so a
-/// recorded manifest.toml serves as one; its other keys are ignored).
+/// recorded frameset.toml serves as one; its other keys are ignored).
 #[derive(Deserialize)]
 struct CalibrationFile {
     projector: DeviceEntry,

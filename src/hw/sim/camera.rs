@@ -95,7 +95,7 @@ impl SimCamera {
         }
     }
 
-    /// Takes one lost frame if the fault asks for it.
+    /// Whether the frame now due is lost, as the faults ask.
     fn lose_frame(&self) -> bool {
         let mut f = self.shared.faults();
         match f.cameras.get_mut(&self.index) {
@@ -103,6 +103,7 @@ impl SimCamera {
                 c.drop_frames -= 1;
                 true
             }
+            Some(c) if c.drop_every > 0 => (self.sequence + 1) % c.drop_every as u64 == 0,
             _ => false,
         }
     }

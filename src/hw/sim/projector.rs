@@ -42,6 +42,8 @@ pub struct Faults {
 pub struct CameraFaults {
     /// Lose this many frames (the sequence number still advances, as a driver's would).
     pub drop_frames: u32,
+    /// Lose every n-th frame (0: none), until cleared.
+    pub drop_every: u32,
     /// Deliver nothing: every grab times out.
     pub timeout: bool,
     /// The device is gone: grabs and opens fail with ENODEV.

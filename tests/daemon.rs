@@ -1,0 +1,562 @@
+//! Hardware in the loop, through the built binary: `rollscan daemon` on the simulated rig (its
+//! projector device on a pseudo-terminal, driven by the real serial driver; simulated cameras
+//! exposing what it shows), scans triggered over the control socket and by the finger-present
+//! event, faults injected live with `rollscan ctl inject`, and each scan folder checked against
+//! the simulator's ground truth.
+
+mod common;
+
+use common::{TempDir, entries, small_rig};
+use serde_json::Value;
+use std::io::Read;
+use std::os::unix::fs::PermissionsExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+struct Daemon {
+    child: Child,
+    dir: TempDir,
+    cfg: PathBuf,
+    socket: PathBuf,
+    spool: PathBuf,
+    log: PathBuf,
+}
+
+/// The small rig with the test's own socket and spool; `daemon` and `extra` are more TOML
+/// (`daemon` goes into the `[daemon]` table).
+fn write_config(dir: &Path, daemon: &str, extra: &str) -> (PathBuf, PathBuf, PathBuf) {
+    let socket = dir.join("control.sock");
+    let spool = dir.join("spool");
+    let cfg = dir.join("scanner.toml");
+    let text = format!(
+        "[daemon]\nsocket = {:?}\n{daemon}\n[output]\nspool_dir = {:?}\n[projector]\nreply_timeout_ms = 150\n{extra}\n{}",
+        socket.to_str().unwrap(),
+        spool.to_str().unwrap(),
+        std::fs::read_to_string(small_rig()).unwrap()
+    );
+    std::fs::write(&cfg, text).unwrap();
+    (cfg, socket, spool)
+}
+
+impl Daemon {
+    fn start(tag: &str, daemon: &str, extra: &str) -> Daemon {
+        Daemon::start_env(tag, daemon, extra, &[])
+    }
+
+    fn start_env(tag: &str, daemon: &str, extra: &str, env: &[(&str, &str)]) -> Daemon {
+        let dir = TempDir::new(tag);
+        let (cfg, socket, spool) = write_config(dir.path(), daemon, extra);
+        let log = dir.path().join("daemon.log");
+        let child = Command::new(env!("CARGO_BIN_EXE_rollscan"))
+            .args(["--config", cfg.to_str().unwrap(), "daemon"])
+            .envs(env.iter().copied())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap();
+        let mut d = Daemon {
+            child,
+            dir,
+            cfg,
+            socket,
+            spool,
+            log,
+        };
+        let t0 = Instant::now();
+        while !d.socket.exists() {
+            if let Some(st) = d.child.try_wait().unwrap() {
+                panic!("the daemon exited ({st}) before it was ready:\n{}", d.log());
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(120),
+                "not ready:\n{}",
+                d.log()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        d
+    }
+
+    fn log(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// `rollscan ctl WORDS…`: (exit success, the JSON reply).
+    fn ctl(&self, words: &[&str]) -> (bool, Value) {
+        let o = Command::new(env!("CARGO_BIN_EXE_rollscan"))
+            .args(["ctl", "--socket", self.socket.to_str().unwrap()])
+            .args(words)
+            .output()
+            .unwrap();
+        let v = serde_json::from_slice(&o.stdout).unwrap_or_else(|_| {
+            panic!(
+                "ctl {words:?}: no JSON reply: {}\n{}",
+                String::from_utf8_lossy(&o.stderr),
+                self.log()
+            )
+        });
+        (o.status.success(), v)
+    }
+
+    fn scan(&self) -> Value {
+        let (ok, v) = self.ctl(&["scan"]);
+        assert_eq!(ok, v["ok"] == true, "{v}");
+        v
+    }
+
+    fn scan_ok(&self) -> Value {
+        let v = self.scan();
+        assert!(v["ok"] == true, "the scan failed: {v}\n{}", self.log());
+        v
+    }
+
+    fn status(&self) -> Value {
+        self.ctl(&["status"]).1["status"].clone()
+    }
+
+    fn inject(&self, fault: &[&str]) {
+        let mut w = vec!["inject"];
+        w.extend_from_slice(fault);
+        let (ok, v) = self.ctl(&w);
+        assert!(ok, "{v}");
+    }
+
+    fn running(&mut self) -> bool {
+        self.child.try_wait().unwrap().is_none()
+    }
+
+    /// SIGTERM; waits for the exit and returns (exit code, log).
+    fn terminate(&mut self) -> (Option<i32>, String) {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        let t0 = Instant::now();
+        loop {
+            if let Some(st) = self.child.try_wait().unwrap() {
+                return (st.code(), self.log());
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(60),
+                "no exit after SIGTERM"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Every entry of the spool is a whole scan folder (no staging leftovers); returns them.
+fn whole_scan_folders(spool: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in entries(spool) {
+        assert!(e.starts_with("scan-"), "stray entry {e} in the spool");
+        let p = spool.join(&e);
+        for f in ["cloud.ply", "print.png", "stretch.png", "report.json"] {
+            assert!(p.join(f).is_file(), "{e} lacks {f}");
+        }
+        out.push(p);
+    }
+    out.sort();
+    out
+}
+
+/// The scan folder's report against the simulator's ground truth: the decode and unwrap
+/// targets of the earlier issues hold for scans taken through the daemon.
+fn check_against_truth(folder: &Path) {
+    let r: Value =
+        serde_json::from_slice(&std::fs::read(folder.join("report.json")).unwrap()).unwrap();
+    let d = &r["decode"]["all"];
+    assert_eq!(d["fringe_order_errors"], 0, "{d}");
+    assert!(d["decoded_fraction"].as_f64().unwrap() > 0.95, "{d}");
+    assert!(d["proj_coord_rms_px"].as_f64().unwrap() < 0.2, "{d}");
+    assert!(d["depth_rms_um"].as_f64().unwrap() < 30.0, "{d}");
+    let u = &r["unwrap"];
+    let dist = &u["distortion"];
+    assert!(dist["all_pairs"].as_f64().unwrap() < 0.05, "{dist}");
+    assert!(dist["local_pairs"].as_f64().unwrap() < 0.02, "{dist}");
+    assert!(u["print_ncc"].as_f64().unwrap() > 0.9, "{u}");
+    assert!(u["print_ncc_mirrored"].as_f64().unwrap().abs() < 0.2, "{u}");
+}
+
+fn wait_for(what: &str, d: &Daemon, f: impl Fn(&Value) -> bool) -> Value {
+    let t0 = Instant::now();
+    loop {
+        let s = d.status();
+        if f(&s) {
+            return s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "{what}: {s}\n{}",
+            d.log()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn daemon_scans_on_command_and_on_finger_and_each_scan_matches_truth() {
+    let mut d = Daemon::start("daemon", "", "");
+    let mode = std::fs::metadata(&d.socket).unwrap().permissions().mode();
+    assert_eq!(mode & 0o777, 0o660, "socket mode {mode:o}");
+    assert_eq!(d.status()["state"], "idle");
+    let a = d.scan_ok();
+    let b = d.scan_ok();
+    assert_eq!(
+        (a["attempts"].as_u64(), b["attempts"].as_u64()),
+        (Some(1), Some(1))
+    );
+    assert!(a["latency_ms"].as_f64().unwrap() >= a["capture_ms"].as_f64().unwrap());
+    // The presence sensor's event, through the serial link, starts a scan by itself.
+    d.inject(&["finger"]);
+    let s = wait_for("the finger scan", &d, |s| s["scans_ok"] == 3);
+    assert_eq!(s["scans_failed"], 0);
+    let folders = whole_scan_folders(&d.spool);
+    assert_eq!(folders.len(), 3);
+    for f in &folders {
+        check_against_truth(f);
+        let m = std::fs::metadata(f.join("print.png"))
+            .unwrap()
+            .permissions();
+        assert_eq!(m.mode() & 0o777, 0o640);
+    }
+    // Successive scans are fresh captures (new sensor noise), not copies.
+    let clouds: Vec<Vec<u8>> = folders
+        .iter()
+        .map(|f| std::fs::read(f.join("cloud.ply")).unwrap())
+        .collect();
+    assert!(clouds[0] != clouds[1] && clouds[1] != clouds[2]);
+    let (code, log) = d.terminate();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(log.contains("blanked true, LED off"), "{log}");
+}
+
+#[test]
+fn software_stepping_with_recording_matches_truth_and_replays_exactly() {
+    let mut d = Daemon::start(
+        "software",
+        "record_frames = true",
+        "[acquire]\nsync = \"software\"\n",
+    );
+    let v = d.scan_ok();
+    let folder = PathBuf::from(v["folder"].as_str().unwrap());
+    check_against_truth(&folder);
+    assert!(folder.join("frames/frameset.toml").is_file());
+    // The recording decodes to the same cloud, bit for bit.
+    let replay = d.dir.path().join("replayed");
+    let o = common::rollscan(&[
+        "--config",
+        d.cfg.to_str().unwrap(),
+        "replay",
+        folder.join("frames").to_str().unwrap(),
+        "--out",
+        replay.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let again = whole_scan_folders(&replay);
+    assert_eq!(
+        std::fs::read(again[0].join("cloud.ply")).unwrap(),
+        std::fs::read(folder.join("cloud.ply")).unwrap()
+    );
+    let (code, _) = d.terminate();
+    assert_eq!(code, Some(0));
+}
+
+/// A fault that fails the scan with `expect` in its error, with no scan folder left behind, the
+/// daemon still running and the next scan succeeding once the fault is cleared.
+fn fails_then_recovers(d: &mut Daemon, expect: &[&str]) {
+    let before = whole_scan_folders(&d.spool).len();
+    let v = d.scan();
+    assert!(v["ok"] == false, "the scan should have failed: {v}");
+    let e = v["error"].as_str().unwrap();
+    for x in expect {
+        assert!(e.contains(x), "{e:?} lacks {x:?}");
+    }
+    assert_eq!(
+        whole_scan_folders(&d.spool).len(),
+        before,
+        "a folder was left"
+    );
+    assert!(d.running(), "the daemon died:\n{}", d.log());
+    assert_eq!(d.status()["last_error"].as_str(), Some(e));
+    let (ok, _) = d.ctl(&["clear"]);
+    assert!(ok);
+    let v = d.scan_ok();
+    check_against_truth(Path::new(v["folder"].as_str().unwrap()));
+}
+
+#[test]
+fn garbage_on_the_serial_link_is_resynchronised() {
+    let mut d = Daemon::start("garbage", "", "");
+    d.inject(&["garbage", "6"]);
+    let v = d.scan_ok();
+    check_against_truth(Path::new(v["folder"].as_str().unwrap()));
+    let s = d.status();
+    assert!(s["link_discarded_bytes"].as_u64().unwrap() > 0, "{s}");
+    assert!(d.running());
+}
+
+#[test]
+fn a_dropped_reply_is_retried_and_a_silent_projector_fails_naming_it() {
+    let mut d = Daemon::start("reply", "", "");
+    d.inject(&["drop-reply", "1"]);
+    d.scan_ok();
+    d.inject(&["silent"]);
+    fails_then_recovers(&mut d, &["projector sim-projector", "no reply"]);
+}
+
+#[test]
+fn a_late_pattern_switch_is_waited_for_and_a_too_late_one_fails() {
+    let mut d = Daemon::start("late", "", "[acquire]\nsync = \"software\"\n");
+    d.inject(&["late-switch", "30"]);
+    let v = d.scan_ok();
+    check_against_truth(Path::new(v["folder"].as_str().unwrap()));
+    d.inject(&["late-switch", "400"]);
+    fails_then_recovers(
+        &mut d,
+        &["projector sim-projector", "not confirmed exposed"],
+    );
+}
+
+#[test]
+fn a_dropped_frame_is_retried_and_persistent_drops_fail_naming_the_camera() {
+    let mut d = Daemon::start("drop", "", "");
+    d.inject(&["drop-frame", "cam-left", "1"]);
+    let v = d.scan_ok();
+    assert_eq!(v["attempts"], 2, "{v}");
+    check_against_truth(Path::new(v["folder"].as_str().unwrap()));
+    assert_eq!(d.status()["capture_retries"], 1);
+    // A camera that loses every fifth frame fails every attempt.
+    d.inject(&["lossy", "cam-left", "5"]);
+    fails_then_recovers(&mut d, &["camera cam-left", "dropped frame", "follows"]);
+}
+
+#[test]
+fn a_camera_that_times_out_fails_naming_it() {
+    let mut d = Daemon::start("timeout", "", "");
+    d.inject(&["camera-timeout", "cam-right"]);
+    fails_then_recovers(&mut d, &["camera cam-right", "no frame within"]);
+}
+
+#[test]
+fn a_camera_that_disappears_fails_naming_it_and_is_reopened() {
+    let mut d = Daemon::start("gone", "", "");
+    d.scan_ok();
+    d.inject(&["camera-gone", "cam-centre"]);
+    let v = d.scan();
+    assert!(
+        v["ok"] == false && v["error"].as_str().unwrap().contains("camera cam-centre"),
+        "{v}"
+    );
+    // Still gone: reopening it fails, naming it.
+    d.inject(&["camera-gone", "cam-centre"]);
+    fails_then_recovers(
+        &mut d,
+        &["camera cam-centre", "cannot open", "No such device"],
+    );
+}
+
+#[test]
+fn a_projector_error_status_fails_naming_it() {
+    let mut d = Daemon::start("status", "", "");
+    d.inject(&["error", "Start"]);
+    fails_then_recovers(
+        &mut d,
+        &["projector sim-projector", "Start failed with status"],
+    );
+}
+
+#[test]
+fn a_bad_config_names_the_key_and_the_daemon_does_not_start() {
+    let t = TempDir::new("badcfg");
+    for (extra, expect) in [
+        ("[acquire]\nsyncc = \"software\"\n", "syncc"),
+        ("[acquire]\nexposure_us = 20000\n", "acquire.exposure_us"),
+        (
+            "[sim.finger]\nhalf_width_mm = -1.0\n",
+            "sim.finger.half_width_mm",
+        ),
+    ] {
+        let (cfg, socket, spool) = write_config(t.path(), "", extra);
+        let o = common::rollscan(&["--config", cfg.to_str().unwrap(), "daemon"]);
+        let e = common::stderr(&o);
+        assert!(!o.status.success(), "{e}");
+        assert!(e.contains("scanner.toml") && e.contains(expect), "{e}");
+        assert!(!socket.exists() && entries(&spool).is_empty());
+    }
+}
+
+#[test]
+fn sigterm_mid_scan_finishes_cleanly_blanks_and_exits_zero() {
+    let mut d = Daemon::start("sigterm", "", "");
+    let (ok, v) = d.ctl(&["trigger"]);
+    assert!(ok, "{v}");
+    wait_for("the capture to start", &d, |s| s["state"] != "idle");
+    let spool = d.spool.clone();
+    let socket = d.socket.clone();
+    let (code, log) = d.terminate();
+    assert_eq!(code, Some(0), "{log}");
+    assert!(log.contains("blanked true, LED off"), "{log}");
+    // The scan in flight was finished, whole.
+    assert_eq!(whole_scan_folders(&spool).len(), 1, "{log}");
+    assert!(!socket.exists(), "the socket was left behind");
+}
+
+#[test]
+fn triggers_beyond_the_queue_are_refused_not_dropped() {
+    let d = Daemon::start("queue", "queue = 1", "");
+    let mut replies = Vec::new();
+    for _ in 0..4 {
+        replies.push(d.ctl(&["trigger"]).1);
+    }
+    let accepted = replies.iter().filter(|v| v["ok"] == true).count();
+    let refused: Vec<&Value> = replies.iter().filter(|v| v["ok"] == false).collect();
+    assert!(!refused.is_empty(), "{replies:?}");
+    for r in &refused {
+        assert!(r["error"].as_str().unwrap().contains("busy"), "{r}");
+    }
+    let s = wait_for("the accepted scans", &d, |s| {
+        s["scans_ok"].as_u64().unwrap() as usize == accepted && s["state"] == "idle"
+    });
+    assert_eq!(
+        s["triggers_refused"].as_u64().unwrap() as usize,
+        refused.len()
+    );
+    assert_eq!(whole_scan_folders(&d.spool).len(), accepted);
+}
+
+#[test]
+fn systemd_hears_ready_watchdog_and_stopping() {
+    let t = TempDir::new("notify");
+    let path = t.path().join("notify.sock");
+    let rx = std::os::unix::net::UnixDatagram::bind(&path).unwrap();
+    rx.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    let mut d = Daemon::start_env(
+        "notify",
+        "",
+        "",
+        &[
+            ("NOTIFY_SOCKET", path.to_str().unwrap()),
+            ("WATCHDOG_USEC", "1000000"),
+        ],
+    );
+    let mut got = String::new();
+    let mut buf = [0u8; 512];
+    while !(got.contains("READY=1") && got.contains("WATCHDOG=1")) {
+        let n = rx.recv(&mut buf).expect("no notification");
+        got.push_str(&String::from_utf8_lossy(&buf[..n]));
+        got.push('\n');
+    }
+    d.scan_ok();
+    let (code, _) = d.terminate();
+    assert_eq!(code, Some(0));
+    rx.set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    while let Ok(n) = rx.recv(&mut buf) {
+        got.push_str(&String::from_utf8_lossy(&buf[..n]));
+        got.push('\n');
+    }
+    assert!(got.contains("STATUS=capturing"), "{got}");
+    assert!(got.contains("STOPPING=1"), "{got}");
+}
+
+/// The shipped unit file passes systemd's own checker (where systemd is installed).
+#[test]
+fn the_systemd_unit_verifies() {
+    let unit = Path::new(env!("CARGO_MANIFEST_DIR")).join("systemd/rollscan.service");
+    let text = std::fs::read_to_string(&unit).unwrap();
+    for key in [
+        "Type=notify",
+        "WatchdogSec=",
+        "Restart=on-failure",
+        "NoNewPrivileges=yes",
+        "ProtectSystem=strict",
+        "PrivateTmp=yes",
+        "ReadWritePaths=",
+        "DeviceAllow=",
+        "SupplementaryGroups=video dialout",
+    ] {
+        assert!(text.contains(key), "the unit lacks {key}");
+    }
+    let Ok(o) = Command::new("systemd-analyze")
+        .args(["verify", "--man=no"])
+        .arg(&unit)
+        .output()
+    else {
+        eprintln!("systemd-analyze is not installed; only the unit's keys were checked");
+        return;
+    };
+    let mut err = String::from_utf8_lossy(&o.stderr).into_owned();
+    let _ = o.stdout.as_slice().read_to_string(&mut err);
+    // The ExecStart binary need not be installed on the test machine.
+    let real: Vec<&str> = err
+        .lines()
+        .filter(|l| !l.contains("/usr/bin/rollscan") && !l.trim().is_empty())
+        .collect();
+    assert!(real.is_empty(), "systemd-analyze verify: {err}");
+}
+
+/// The shipped hardware config parses, and on a machine without the devices the daemon stops
+/// at once with an error naming the missing device (here the projector's serial port, after a
+/// calibration taken from a recorded frame set's manifest).
+#[test]
+fn the_hardware_config_fails_clearly_without_its_devices() {
+    let t = TempDir::new("hwcfg");
+    let set = t.path().join("set");
+    let o = common::rollscan(&[
+        "--config",
+        small_rig().to_str().unwrap(),
+        "simulate",
+        "--out",
+        set.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let shipped =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scanner.toml"))
+            .unwrap();
+    let text = shipped
+        .replace(
+            "/etc/rollscan/calibration.toml",
+            set.join("frameset.toml").to_str().unwrap(),
+        )
+        .replace(
+            "/var/lib/rollscan/scans",
+            t.path().join("spool").to_str().unwrap(),
+        )
+        .replace(
+            "/run/rollscan/control.sock",
+            t.path().join("c.sock").to_str().unwrap(),
+        )
+        .replace("/dev/ttyUSB0", "/dev/ttyUSB-rollscan-absent");
+    let cfg = t.path().join("scanner.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let o = common::rollscan(&["--config", cfg.to_str().unwrap(), "daemon"]);
+    let e = common::stderr(&o);
+    assert!(!o.status.success());
+    assert!(
+        e.contains("projector /dev/ttyUSB-rollscan-absent: cannot open"),
+        "{e}"
+    );
+    // Without the calibration file, that is named instead.
+    let o = common::rollscan(&[
+        "--config",
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("config/scanner.toml")
+            .to_str()
+            .unwrap(),
+        "daemon",
+        "--socket",
+        t.path().join("d.sock").to_str().unwrap(),
+    ]);
+    let e = common::stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("calibration /etc/rollscan/calibration.toml"),
+        "{e}"
+    );
+}
