@@ -110,11 +110,21 @@ struct Shared {
     sim: Mutex<Option<(Arc<SimShared>, Arc<SimRig>)>>,
     notifier: Notifier,
     queue: usize,
+    /// The running config (replaced by `rollscan ctl reload`) and the file it came from.
+    config: Mutex<Arc<Config>>,
+    config_path: Option<PathBuf>,
 }
 
 impl Shared {
     fn status(&self) -> MutexGuard<'_, Status> {
         self.status.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn config(&self) -> Arc<Config> {
+        self.config
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
     }
 
     fn beat(&self) {
@@ -184,10 +194,10 @@ fn rss_kib() -> u64 {
 }
 
 /// Runs the daemon until SIGINT/SIGTERM. `socket` overrides `daemon.socket`.
-pub fn run(cfg: Config, socket: Option<PathBuf>) -> Result<()> {
+pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -> Result<()> {
     let cfg = Arc::new(cfg);
     let socket = socket.unwrap_or_else(|| cfg.file.daemon.socket.clone());
-    let spool = cfg.file.output.spool_dir.clone();
+    let spool = &cfg.file.output.spool_dir;
     std::fs::create_dir_all(&spool)
         .with_context(|| format!("output.spool_dir {}: cannot create", spool.display()))?;
     let notifier = Notifier::from_env();
@@ -241,6 +251,8 @@ pub fn run(cfg: Config, socket: Option<PathBuf>) -> Result<()> {
         sim: Mutex::new(rig.sim.as_ref().map(|s| (s.shared(), s.rig.clone()))),
         notifier,
         queue: cfg.file.daemon.queue,
+        config: Mutex::new(cfg.clone()),
+        config_path,
     });
     {
         let sh = shared.clone();
@@ -252,19 +264,19 @@ pub fn run(cfg: Config, socket: Option<PathBuf>) -> Result<()> {
         .context("installing the SIGINT/SIGTERM handler")?;
     }
     let (req_tx, req_rx) = bounded::<ScanRequest>(cfg.file.daemon.queue);
-    let (proc_tx, proc_rx) = bounded::<(ScanRequest, Capture)>(1);
+    let (proc_tx, proc_rx) = bounded::<(ScanRequest, Capture, Arc<Config>)>(1);
 
     let capture = {
-        let (cfg, sh, tx) = (cfg.clone(), shared.clone(), req_tx.clone());
+        let (sh, tx) = (shared.clone(), req_tx.clone());
         std::thread::Builder::new()
             .name("capture".into())
-            .spawn(move || capture_loop(&cfg, rig, sim_rig, &sh, &req_rx, &tx, proc_tx))?
+            .spawn(move || capture_loop(rig, sim_rig, &sh, &req_rx, &tx, proc_tx))?
     };
     let processing = {
-        let (cfg, sh) = (cfg.clone(), shared.clone());
+        let sh = shared.clone();
         std::thread::Builder::new()
             .name("processing".into())
-            .spawn(move || process_loop(&cfg, &processor, &spool, &sh, proc_rx))?
+            .spawn(move || process_loop(&processor, &sh, proc_rx))?
     };
     let control = {
         let sh = shared.clone();
@@ -372,22 +384,38 @@ fn fail(sh: &Shared, req: ScanRequest, error: String, attempts: u32) {
 }
 
 fn capture_loop(
-    cfg: &Config,
     mut rig: Rig,
     sim_rig: Option<Arc<SimRig>>,
     sh: &Shared,
     req_rx: &Receiver<ScanRequest>,
     req_tx: &Sender<ScanRequest>,
-    proc_tx: Sender<(ScanRequest, Capture)>,
+    proc_tx: Sender<(ScanRequest, Capture, Arc<Config>)>,
 ) {
-    let holdoff = Duration::from_millis(cfg.file.daemon.finger_holdoff_ms);
     let mut last_finger: Option<Instant> = None;
     let mut link_warned = false;
+    // The acquisition settings loaded into the projector.
+    let mut configured = sh.config().file.acquire;
     while !sh.shutdown.load(Ordering::SeqCst) {
         sh.beat();
+        let cfg = sh.config();
+        let holdoff = Duration::from_millis(cfg.file.daemon.finger_holdoff_ms);
         match req_rx.try_recv() {
             Ok(req) => {
-                capture_one(cfg, &mut rig, &sim_rig, sh, req, &proc_tx);
+                if cfg.file.acquire != configured && !rig.link_broken {
+                    let schedule = rig
+                        .sim
+                        .as_ref()
+                        .map_or(cfg.file.patterns.clone(), |s| s.rig.schedule.clone());
+                    match crate::acquire::configure(&mut rig.link, &schedule, &cfg.file.acquire) {
+                        Ok(()) => configured = cfg.file.acquire,
+                        Err(e) => {
+                            sh.set(|s| s.queued = s.queued.saturating_sub(1));
+                            fail(sh, req, format!("applying the reloaded [acquire]: {e}"), 0);
+                            continue;
+                        }
+                    }
+                }
+                capture_one(&cfg, &mut rig, &sim_rig, sh, req, &proc_tx);
                 continue;
             }
             Err(TryRecvError::Disconnected) => break,
@@ -439,12 +467,12 @@ fn capture_loop(
 }
 
 fn capture_one(
-    cfg: &Config,
+    cfg: &Arc<Config>,
     rig: &mut Rig,
     sim_rig: &Option<Arc<SimRig>>,
     sh: &Shared,
     req: ScanRequest,
-    proc_tx: &Sender<(ScanRequest, Capture)>,
+    proc_tx: &Sender<(ScanRequest, Capture, Arc<Config>)>,
 ) {
     sh.set(|s| {
         s.queued = s.queued.saturating_sub(1);
@@ -483,8 +511,8 @@ fn capture_one(
             sh.set(|s| s.capture_retries += (c.attempts - 1) as u64);
             sh.beat();
             // Blocks while the processor is a capture behind: backpressure, not a drop.
-            if let Err(e) = proc_tx.send((req, c)) {
-                let (req, _) = e.into_inner();
+            if let Err(e) = proc_tx.send((req, c, cfg.clone())) {
+                let (req, _, _) = e.into_inner();
                 fail(sh, req, "the processing thread stopped".into(), 0);
             }
         }
@@ -493,20 +521,18 @@ fn capture_one(
 }
 
 fn process_loop(
-    cfg: &Config,
     processor: &Processor,
-    spool: &Path,
     sh: &Shared,
-    rx: Receiver<(ScanRequest, Capture)>,
+    rx: Receiver<(ScanRequest, Capture, Arc<Config>)>,
 ) {
-    for (req, cap) in rx {
+    for (req, cap, cfg) in rx {
         sh.set(|s| s.processing = true);
         let r = process_capture(
-            cfg,
+            &cfg,
             processor,
             &cap.frames,
             cap.wall_ms,
-            spool,
+            &cfg.file.output.spool_dir,
             cfg.file.daemon.record_frames,
         );
         sh.set(|s| s.processing = false);
@@ -610,16 +636,51 @@ fn serve(mut stream: UnixStream, sh: &Shared, tx: &Sender<ScanRequest>) -> std::
             Ok(what) => serde_json::json!({ "ok": true, "injected": what }),
             Err(e) => err_json(e),
         },
+        ["reload"] => match reload(sh) {
+            Ok(()) => serde_json::json!({ "ok": true, "reloaded": sh.config().source }),
+            Err(e) => {
+                tracing::error!("reload refused, keeping the running config: {e}");
+                err_json(e)
+            }
+        },
         ["clear"] => match inject(sh, &["clear"]) {
             Ok(_) => serde_json::json!({ "ok": true }),
             Err(e) => err_json(e),
         },
         _ => err_json(format!(
-            "unknown command {:?} (status, scan, trigger, inject FAULT…, clear)",
+            "unknown command {:?} (status, scan, trigger, reload, inject FAULT…, clear)",
             line.trim()
         )),
     };
     reply_json(&mut stream, &v)
+}
+
+/// Rereads the config file. Everything but the devices, the rig and the socket takes effect
+/// from the next scan; a change to those is refused (restart the daemon), as is a file that does
+/// not parse or validate. Either way a refusal keeps the running config.
+fn reload(sh: &Shared) -> Result<(), String> {
+    let new = Config::load(sh.config_path.as_deref()).map_err(|e| e.to_string())?;
+    let old = sh.config();
+    let (a, b) = (&old.file, &new.file);
+    let fixed = [
+        ("rig", a.rig == b.rig),
+        ("calibration", a.calibration == b.calibration),
+        ("projector", a.projector == b.projector),
+        ("cameras", a.cameras == b.cameras),
+        ("patterns", a.patterns == b.patterns),
+        ("sim", a.sim == b.sim),
+        ("daemon.socket", a.daemon.socket == b.daemon.socket),
+        ("daemon.queue", a.daemon.queue == b.daemon.queue),
+    ];
+    if let Some((key, _)) = fixed.iter().find(|(_, same)| !same) {
+        return Err(format!(
+            "{}: {key} changed; restart the daemon to apply it",
+            new.source
+        ));
+    }
+    *sh.config.lock().unwrap_or_else(|e| e.into_inner()) = Arc::new(new);
+    tracing::info!("config reloaded from {}", sh.config().source);
+    Ok(())
 }
 
 /// The faults `rollscan ctl inject` knows (simulated rig only); docs/testing.md lists them.

@@ -77,7 +77,7 @@ enum Mode {
         #[arg(long)]
         socket: Option<PathBuf>,
     },
-    /// Talk to a running daemon: status | scan | trigger | inject FAULT… | clear.
+    /// Talk to a running daemon: status | scan | trigger | reload | inject FAULT… | clear.
     Ctl {
         /// Control socket (overrides daemon.socket).
         #[arg(long)]
@@ -160,7 +160,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let dir = rollscan::app::unwrap_ply(&cfg, &cloud, method, &spool)?;
             println!("{}", dir.display());
         }
-        Mode::Daemon { socket } => rollscan::daemon::run(cfg, socket)?,
+        Mode::Daemon { socket } => rollscan::daemon::run(cfg, cli.config.clone(), socket)?,
         Mode::Ctl { socket, command } => {
             let socket = socket.unwrap_or_else(|| cfg.file.daemon.socket.clone());
             if !rollscan::daemon::ctl(&socket, &command)? {

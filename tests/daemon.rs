@@ -560,3 +560,39 @@ fn the_hardware_config_fails_clearly_without_its_devices() {
         "{e}"
     );
 }
+
+/// `rollscan ctl reload`: a config with an unknown key or an impossible value is refused naming
+/// the key, the daemon keeps the running config and the next scan succeeds; a good one applies
+/// from the next scan; a change to the rig itself is refused until a restart.
+#[test]
+fn reload_refuses_a_bad_config_and_keeps_running() {
+    let mut d = Daemon::start("reload", "", "");
+    let good = std::fs::read_to_string(&d.cfg).unwrap();
+    for (edit, expect) in [
+        ("[unwrap]\nmethd = \"hull\"\n", "methd"),
+        ("[acquire]\nexposure_us = 20000\n", "acquire.exposure_us"),
+        ("[sim]\nseed = 7\n", "sim changed"),
+    ] {
+        std::fs::write(&d.cfg, format!("{edit}{good}")).unwrap();
+        let (ok, v) = d.ctl(&["reload"]);
+        let e = v["error"].as_str().unwrap_or_default();
+        assert!(
+            !ok && e.contains("scanner.toml") && e.contains(expect),
+            "{v}"
+        );
+        assert!(d.running());
+        let v = d.scan_ok();
+        check_against_truth(Path::new(v["folder"].as_str().unwrap()));
+    }
+    // A good edit applies from the next scan.
+    std::fs::write(&d.cfg, format!("[unwrap]\nmethod = \"hull\"\n{good}")).unwrap();
+    let (ok, v) = d.ctl(&["reload"]);
+    assert!(ok, "{v}");
+    let v = d.scan_ok();
+    let r: Value = serde_json::from_slice(
+        &std::fs::read(Path::new(v["folder"].as_str().unwrap()).join("report.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(r["unwrap"]["method"], "hull");
+    assert_eq!(d.terminate().0, Some(0));
+}
