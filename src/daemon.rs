@@ -198,7 +198,7 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
     let cfg = Arc::new(cfg);
     let socket = socket.unwrap_or_else(|| cfg.file.daemon.socket.clone());
     let spool = &cfg.file.output.spool_dir;
-    std::fs::create_dir_all(&spool)
+    std::fs::create_dir_all(spool)
         .with_context(|| format!("output.spool_dir {}: cannot create", spool.display()))?;
     let notifier = Notifier::from_env();
     let (processor, sim_rig) = match cfg.file.rig {
