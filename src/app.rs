@@ -152,11 +152,11 @@ pub fn unwrap_and_render(
         ),
         wall_ms: (t1 - t0).as_secs_f64() * 1e3,
     });
+    let stretch = render_stretch(&unwrapped, &print);
     stages.push(StageTime {
         stage: "render".into(),
         wall_ms: t1r.elapsed().as_secs_f64() * 1e3,
     });
-    let stretch = render_stretch(&unwrapped, &print);
     Ok(UnwrapOut {
         unwrapped,
         print,
@@ -262,11 +262,12 @@ pub fn decode_report(fs: &FrameSet, result: &ScanResult, truth: &[CameraTruthRef
         crate::algo::phase::FringeOrientation::Vertical => 0,
         crate::algo::phase::FringeOrientation::Horizontal => 1,
     };
+    use rayon::prelude::*;
     let cameras: Vec<CameraMetrics> = result
         .cameras
-        .iter()
-        .zip(truth)
-        .zip(&fs.calibration.cameras)
+        .par_iter()
+        .zip(truth.par_iter())
+        .zip(fs.calibration.cameras.par_iter())
         .map(|((c, t), dev)| {
             let seen = |i: usize| t.flags[i] & (HIT | LIT) == HIT | LIT;
             let coord = |i: usize| t.proj[i][axis];
@@ -387,8 +388,8 @@ pub fn unwrap_metrics(
     truth: &UnwrapTruth,
     cloud: &crate::types::PointCloud,
     out: &UnwrapOut,
-    st: impl Fn(u16, u32) -> [f32; 2],
-    signal: impl Fn(f64, f64) -> f64,
+    st: impl Fn(u16, u32) -> [f32; 2] + Sync,
+    signal: impl Fn(f64, f64) -> f64 + Sync,
     report: &mut UnwrapReport,
 ) {
     let map = |p: &[f64; 3]| out.unwrapped.map_world(&nalgebra::Vector3::from(*p));
@@ -409,17 +410,27 @@ pub fn unwrap_metrics(
             })
             .collect(),
     );
-    let (mut got, mut want, mut mirrored) = (Vec::new(), Vec::new(), Vec::new());
-    for (k, o) in cloud.origin.iter().flatten().enumerate() {
-        let [s, t] = st(o.0, o.1).map(|v| v as f64);
-        if !(s.abs() <= truth.s_half_mm && t >= truth.t_min_mm && t <= truth.t_max_mm) {
-            continue;
-        }
-        let p = out.unwrapped.point_uw[k];
-        got.push(out.print.sample(p[0] as f64, p[1] as f64));
-        want.push(signal(s, t));
-        mirrored.push(signal(-s, t));
-    }
+    use rayon::prelude::*;
+    let origin = cloud.origin.as_deref().unwrap_or(&[]);
+    let samples: Vec<[f64; 3]> = origin
+        .par_iter()
+        .enumerate()
+        .filter_map(|(k, o)| {
+            let [s, t] = st(o.0, o.1).map(|v| v as f64);
+            if !(s.abs() <= truth.s_half_mm && t >= truth.t_min_mm && t <= truth.t_max_mm) {
+                return None;
+            }
+            let p = out.unwrapped.point_uw[k];
+            Some([
+                out.print.sample(p[0] as f64, p[1] as f64),
+                signal(s, t),
+                signal(-s, t),
+            ])
+        })
+        .collect();
+    let got: Vec<f64> = samples.iter().map(|x| x[0]).collect();
+    let want: Vec<f64> = samples.iter().map(|x| x[1]).collect();
+    let mirrored: Vec<f64> = samples.iter().map(|x| x[2]).collect();
     report.print_ncc = Some(ncc(&got, &want));
     report.print_ncc_mirrored = Some(ncc(&got, &mirrored));
 }
@@ -479,10 +490,22 @@ impl SimScanner {
         fs: &FrameSet,
         mut result: ScanResult,
     ) -> Result<(ScanResult, UnwrapOut, Report)> {
-        let out = unwrap_and_render(&result.cloud.points, &cfg.file.unwrap, &mut result.stages)?;
+        // The decode metrics need only the decode: measure them while the cloud is unwrapped.
+        let mut stages = std::mem::take(&mut result.stages);
+        let (out, (decode, decode_ms)) = rayon::join(
+            || unwrap_and_render(&result.cloud.points, &cfg.file.unwrap, &mut stages),
+            || {
+                let t0 = Instant::now();
+                let d = decode_report(fs, &result, &sim_truth(&self.rig));
+                (d, t0.elapsed().as_secs_f64() * 1e3)
+            },
+        );
+        result.stages = stages;
+        let out = out?;
         let mut unwrap = unwrap_report(&out);
         let casts = &self.rig.casts;
         let ridges = &self.rig.finger.ridges;
+        let t0 = Instant::now();
         unwrap_metrics(
             &self.truth,
             &result.cloud,
@@ -491,7 +514,13 @@ impl SimScanner {
             |s, t| ridges.phase(s, t).0.cos(),
             &mut unwrap,
         );
-        let decode = Some(decode_report(fs, &result, &sim_truth(&self.rig)));
+        let decode = Some(decode);
+        // Measuring against truth is the simulator's cost, not the scanner's: its own stage
+        // (the decode part ran alongside the unwrap).
+        result.stages.push(StageTime {
+            stage: "truth metrics".into(),
+            wall_ms: t0.elapsed().as_secs_f64() * 1e3 + decode_ms,
+        });
         let report = Report {
             rollscan_version: env!("CARGO_PKG_VERSION"),
             scan_id: new_scan_id(),
@@ -781,14 +810,21 @@ pub fn process_capture(
         }
     };
     log_decode(&report);
-    write_scan(
+    let t0 = Instant::now();
+    let dir = write_scan(
         spool,
         cfg,
         &result,
         Some(&out),
         &report,
         record.then_some(fs),
-    )
+    )?;
+    tracing::debug!(
+        "{}: written in {:.0} ms",
+        dir.display(),
+        t0.elapsed().as_secs_f64() * 1e3
+    );
+    Ok(dir)
 }
 
 #[cfg(test)]

@@ -422,7 +422,7 @@ fn capture_loop(
             Err(TryRecvError::Empty) => {}
         }
         // Idle: listen for the presence sensor.
-        match rig.link.next_event(Duration::from_millis(20)) {
+        match rig.link.next_event(Duration::from_millis(5)) {
             Ok(Some(Event::FingerPresent(true))) => {
                 let held = last_finger.is_some_and(|t| t.elapsed() < holdoff);
                 if cfg.file.daemon.finger_trigger && !held {
