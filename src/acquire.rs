@@ -229,6 +229,17 @@ pub fn acquire<P: Read + Write>(
     calibration: &RigCalibration,
     params: &AcquireParams,
 ) -> Result<Capture, AcquireError> {
+    acquire_counted(link, cameras, schedule, calibration, params).map_err(|(e, _)| e)
+}
+
+/// [`acquire`], with the number of attempts made when it fails.
+pub fn acquire_counted<P: Read + Write>(
+    link: &mut ProjectorLink<P>,
+    cameras: &mut [Box<dyn Camera>],
+    schedule: &PatternSchedule,
+    calibration: &RigCalibration,
+    params: &AcquireParams,
+) -> Result<Capture, (AcquireError, u32)> {
     let t0 = Instant::now();
     let mut attempt = 0;
     loop {
@@ -252,7 +263,7 @@ pub fn acquire<P: Read + Write>(
         }
         match result {
             Ok(frames) => {
-                safe?;
+                safe.map_err(|e| (e.into(), attempt))?;
                 return Ok(Capture {
                     frames: FrameSet {
                         calibration: calibration.clone(),
@@ -269,7 +280,7 @@ pub fn acquire<P: Read + Write>(
                     params.retries + 1
                 );
             }
-            Err(e) => return Err(e),
+            Err(e) => return Err((e, attempt)),
         }
     }
 }

@@ -501,6 +501,7 @@ impl SimScanner {
             },
         );
         result.stages = stages;
+        tracing::debug!("decode metrics against truth: {decode_ms:.0} ms (beside the unwrap)");
         let out = out?;
         let mut unwrap = unwrap_report(&out);
         let casts = &self.rig.casts;

@@ -497,8 +497,8 @@ fn capture_one(
         Ok(())
     };
     let result = match reopened {
-        Ok(()) => rig.capture(cfg).map_err(|e| format!("{e}")),
-        Err(e) => Err(format!("{e:#}")),
+        Ok(()) => rig.capture(cfg).map_err(|(e, n)| (format!("{e}"), n)),
+        Err(e) => Err((format!("{e:#}"), 0)),
     };
     let (discarded, bad) = rig.link.link_errors();
     sh.set(|s| {
@@ -516,7 +516,7 @@ fn capture_one(
                 fail(sh, req, "the processing thread stopped".into(), 0);
             }
         }
-        Err(e) => fail(sh, req, e, cfg.file.acquire.retries + 1),
+        Err((e, attempts)) => fail(sh, req, e, attempts),
     }
 }
 

@@ -270,9 +270,10 @@ fn software_stepping_with_recording_matches_truth_and_replays_exactly() {
 
 /// A fault that fails the scan with `expect` in its error, with no scan folder left behind, the
 /// daemon still running and the next scan succeeding once the fault is cleared.
-fn fails_then_recovers(d: &mut Daemon, expect: &[&str]) {
+fn fails_then_recovers(d: &mut Daemon, expect: &[&str]) -> Value {
     let before = whole_scan_folders(&d.spool).len();
-    let v = d.scan();
+    let failed = d.scan();
+    let v = &failed;
     assert!(v["ok"] == false, "the scan should have failed: {v}");
     let e = v["error"].as_str().unwrap();
     for x in expect {
@@ -289,6 +290,7 @@ fn fails_then_recovers(d: &mut Daemon, expect: &[&str]) {
     assert!(ok);
     let v = d.scan_ok();
     check_against_truth(Path::new(v["folder"].as_str().unwrap()));
+    failed
 }
 
 #[test]
@@ -334,7 +336,11 @@ fn a_dropped_frame_is_retried_and_persistent_drops_fail_naming_the_camera() {
     assert_eq!(d.status()["capture_retries"], 1);
     // A camera that loses every fifth frame fails every attempt.
     d.inject(&["lossy", "cam-left", "5"]);
-    fails_then_recovers(&mut d, &["camera cam-left", "dropped frame", "follows"]);
+    let v = fails_then_recovers(&mut d, &["camera cam-left", "dropped frame", "follows"]);
+    assert_eq!(
+        v["attempts"], 3,
+        "every attempt (1 + acquire.retries) was made: {v}"
+    );
 }
 
 #[test]

@@ -9,7 +9,7 @@ use crate::hw::projector::{DeviceInfo, ProjectorLink};
 use crate::hw::replay::DeviceEntry;
 use crate::hw::sim::SimRig;
 use crate::hw::sim::camera::SimCamera;
-use crate::hw::sim::projector::{Faults, SimProjectorDevice, SimShared};
+use crate::hw::sim::projector::{DeviceTiming, Faults, SimProjectorDevice, SimShared};
 use crate::hw::v4l2::{V4l2Camera, V4l2Request};
 use crate::types::RigCalibration;
 use anyhow::{Context, Result, bail};
@@ -89,7 +89,10 @@ impl Rig {
                     TTYPort::pair().context("cannot create a pseudo-terminal for the projector")?;
                 host.set_timeout(PORT_READ_TIMEOUT)?;
                 let pty = dev_port.name().unwrap_or_else(|| "pty".into());
-                let device = SimProjectorDevice::spawn(dev_port, Faults::default());
+                let timing = DeviceTiming {
+                    switch_us: rig.params.devices.pattern_switch_us,
+                };
+                let device = SimProjectorDevice::spawn_with(dev_port, Faults::default(), timing);
                 let name = format!("{} ({pty})", rig.calibration.projector.id);
                 let (mut link, info) =
                     ProjectorLink::open(host, &name, timeout, f.projector.retries)?;
@@ -173,13 +176,14 @@ impl Rig {
         Ok(())
     }
 
-    /// One capture sequence (with its retries). Marks the rig broken when a device vanished.
-    pub fn capture(&mut self, cfg: &Config) -> Result<Capture, AcquireError> {
+    /// One capture sequence (with its retries); a failure comes with the attempts made. Marks
+    /// the rig broken when a device vanished.
+    pub fn capture(&mut self, cfg: &Config) -> Result<Capture, (AcquireError, u32)> {
         let schedule = match &self.sim {
             Some(s) => s.rig.schedule.clone(),
             None => cfg.file.patterns.clone(),
         };
-        let r = acquire::acquire(
+        let r = acquire::acquire_counted(
             &mut self.link,
             &mut self.cameras,
             &schedule,
@@ -187,10 +191,10 @@ impl Rig {
             &cfg.file.acquire,
         );
         match &r {
-            Err(AcquireError::Projector(crate::hw::projector::ProjectorError::Io { .. })) => {
+            Err((AcquireError::Projector(crate::hw::projector::ProjectorError::Io { .. }), _)) => {
                 self.link_broken = true
             }
-            Err(e) if e.needs_reopen() => self.broken = true,
+            Err((e, _)) if e.needs_reopen() => self.broken = true,
             _ => {}
         }
         r

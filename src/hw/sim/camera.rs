@@ -1,7 +1,8 @@
 //! A simulated camera behind the [`Camera`] trait. Free-running, each grab exposes what the
 //! simulated projector shows at that moment; triggered, each grab waits for the projector's next
-//! trigger-out pulse and exposes the pattern of that pulse, `TRIGGER_LATENCY_US` after it. Frames
+//! trigger-out pulse and exposes the pattern of that pulse. Frames
 //! carry the host's monotonic timestamp and the camera's own sequence number, as V4L2 frames do,
+//! (triggered exposures start `sim.devices.trigger_latency_us` after the pulse),
 //! and the camera's injected faults (lost frames, silence, disappearance) act as a driver's would.
 
 use super::SimRig;
@@ -12,9 +13,6 @@ use crate::hw::v4l2::CameraError;
 use crate::types::Frame;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-
-/// Exposure start after the trigger pulse, µs.
-pub const TRIGGER_LATENCY_US: u64 = 150;
 
 pub struct SimCamera {
     rig: Arc<SimRig>,
@@ -190,7 +188,8 @@ impl Camera for SimCamera {
                 self.sequence += 1;
                 continue;
             }
-            return Ok(self.expose(Some(pulse.index), pulse.host_us + TRIGGER_LATENCY_US));
+            let latency = self.rig.params.devices.trigger_latency_us;
+            return Ok(self.expose(Some(pulse.index), pulse.host_us + latency));
         }
     }
 

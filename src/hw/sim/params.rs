@@ -15,6 +15,26 @@ pub struct SimParams {
     pub render: RenderParams,
     pub projector: SimProjector,
     pub cameras: Vec<SimCamera>,
+    pub devices: DeviceParams,
+}
+
+/// `[sim.devices]`: timing of the simulated projector device and cameras.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeviceParams {
+    /// A triggered camera's exposure starts this long after the trigger pulse, µs.
+    pub trigger_latency_us: u64,
+    /// A shown pattern reaches the DMD (and is confirmed) this long after the request, µs.
+    pub pattern_switch_us: u64,
+}
+
+impl Default for DeviceParams {
+    fn default() -> Self {
+        DeviceParams {
+            trigger_latency_us: 150,
+            pattern_switch_us: 300,
+        }
+    }
 }
 
 impl Default for SimParams {
@@ -38,6 +58,7 @@ impl Default for SimParams {
                 cam("cam-centre", 0.0),
                 cam("cam-right", 45.0),
             ],
+            devices: DeviceParams::default(),
         }
     }
 }
