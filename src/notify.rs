@@ -1,6 +1,7 @@
 //! systemd's notification protocol (sd_notify(3)): datagrams like `READY=1` to the socket named
 //! by `$NOTIFY_SOCKET` (a path, or `@name` for the abstract namespace). Without the variable
-//! (not run by systemd) every call is a no-op.
+//! (not run by systemd) every call is a no-op. Sends never block: a full receive queue drops the
+//! notification rather than stalling a scan.
 
 use std::os::unix::net::UnixDatagram;
 use std::time::Duration;
@@ -15,14 +16,20 @@ impl Notifier {
         let Some(path) = std::env::var_os("NOTIFY_SOCKET") else {
             return Notifier { socket: None };
         };
-        let path = path.to_string_lossy().into_owned();
+        Notifier::to(&path.to_string_lossy())
+    }
+
+    /// Notifies the socket at `path` (`@name`: abstract namespace).
+    pub fn to(path: &str) -> Notifier {
         let addr = if let Some(name) = path.strip_prefix('@') {
             use std::os::linux::net::SocketAddrExt;
             std::os::unix::net::SocketAddr::from_abstract_name(name.as_bytes())
         } else {
-            std::os::unix::net::SocketAddr::from_pathname(&path)
+            std::os::unix::net::SocketAddr::from_pathname(path)
         };
-        match (UnixDatagram::unbound(), addr) {
+        // Never block the daemon on a busy receiver: a notification that does not fit is dropped.
+        let sock = UnixDatagram::unbound().and_then(|s| s.set_nonblocking(true).map(|_| s));
+        match (sock, addr) {
             (Ok(s), Ok(a)) => Notifier {
                 socket: Some((s, a)),
             },
@@ -70,16 +77,24 @@ mod tests {
         let _ = std::fs::remove_file(&path);
         let rx = UnixDatagram::bind(&path).unwrap();
         rx.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
-        let n = Notifier {
-            socket: Some((
-                UnixDatagram::unbound().unwrap(),
-                std::os::unix::net::SocketAddr::from_pathname(&path).unwrap(),
-            )),
-        };
+        let n = Notifier::to(path.to_str().unwrap());
+        assert!(n.enabled());
         n.notify("READY=1\nSTATUS=idle");
         let mut buf = [0u8; 64];
         let len = rx.recv(&mut buf).unwrap();
         assert_eq!(&buf[..len], b"READY=1\nSTATUS=idle");
+        // A receiver that stops reading must not stall the sender (its queue holds ~10).
+        let (tx, done) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for _ in 0..1000 {
+                n.notify("WATCHDOG=1");
+            }
+            let _ = tx.send(());
+        });
+        assert!(
+            done.recv_timeout(Duration::from_secs(20)).is_ok(),
+            "notify blocked on a full socket"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
