@@ -389,7 +389,7 @@ pub fn unwrap_metrics(
     cloud: &crate::types::PointCloud,
     out: &UnwrapOut,
     st: impl Fn(u16, u32) -> [f32; 2] + Sync,
-    signal: impl Fn(f64, f64) -> f64 + Sync,
+    signal: impl Fn(u16, u32, f64, f64) -> [f64; 2] + Sync,
     report: &mut UnwrapReport,
 ) {
     let map = |p: &[f64; 3]| out.unwrapped.map_world(&nalgebra::Vector3::from(*p));
@@ -421,11 +421,8 @@ pub fn unwrap_metrics(
                 return None;
             }
             let p = out.unwrapped.point_uw[k];
-            Some([
-                out.print.sample(p[0] as f64, p[1] as f64),
-                signal(s, t),
-                signal(-s, t),
-            ])
+            let [want, mirrored] = signal(o.0, o.1, s, t);
+            Some([out.print.sample(p[0] as f64, p[1] as f64), want, mirrored])
         })
         .collect();
     let got: Vec<f64> = samples.iter().map(|x| x[0]).collect();
@@ -441,6 +438,10 @@ pub struct SimScanner {
     pub prepared: Prepared,
     /// Truth for the unwrap metrics (grid, its geodesics, minutiae pairs).
     pub truth: UnwrapTruth,
+    /// Per camera and pixel in the print area, the truth ridge signal cos φ(s, t) and its
+    /// mirror cos φ(−s, t) (NaN elsewhere): computed once, so each scan's print correlation is
+    /// a lookup instead of 30 spiral phases per point.
+    truth_signal: Vec<Vec<[f32; 2]>>,
     pub setup_ms: f64,
 }
 
@@ -450,7 +451,30 @@ impl SimScanner {
         let rig = build_sim(cfg, seed)?;
         let prepared = Prepared::new(&rig.calibration, rig.schedule.orientation);
         let truth = rig.unwrap_truth();
+        let ridges = &rig.finger.ridges;
+        let truth_signal = rig
+            .casts
+            .iter()
+            .map(|c| {
+                use rayon::prelude::*;
+                c.st.par_iter()
+                    .map(|&[s, t]| {
+                        let (s, t) = (s as f64, t as f64);
+                        if s.abs() <= truth.s_half_mm && t >= truth.t_min_mm && t <= truth.t_max_mm
+                        {
+                            [
+                                ridges.phase(s, t).0.cos() as f32,
+                                ridges.phase(-s, t).0.cos() as f32,
+                            ]
+                        } else {
+                            [f32::NAN; 2]
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
         Ok(SimScanner {
+            truth_signal,
             rig: std::sync::Arc::new(rig),
             prepared,
             truth,
@@ -458,8 +482,11 @@ impl SimScanner {
         })
     }
 
-    /// Unwrap metrics against truth: grid distortion and print correlation (also against the
-    /// mirrored truth, which a correct print must not match).
+    /// The truth ridge signal and its mirror at pixel `i` of camera `c`.
+    pub fn truth_signal(&self, c: u16, i: u32) -> [f64; 2] {
+        self.truth_signal[c as usize][i as usize].map(|v| v as f64)
+    }
+
     /// Captures, decodes and unwraps scan number `n`.
     pub fn scan(&self, cfg: &Config, n: u64) -> Result<(FrameSet, ScanResult, UnwrapOut, Report)> {
         let (fs, result) = self.capture_and_decode(cfg, n)?;
@@ -505,14 +532,13 @@ impl SimScanner {
         let out = out?;
         let mut unwrap = unwrap_report(&out);
         let casts = &self.rig.casts;
-        let ridges = &self.rig.finger.ridges;
         let t0 = Instant::now();
         unwrap_metrics(
             &self.truth,
             &result.cloud,
             &out,
             |c, i| casts[c as usize].st[i as usize],
-            |s, t| ridges.phase(s, t).0.cos(),
+            |c, i, _, _| self.truth_signal(c, i),
             &mut unwrap,
         );
         let decode = Some(decode);
@@ -727,7 +753,7 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path) -> Result<PathBuf> {
             &result.cloud,
             &out,
             |c, i| cams[c as usize].st[i as usize],
-            signal,
+            |_, _, s, t| [signal(s, t), signal(-s, t)],
             u,
         );
     }

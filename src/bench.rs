@@ -211,13 +211,12 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
             let out = crate::app::unwrap_and_render(&cloud.points, &u, &mut Vec::new())?;
             let mut rep = crate::app::UnwrapReport::empty(&out);
             let casts = &scanner.rig.casts;
-            let ridges = &scanner.rig.finger.ridges;
             crate::app::unwrap_metrics(
                 &scanner.truth,
                 &cloud,
                 &out,
                 |c, i| casts[c as usize].st[i as usize],
-                |s, t| ridges.phase(s, t).0.cos(),
+                |c, i, _, _| scanner.truth_signal(c, i),
                 &mut rep,
             );
             println!(
