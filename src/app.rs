@@ -51,6 +51,12 @@ pub struct UnwrapReport {
     pub stress_mds: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub stress_final: Option<f64>,
+    /// `sphere`: the fitted sphere and the pole of its map.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sphere: Option<crate::algo::classic::SphereFit>,
+    /// `springs`: sweeps, convergence and spring energy before and after.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub springs: Option<crate::algo::classic::Relaxation>,
     /// Against ground truth (live simulated scans).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub distortion: Option<DistortionMetrics>,
@@ -184,6 +190,8 @@ fn unwrap_report(out: &UnwrapOut) -> UnwrapReport {
         },
         stress_mds: f.map(|f| f.stress_mds),
         stress_final: f.map(|f| f.stress_final),
+        sphere: out.unwrapped.sphere,
+        springs: out.unwrapped.relaxation,
         distortion: None,
         print_ncc: None,
         print_ncc_mirrored: None,

@@ -64,7 +64,7 @@ enum Mode {
     Unwrap {
         /// The cloud (ASCII or binary PLY, mm; normals optional).
         cloud: PathBuf,
-        /// surface, hull or cylinder (overrides unwrap.method).
+        /// surface, hull, cylinder, equidistant, sphere or springs (overrides unwrap.method).
         #[arg(long)]
         method: Option<rollscan::algo::unwrap::Method>,
         /// Output folder's parent (overrides output.spool_dir).

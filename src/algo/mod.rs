@@ -3,6 +3,7 @@
 
 pub mod base;
 pub mod camera;
+pub mod classic;
 pub mod curvature;
 pub mod error;
 pub mod flatten;

@@ -7,6 +7,8 @@
 //! - `hull`: the thesis's method — the scan's convex hull without its closing faces, resampled on
 //!   the base grid ([`super::hull`]), flattened the same way.
 //! - `cylinder`: Chen et al.'s cylindrical unwrapping, (θ, y) ↦ (R·θ, y) with R the mean radius.
+//! - `equidistant`, `sphere`, `springs`: the other methods the thesis compares against
+//!   ([`super::classic`]).
 //!
 //! The 2D frame is then fixed by Procrustes (rotation and, if needed, reflection) against the
 //! contact-print convention: the fingertip up, and mirrored like an ink impression — the finger's
@@ -28,6 +30,9 @@ pub enum Method {
     Surface,
     Hull,
     Cylinder,
+    Equidistant,
+    Sphere,
+    Springs,
 }
 
 impl std::str::FromStr for Method {
@@ -35,9 +40,14 @@ impl std::str::FromStr for Method {
     fn from_str(s: &str) -> Result<Method, String> {
         match s {
             "surface" => Ok(Method::Surface),
+            "hull" => Ok(Method::Hull),
             "cylinder" => Ok(Method::Cylinder),
+            "equidistant" => Ok(Method::Equidistant),
+            "sphere" => Ok(Method::Sphere),
+            "springs" => Ok(Method::Springs),
             other => Err(format!(
-                "unknown unwrap method {other:?} (surface, cylinder)"
+                "unknown unwrap method {other:?} (surface, hull, cylinder, equidistant, sphere, \
+                 springs)"
             )),
         }
     }
@@ -53,6 +63,7 @@ pub struct UnwrapParams {
     pub knn: super::knn::KnnParams,
     pub base: BaseParams,
     pub flatten: FlattenParams,
+    pub springs: super::classic::SpringParams,
     /// Print resolution.
     pub ppi: f64,
 }
@@ -75,6 +86,7 @@ impl Default for UnwrapParams {
             knn: super::knn::KnnParams::default(),
             base: BaseParams::default(),
             flatten: FlattenParams::default(),
+            springs: super::classic::SpringParams::default(),
             ppi: 500.0,
         }
     }
@@ -92,6 +104,10 @@ pub struct Unwrapped {
     /// [`curvature_signal`] has replaced it.
     pub ridge_mm: Vec<f32>,
     pub flattening: Option<Flattening>,
+    /// `sphere`: the fitted sphere and the map's pole.
+    pub sphere: Option<super::classic::SphereFit>,
+    /// `springs`: how the relaxation went.
+    pub relaxation: Option<super::classic::Relaxation>,
 }
 
 impl Unwrapped {
@@ -117,6 +133,7 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
     let g = base.grid.clone();
     let on_mesh: Vec<bool> = base.mesh.vert_tris.iter().map(|t| !t.is_empty()).collect();
     // Raw 2D per base vertex, and the reference frame (−R·θ, −y) it must be oriented to.
+    let (mut sphere, mut relaxation) = (None, None);
     let (raw, flattening): (Vec<[f64; 2]>, Option<Flattening>) = match p.method {
         Method::Surface => {
             let f = flatten_mesh(&base.mesh, &p.flatten)?;
@@ -153,6 +170,18 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
                 .collect();
             (uv, None)
         }
+        Method::Equidistant => (super::classic::equidistant(&base), None),
+        Method::Sphere => {
+            let (uv, fit) = super::classic::sphere(&base)?;
+            sphere = Some(fit);
+            (uv, None)
+        }
+        Method::Springs => {
+            let init = super::classic::equidistant(&base);
+            let (uv, r) = super::classic::springs(&base, &init, &p.springs);
+            relaxation = Some(r);
+            (uv, None)
+        }
     };
     let r = base.frame.radius_mm;
     let reference = |k: usize| {
@@ -181,6 +210,8 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         point_uw: Vec::new(),
         ridge_mm: Vec::new(),
         flattening,
+        sphere,
+        relaxation,
     };
     let mapped: Vec<([f32; 2], f32)> = points
         .par_iter()
