@@ -44,13 +44,21 @@ fn median(v: &mut [f64]) -> f64 {
     v[v.len() / 2]
 }
 
-fn rss(socket: &Path) -> u64 {
-    ctl(socket, "status")["status"]["rss_kib"].as_u64().unwrap()
+/// (resident set, live heap) in KiB.
+fn memory(socket: &Path) -> (u64, u64) {
+    let s = ctl(socket, "status")["status"].clone();
+    (
+        s["rss_kib"].as_u64().unwrap(),
+        s["heap_kib"].as_u64().unwrap(),
+    )
 }
 
 /// `n` scans with `clients` clients each waiting on its own scan (so the queue stays full);
 /// returns (wall seconds, RSS samples every 10 scans).
-fn continuous(socket: &Path, n: usize, clients: usize) -> (f64, Vec<(usize, u64)>) {
+/// (scans done, (resident set, live heap) KiB).
+type Sample = (usize, (u64, u64));
+
+fn continuous(socket: &Path, n: usize, clients: usize) -> (f64, Vec<Sample>) {
     let done = std::sync::atomic::AtomicUsize::new(0);
     let samples = std::sync::Mutex::new(Vec::new());
     let t0 = Instant::now();
@@ -64,7 +72,7 @@ fn continuous(socket: &Path, n: usize, clients: usize) -> (f64, Vec<(usize, u64)
                     }
                     scan(socket);
                     if (k + 1) % 10 == 0 {
-                        samples.lock().unwrap().push((k + 1, rss(socket)));
+                        samples.lock().unwrap().push((k + 1, memory(socket)));
                     }
                 }
             });
@@ -95,10 +103,12 @@ fn main() {
         assert!(t0.elapsed() < Duration::from_secs(300), "daemon not ready");
         std::thread::sleep(Duration::from_millis(50));
     }
+    let (r0, h0) = memory(&socket);
     println!(
-        "daemon ready in {:.1} s (rig built, truth computed); RSS {} MiB",
+        "daemon ready in {:.1} s (rig built, truth computed); RSS {} KiB, live heap {} KiB",
         t0.elapsed().as_secs_f64(),
-        rss(&socket) / 1024
+        r0,
+        h0
     );
     scan(&socket); // warm-up
 
@@ -135,10 +145,22 @@ fn main() {
     );
 
     let (secs, samples) = continuous(&socket, scans, 2);
-    println!("memory, {scans} consecutive scans in {secs:.0} s: RSS (KiB) after n scans:");
-    for (n, kib) in &samples {
-        println!("  {n:>4}  {kib}");
+    println!(
+        "memory, {scans} consecutive scans in {secs:.0} s: after n scans, resident set and live \
+         heap (KiB; sampled mid-pipeline, so the heap includes the scans in flight):"
+    );
+    for (n, (rss, heap)) in &samples {
+        println!("  {n:>4}  {rss:>8}  {heap:>8}");
     }
+    let heaps: Vec<f64> = samples.iter().map(|s| s.1.1 as f64).collect();
+    let idle = memory(&socket);
+    println!(
+        "live heap over the run: min {:.0}, max {:.0} KiB; idle after the run: RSS {} KiB, heap {} KiB",
+        heaps.iter().cloned().fold(f64::INFINITY, f64::min),
+        heaps.iter().cloned().fold(0.0, f64::max),
+        idle.0,
+        idle.1
+    );
     let st = ctl(&socket, "status")["status"].clone();
     println!(
         "status: {} ok, {} failed, {} retries",

@@ -193,6 +193,8 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
         );
     }
     println!();
+    methods_table(cfg, &fs, &scanner, params, repeat)?;
+    println!();
     println!("| k | normal variation (stride 2 cloud) | curvature-signal print NCC vs truth |");
     println!("|---|---|---|");
     {
@@ -239,6 +241,71 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
         println!(
             "peak resident set of the whole process (simulator included): {:.1} MB",
             rss as f64 / MB
+        );
+    }
+    Ok(())
+}
+
+/// Every unwrap method on the default finger's stride-2 cloud (the thesis's scan size): grid
+/// error against the truth geodesics (all pairs, local pairs, the thesis's Euclidean variant),
+/// print NCC, and the unwrap + render time (median of `repeat.min(5)` runs). docs/algorithms.md
+/// quotes this table.
+fn methods_table(
+    cfg: &Config,
+    fs: &crate::types::FrameSet,
+    scanner: &crate::app::SimScanner,
+    params: crate::pipeline::ProcessParams,
+    repeat: usize,
+) -> Result<()> {
+    use crate::algo::unwrap::Method;
+    let mut p = params;
+    p.merge.stride = 2;
+    let cloud = pipeline::process(fs, &scanner.prepared, &p)?.cloud;
+    println!(
+        "| method ({} points) | all pairs | local pairs | thesis Euclidean | print NCC | unwrap + render ms (min) |",
+        cloud.len()
+    );
+    println!("|---|---|---|---|---|---|");
+    for method in [
+        Method::Cylinder,
+        Method::Equidistant,
+        Method::Sphere,
+        Method::Springs,
+        Method::Hull,
+        Method::Surface,
+    ] {
+        let mut u = cfg.file.unwrap;
+        u.method = method;
+        let mut times = Vec::new();
+        let mut last = None;
+        for _ in 0..repeat.clamp(1, 5) {
+            let mut stages = Vec::new();
+            let out = crate::app::unwrap_and_render(&cloud.points, &u, &mut stages)?;
+            times.push(stage_ms(&stages, "unwrap") + stage_ms(&stages, "render"));
+            last = Some(out);
+        }
+        let out = last.expect("at least one run");
+        let mut rep = crate::app::UnwrapReport::empty(&out);
+        let casts = &scanner.rig.casts;
+        crate::app::unwrap_metrics(
+            &scanner.truth,
+            &cloud,
+            &out,
+            |c, i| casts[c as usize].st[i as usize],
+            |c, i, _, _| scanner.truth_signal(c, i),
+            &mut rep,
+        );
+        let d = rep.distortion.expect("distortion measured");
+        let name = serde_json::to_value(method)?;
+        println!(
+            "| {} | {:.2}% | {:.2}% | {:.2}% | {:.3} | {:.0} ({:.0}) |",
+            name.as_str().unwrap_or("?"),
+            d.all_pairs * 100.0,
+            d.local_pairs * 100.0,
+            d.euclidean_all_pairs * 100.0,
+            rep.print_ncc.unwrap_or(f64::NAN),
+            median(times.clone()),
+            min(&times)
         );
     }
     Ok(())

@@ -97,6 +97,9 @@ pub struct Status {
     pub link_bad_frames: usize,
     /// Resident memory of the daemon, KiB.
     pub rss_kib: u64,
+    /// Live heap bytes of the daemon, KiB (counted by the binary's allocator): what RSS holds
+    /// beyond it is memory the allocator keeps for reuse.
+    pub heap_kib: u64,
 }
 
 struct Shared {
@@ -616,6 +619,7 @@ fn serve(mut stream: UnixStream, sh: &Shared, tx: &Sender<ScanRequest>) -> std::
             let mut s = sh.status().clone();
             s.uptime_s = sh.started.elapsed().as_secs_f64();
             s.rss_kib = rss_kib();
+            s.heap_kib = (crate::bench::heap_live() / 1024) as u64;
             serde_json::json!({ "ok": true, "status": s })
         }
         ["scan"] => {

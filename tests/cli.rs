@@ -391,7 +391,15 @@ fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
     )
     .unwrap();
     let out = t.path().join("out");
-    for method in ["surface", "cylinder"] {
+    let methods = [
+        "surface",
+        "hull",
+        "cylinder",
+        "equidistant",
+        "sphere",
+        "springs",
+    ];
+    for method in methods {
         let o = rollscan(&[
             "unwrap",
             ascii.to_str().unwrap(),
@@ -402,17 +410,28 @@ fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
         ]);
         assert!(o.status.success(), "{method}: {}", stderr(&o));
     }
-    assert_eq!(entries(&out).len(), 2);
+    assert_eq!(entries(&out).len(), methods.len());
+    let mut seen = Vec::new();
     for d in entries(&out) {
         let r: serde_json::Value =
             serde_json::from_slice(&std::fs::read(out.join(&d).join("report.json")).unwrap())
                 .unwrap();
+        seen.push(r["unwrap"]["method"].as_str().unwrap().to_string());
+        match r["unwrap"]["method"].as_str().unwrap() {
+            "springs" => assert!(r["unwrap"]["springs"]["iterations"].as_u64().unwrap() > 0),
+            "sphere" => assert!(r["unwrap"]["sphere"]["radius_mm"].as_f64().unwrap() > 5.0),
+            _ => {}
+        }
         assert!(out.join(&d).join("print.png").is_file());
         assert!(
             r["unwrap"]["print"]["width_px"].as_u64().unwrap() > 100,
             "{r}"
         );
     }
+    seen.sort();
+    let mut want: Vec<String> = methods.iter().map(|m| m.to_string()).collect();
+    want.sort();
+    assert_eq!(seen, want);
     let bad = t.path().join("bad.ply");
     let failed = t.path().join("failed");
     let cases: Vec<(&str, Vec<u8>, &str)> = vec![
