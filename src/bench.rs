@@ -247,8 +247,9 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
 }
 
 /// Every unwrap method on the default finger's stride-2 cloud (the thesis's scan size): grid
-/// error against the truth geodesics (all pairs, local pairs, the thesis's Euclidean variant),
-/// print NCC, and the unwrap + render time (median of `repeat.min(5)` runs). docs/algorithms.md
+/// error against the truth geodesics (all pairs, local pairs, the thesis's Euclidean variant)
+/// and the unwrap + render time (the print NCC is left out: the print is rendered from the same
+/// per-point map it would be sampled through, so it does not tell maps apart) (median of `repeat.min(5)` runs). docs/algorithms.md
 /// quotes this table.
 fn methods_table(
     cfg: &Config,
@@ -262,10 +263,10 @@ fn methods_table(
     p.merge.stride = 2;
     let cloud = pipeline::process(fs, &scanner.prepared, &p)?.cloud;
     println!(
-        "| method ({} points) | all pairs | local pairs | thesis Euclidean | print NCC | unwrap + render ms (min) |",
+        "| method ({} points) | all pairs | local pairs | thesis Euclidean | unwrap + render ms (min) |",
         cloud.len()
     );
-    println!("|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|");
     for method in [
         Method::Cylinder,
         Method::Equidistant,
@@ -298,12 +299,11 @@ fn methods_table(
         let d = rep.distortion.expect("distortion measured");
         let name = serde_json::to_value(method)?;
         println!(
-            "| {} | {:.2}% | {:.2}% | {:.2}% | {:.3} | {:.0} ({:.0}) |",
+            "| {} | {:.2}% | {:.2}% | {:.2}% | {:.0} ({:.0}) |",
             name.as_str().unwrap_or("?"),
             d.all_pairs * 100.0,
             d.local_pairs * 100.0,
             d.euclidean_all_pairs * 100.0,
-            rep.print_ncc.unwrap_or(f64::NAN),
             median(times.clone()),
             min(&times)
         );
