@@ -551,3 +551,53 @@ fn several_scans_run_through_the_pipeline() {
         assert!(r["unwrap"]["print_ncc"].as_f64().unwrap() > 0.5, "{d}: {r}");
     }
 }
+
+/// The classic methods run through `scan` and `replay` as configured and fill the same truth
+/// fields of report.json as the default method (grid error, Euclidean variant, minutiae pairs).
+#[test]
+fn classic_methods_run_through_scan_and_replay() {
+    let t = TempDir::new("methods");
+    let set = record(t.path());
+    for method in ["equidistant", "sphere", "springs"] {
+        let cfg = t.path().join(format!("{method}.toml"));
+        std::fs::write(
+            &cfg,
+            format!(
+                "[unwrap]\nmethod = \"{method}\"\n{}",
+                std::fs::read_to_string(small_rig()).unwrap()
+            ),
+        )
+        .unwrap();
+        for mode in ["scan", "replay"] {
+            let spool = t.path().join(format!("{method}-{mode}"));
+            let mut args = vec!["--config", cfg.to_str().unwrap(), mode];
+            if mode == "replay" {
+                args.push(set.to_str().unwrap());
+            }
+            args.extend(["--out", spool.to_str().unwrap()]);
+            let o = rollscan(&args);
+            assert!(o.status.success(), "{method} {mode}: {}", stderr(&o));
+            let r: serde_json::Value = serde_json::from_slice(
+                &std::fs::read(only_scan_folder(&spool).join("report.json")).unwrap(),
+            )
+            .unwrap();
+            let u = &r["unwrap"];
+            assert_eq!(u["method"], method, "{u}");
+            let d = &u["distortion"];
+            // Truth-measured, and (for these smooth methods on the pad) well under 10%.
+            for k in ["all_pairs", "local_pairs", "euclidean_all_pairs"] {
+                let v = d[k].as_f64().unwrap();
+                assert!(v > 0.0 && v < 0.10, "{method} {mode}: {k} = {v}");
+            }
+            assert_eq!(u["minutiae_pairs"].as_array().unwrap().len(), 4, "{u}");
+            assert!(
+                r["stages"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .any(|s| s["stage"] == format!("unwrap:{method}")),
+                "{r}"
+            );
+        }
+    }
+}
