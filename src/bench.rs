@@ -246,7 +246,7 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
     Ok(())
 }
 
-/// Every unwrap method on the default finger's stride-2 cloud (the thesis's scan size): grid
+/// Every unwrap method on the default finger's cloud thinned to 220,000 points: grid
 /// error against the truth geodesics (all pairs, local pairs, the thesis's Euclidean variant)
 /// and the unwrap + render time (the print NCC is left out: the print is rendered from the same
 /// per-point map it would be sampled through, so it does not tell maps apart) (median of `repeat.min(5)` runs). docs/algorithms.md
@@ -259,9 +259,21 @@ fn methods_table(
     repeat: usize,
 ) -> Result<()> {
     use crate::algo::unwrap::Method;
-    let mut p = params;
-    p.merge.stride = 2;
-    let cloud = pipeline::process(fs, &scanner.prepared, &p)?.cloud;
+    // The full cloud thinned evenly to the thesis's 220,000 points (every attribute kept with
+    // its point, so the truth metrics still find each point's pixel).
+    let full = pipeline::process(fs, &scanner.prepared, &params)?.cloud;
+    let want = 220_000usize.min(full.len());
+    let keep: Vec<usize> = (0..want).map(|i| i * full.len() / want).collect();
+    let pick = |v: &Option<Vec<_>>| v.as_ref().map(|v: &Vec<_>| keep.iter().map(|&i| v[i]).collect());
+    let cloud = crate::types::PointCloud {
+        points: keep.iter().map(|&i| full.points[i]).collect(),
+        normals: pick(&full.normals),
+        colors: None,
+        origin: full
+            .origin
+            .as_ref()
+            .map(|o| keep.iter().map(|&i| o[i]).collect()),
+    };
     println!(
         "| method ({} points) | all pairs | local pairs | thesis Euclidean | unwrap + render ms (min) |",
         cloud.len()
