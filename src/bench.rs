@@ -264,7 +264,10 @@ fn methods_table(
     let full = pipeline::process(fs, &scanner.prepared, &params)?.cloud;
     let want = 220_000usize.min(full.len());
     let keep: Vec<usize> = (0..want).map(|i| i * full.len() / want).collect();
-    let pick = |v: &Option<Vec<_>>| v.as_ref().map(|v: &Vec<_>| keep.iter().map(|&i| v[i]).collect());
+    let pick = |v: &Option<Vec<_>>| {
+        v.as_ref()
+            .map(|v: &Vec<_>| keep.iter().map(|&i| v[i]).collect())
+    };
     let cloud = crate::types::PointCloud {
         points: keep.iter().map(|&i| full.points[i]).collect(),
         normals: pick(&full.normals),
