@@ -92,6 +92,8 @@ pub struct DaemonParams {
     pub finger_holdoff_ms: u64,
     /// Also write each scan's frame set (frames/ in the scan folder) for replay.
     pub record_frames: bool,
+    /// Ask the projector for its status this often while idle, ms (0: never).
+    pub health_interval_ms: u64,
 }
 
 impl Default for DaemonParams {
@@ -102,6 +104,7 @@ impl Default for DaemonParams {
             finger_trigger: true,
             finger_holdoff_ms: 2000,
             record_frames: false,
+            health_interval_ms: 5000,
         }
     }
 }

@@ -81,6 +81,9 @@ pub struct Status {
     pub processing: bool,
     pub rig: &'static str,
     pub projector: String,
+    /// Whether the projector answered its last status query (asked every
+    /// `daemon.health_interval_ms` while idle).
+    pub projector_ok: bool,
     pub cameras: Vec<String>,
     pub uptime_s: f64,
     pub queued: usize,
@@ -245,6 +248,7 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
                 rig.info.firmware[2]
             ),
             cameras: rig.cameras.iter().map(|c| c.id()).collect(),
+            projector_ok: true,
             ..Status::default()
         }),
         shutdown: AtomicBool::new(false),
@@ -308,8 +312,8 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
             && last_ping.elapsed() >= w / 2
         {
             // Ping only while the capture thread is alive (not stuck in a device call).
-            let age = shared.started.elapsed().as_millis() as u64
-                - shared.heartbeat_ms.load(Ordering::Relaxed);
+            let age = (shared.started.elapsed().as_millis() as u64)
+                .saturating_sub(shared.heartbeat_ms.load(Ordering::Relaxed));
             if Duration::from_millis(age) < w {
                 shared.notifier.notify("WATCHDOG=1");
                 last_ping = Instant::now();
@@ -396,6 +400,7 @@ fn capture_loop(
 ) {
     let mut last_finger: Option<Instant> = None;
     let mut link_warned = false;
+    let mut last_check = Instant::now();
     // The acquisition settings loaded into the projector.
     let mut configured = sh.config().file.acquire;
     while !sh.shutdown.load(Ordering::SeqCst) {
@@ -423,6 +428,14 @@ fn capture_loop(
             }
             Err(TryRecvError::Disconnected) => break,
             Err(TryRecvError::Empty) => {}
+        }
+        // Idle: ask the projector how it is now and then, so a silent or vanished device shows
+        // in `ctl status` (and in the log) before a scan needs it.
+        let interval = Duration::from_millis(cfg.file.daemon.health_interval_ms);
+        if !interval.is_zero() && last_check.elapsed() >= interval {
+            check_projector(&mut rig, sh);
+            last_check = Instant::now();
+            continue;
         }
         // Idle: listen for the presence sensor.
         match rig.link.next_event(Duration::from_millis(5)) {
@@ -469,6 +482,34 @@ fn capture_loop(
     }
 }
 
+/// One idle status query of the projector; its answer (or silence) goes into the status.
+fn check_projector(rig: &mut Rig, sh: &Shared) {
+    if rig.link_broken {
+        return; // the next scan reopens the rig
+    }
+    let was_ok = sh.status().projector_ok;
+    match rig.link.request(Op::Status, &[]) {
+        Ok(_) => {
+            if !was_ok {
+                tracing::info!("projector {}: answering again", rig.link.device());
+                sh.set(|s| s.projector_ok = true);
+            }
+        }
+        Err(e) => {
+            if was_ok {
+                tracing::warn!("idle status check: {e}");
+            }
+            if matches!(e, crate::hw::projector::ProjectorError::Io { .. }) {
+                rig.link_broken = true;
+            }
+            sh.set(|s| {
+                s.projector_ok = false;
+                s.last_error = Some(e.to_string());
+            });
+        }
+    }
+}
+
 fn capture_one(
     cfg: &Arc<Config>,
     rig: &mut Rig,
@@ -511,7 +552,10 @@ fn capture_one(
     });
     match result {
         Ok(c) => {
-            sh.set(|s| s.capture_retries += (c.attempts - 1) as u64);
+            sh.set(|s| {
+                s.capture_retries += (c.attempts - 1) as u64;
+                s.projector_ok = true;
+            });
             sh.beat();
             // Blocks while the processor is a capture behind: backpressure, not a drop.
             if let Err(e) = proc_tx.send((req, c, cfg.clone())) {

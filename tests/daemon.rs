@@ -602,3 +602,26 @@ fn reload_refuses_a_bad_config_and_keeps_running() {
     assert_eq!(r["unwrap"]["method"], "hull");
     assert_eq!(d.terminate().0, Some(0));
 }
+
+/// While idle the daemon asks the projector for its status: a projector that falls silent shows
+/// in `ctl status` (naming it) before any scan, and recovers there when it answers again.
+#[test]
+fn an_idle_projector_that_falls_silent_shows_in_status() {
+    let d = Daemon::start("health", "health_interval_ms = 200", "");
+    assert_eq!(d.status()["projector_ok"], true);
+    d.inject(&["silent"]);
+    let s = wait_for("the silence to be noticed", &d, |s| {
+        s["projector_ok"] == false
+    });
+    let e = s["last_error"].as_str().unwrap();
+    assert!(
+        e.contains("projector sim-projector") && e.contains("no reply"),
+        "{e}"
+    );
+    let (ok, _) = d.ctl(&["clear"]);
+    assert!(ok);
+    wait_for("the projector to answer again", &d, |s| {
+        s["projector_ok"] == true
+    });
+    d.scan_ok();
+}
