@@ -158,8 +158,9 @@ fn smooth_view_cosines(n: &mut [[f32; 4]], w: usize, r: usize) {
 
 /// Merges the views into one cloud with normals, gray colours and per-point origins.
 pub fn merge_views(views: &[MergeView], params: &MergeParams) -> PointCloud {
+    // The views at once: each view's smoothing has serial stretches the others can fill.
     let normals: Vec<Vec<[f32; 4]>> = views
-        .iter()
+        .par_iter()
         .map(|v| {
             let mut n = grid_normals(v.points, &v.camera.centre_mm(), params.normal_span_px);
             smooth_view_cosines(
