@@ -99,6 +99,16 @@ impl Daemon {
         (o.status.success(), v)
     }
 
+    /// One command straight over the socket (no process spawn: for bursts).
+    fn raw(&self, cmd: &str) -> Value {
+        use std::io::{BufRead, Write};
+        let mut s = std::os::unix::net::UnixStream::connect(&self.socket).unwrap();
+        s.write_all(format!("{cmd}\n").as_bytes()).unwrap();
+        let mut line = String::new();
+        std::io::BufReader::new(&s).read_line(&mut line).unwrap();
+        serde_json::from_str(&line).unwrap()
+    }
+
     fn scan(&self) -> Value {
         let (ok, v) = self.ctl(&["scan"]);
         assert_eq!(ok, v["ok"] == true, "{v}");
@@ -419,7 +429,7 @@ fn triggers_beyond_the_queue_are_refused_not_dropped() {
     let d = Daemon::start("queue", "queue = 1", "");
     let mut replies = Vec::new();
     for _ in 0..4 {
-        replies.push(d.ctl(&["trigger"]).1);
+        replies.push(d.raw("trigger"));
     }
     let accepted = replies.iter().filter(|v| v["ok"] == true).count();
     let refused: Vec<&Value> = replies.iter().filter(|v| v["ok"] == false).collect();
