@@ -491,8 +491,27 @@ impl SimScanner {
     }
 
     /// The truth ridge signal and its mirror at pixel `i` of camera `c`.
-    pub fn truth_signal(&self, c: u16, i: u32) -> [f64; 2] {
+    fn truth_signal(&self, c: u16, i: u32) -> [f64; 2] {
         self.truth_signal[c as usize][i as usize].map(|v| v as f64)
+    }
+
+    /// Fills the unwrap metrics of `report` for a cloud of this rig (each point's origin pixel
+    /// gives its truth (s, t) and ridge signal).
+    pub fn measure_unwrap(
+        &self,
+        cloud: &crate::types::PointCloud,
+        out: &UnwrapOut,
+        report: &mut UnwrapReport,
+    ) {
+        let casts = &self.rig.casts;
+        unwrap_metrics(
+            &self.truth,
+            cloud,
+            out,
+            |c, i| casts[c as usize].st[i as usize],
+            |c, i, _, _| self.truth_signal(c, i),
+            report,
+        );
     }
 
     /// Captures, decodes and unwraps scan number `n`.
@@ -539,16 +558,8 @@ impl SimScanner {
         tracing::debug!("decode metrics against truth: {decode_ms:.0} ms (beside the unwrap)");
         let out = out?;
         let mut unwrap = unwrap_report(&out);
-        let casts = &self.rig.casts;
         let t0 = Instant::now();
-        unwrap_metrics(
-            &self.truth,
-            &result.cloud,
-            &out,
-            |c, i| casts[c as usize].st[i as usize],
-            |c, i, _, _| self.truth_signal(c, i),
-            &mut unwrap,
-        );
+        self.measure_unwrap(&result.cloud, &out, &mut unwrap);
         let decode = Some(decode);
         // Measuring against truth is the simulator's cost, not the scanner's: its own stage
         // (the decode part ran alongside the unwrap).

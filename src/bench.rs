@@ -212,15 +212,7 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
             u.knn.k = k;
             let out = crate::app::unwrap_and_render(&cloud.points, &u, &mut Vec::new())?;
             let mut rep = crate::app::UnwrapReport::empty(&out);
-            let casts = &scanner.rig.casts;
-            crate::app::unwrap_metrics(
-                &scanner.truth,
-                &cloud,
-                &out,
-                |c, i| casts[c as usize].st[i as usize],
-                |c, i, _, _| scanner.truth_signal(c, i),
-                &mut rep,
-            );
+            scanner.measure_unwrap(&cloud, &out, &mut rep);
             println!(
                 "| {k} | {var:.2e} | {:.3} |",
                 rep.print_ncc.unwrap_or(f64::NAN)
@@ -302,15 +294,7 @@ fn methods_table(
         }
         let out = last.expect("at least one run");
         let mut rep = crate::app::UnwrapReport::empty(&out);
-        let casts = &scanner.rig.casts;
-        crate::app::unwrap_metrics(
-            &scanner.truth,
-            &cloud,
-            &out,
-            |c, i| casts[c as usize].st[i as usize],
-            |c, i, _, _| scanner.truth_signal(c, i),
-            &mut rep,
-        );
+        scanner.measure_unwrap(&cloud, &out, &mut rep);
         let d = rep.distortion.expect("distortion measured");
         let name = serde_json::to_value(method)?;
         println!(

@@ -222,15 +222,7 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
         ),
     };
     let rig = Rig::open(&cfg, sim_rig.clone())?;
-    tracing::info!(
-        "projector {}: {} firmware {}.{}.{}, protocol {}",
-        rig.link.device(),
-        rig.info.model,
-        rig.info.firmware[0],
-        rig.info.firmware[1],
-        rig.info.firmware[2],
-        rig.info.protocol
-    );
+    tracing::info!("projector {}: {}", rig.link.device(), rig.info);
     let listener = bind_socket(&socket)?;
     let shared = Arc::new(Shared {
         status: Mutex::new(Status {
@@ -239,14 +231,7 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
                 RigKind::Sim => "sim",
                 RigKind::Hardware => "hardware",
             },
-            projector: format!(
-                "{}: {} {}.{}.{}",
-                rig.link.device(),
-                rig.info.model,
-                rig.info.firmware[0],
-                rig.info.firmware[1],
-                rig.info.firmware[2]
-            ),
+            projector: format!("{}: {}", rig.link.device(), rig.info),
             cameras: rig.cameras.iter().map(|c| c.id()).collect(),
             projector_ok: true,
             ..Status::default()

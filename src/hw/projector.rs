@@ -52,6 +52,17 @@ pub struct DeviceInfo {
     pub model: String,
 }
 
+impl std::fmt::Display for DeviceInfo {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        let [a, b, c] = self.firmware;
+        write!(
+            f,
+            "{} firmware {a}.{b}.{c}, protocol {}",
+            self.model, self.protocol
+        )
+    }
+}
+
 /// A serial link to the projector. Generic over the port so it runs on a real tty, a
 /// pseudo-terminal or anything else that reads and writes bytes with a read timeout.
 pub struct ProjectorLink<P: Read + Write> {
