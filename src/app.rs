@@ -209,11 +209,18 @@ pub struct Source {
     pub seed: Option<u64>,
 }
 
+/// One camera's account of its pixels: every pixel is counted once, under the first stage and
+/// cause that dropped it, or in the cloud (docs/outputs.md).
 #[derive(Serialize)]
 pub struct CameraReport {
     pub id: String,
     pub decoded_pixels: usize,
     pub points_in_cloud: usize,
+    /// The decoder's measured noise, thresholds and per-cause pixel counts.
+    pub decode: crate::algo::phase::DecodeStats,
+    /// Decoded pixels whose ray does not meet the projector's stripe surface in front of both.
+    pub triangulation_failed: usize,
+    pub merge: crate::algo::merge::MergeCounts,
 }
 
 #[derive(Serialize)]
@@ -380,10 +387,16 @@ fn camera_reports(result: &ScanResult) -> Vec<CameraReport> {
         .cameras
         .iter()
         .enumerate()
-        .map(|(i, c)| CameraReport {
-            id: c.id.clone(),
-            decoded_pixels: c.phase.decoded(),
-            points_in_cloud: origin.iter().filter(|o| o.0 as usize == i).count(),
+        .map(|(i, c)| {
+            let decoded = c.phase.decoded();
+            CameraReport {
+                id: c.id.clone(),
+                decoded_pixels: decoded,
+                points_in_cloud: origin.iter().filter(|o| o.0 as usize == i).count(),
+                decode: c.phase.stats,
+                triangulation_failed: decoded.saturating_sub(c.points.valid()),
+                merge: result.merge.get(i).copied().unwrap_or_default(),
+            }
         })
         .collect()
 }

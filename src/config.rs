@@ -220,25 +220,10 @@ impl Config {
         f.patterns
             .validate()
             .map_err(|e| self.invalid("patterns", e))?;
-        let d = &f.decode;
-        if !(d.min_modulation > 0.0 && d.min_modulation < 1.0) {
-            return Err(self.invalid(
-                "decode.min_modulation",
-                format!("must be in (0, 1), not {}", d.min_modulation),
-            ));
-        }
-        if !(d.max_order_residual_rad > 0.0 && d.max_order_residual_rad < std::f32::consts::PI) {
-            return Err(self.invalid(
-                "decode.max_order_residual_rad",
-                format!("must be in (0, π), not {}", d.max_order_residual_rad),
-            ));
-        }
-        if !(d.noise_dn >= 0.0 && d.noise_dn.is_finite()) {
-            return Err(self.invalid("decode.noise_dn", "must be ≥ 0"));
-        }
-        if !(d.edge_margin_px >= 0.0 && d.edge_margin_px.is_finite()) {
-            return Err(self.invalid("decode.edge_margin_px", "must be ≥ 0"));
-        }
+        f.decode.validate().map_err(|e| {
+            let (key, why) = e.split_once(": ").unwrap_or(("", &e));
+            self.invalid(&format!("decode.{key}"), why)
+        })?;
         let m = &f.merge;
         if !(m.overlap_tolerance_mm > 0.0 && m.overlap_tolerance_mm.is_finite()) {
             return Err(self.invalid("merge.overlap_tolerance_mm", "must be > 0"));

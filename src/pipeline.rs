@@ -5,7 +5,7 @@
 //! builds them once and every capture with that calibration reuses them.
 
 use crate::algo::camera::RayTable;
-use crate::algo::merge::{MergeParams, MergeView, merge_views};
+use crate::algo::merge::{MergeCounts, MergeParams, MergeView, merge_views};
 use crate::algo::phase::{DecodeParams, FringeOrientation, PhaseMap, decode_phase};
 use crate::algo::triangulate::{CameraPoints, Triangulator};
 use crate::types::{FrameSet, Pixels, PointCloud, RigCalibration};
@@ -36,6 +36,8 @@ pub struct CameraResult {
 pub struct ScanResult {
     pub cameras: Vec<CameraResult>,
     pub cloud: PointCloud,
+    /// Per camera, where its triangulated points went in the merge.
+    pub merge: Vec<MergeCounts>,
     pub stages: Vec<StageTime>,
 }
 
@@ -158,7 +160,7 @@ pub fn process(
     for ci in 0..fs.frames.len() {
         cameras.push(decode_camera(fs, prepared, ci, params, &mut stages)?);
     }
-    let cloud = timed(&mut stages, "merge".into(), || {
+    let (cloud, merge) = timed(&mut stages, "merge".into(), || {
         let views: Vec<MergeView> = cameras
             .iter()
             .zip(&fs.calibration.cameras)
@@ -178,6 +180,7 @@ pub fn process(
     Ok(ScanResult {
         cameras,
         cloud,
+        merge,
         stages,
     })
 }

@@ -72,12 +72,43 @@ fn default_rig_meets_decode_targets() {
         "{:.1}% of points have another camera's point within 0.1 mm",
         100.0 * doubled
     );
-    for c in &report.cameras {
+    let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).expect("rig");
+    let period = 912.0 / 64.0;
+    for (ci, c) in report.cameras.iter().enumerate() {
         let m = &c.metrics;
         let figures = format!("{}: {m:#?}", c.id);
         assert_eq!(m.fringe_order_errors, 0, "{figures}");
-        assert!(m.proj_coord_rms_px <= 0.08, "{figures}");
-        assert!(m.decoded_fraction >= 0.95, "{figures}");
+        // The decoder now keeps dim, oblique pixels too (98% of the seen ones, against 96.8%
+        // with the former fixed 10 DN floor), whose phase is noisier. Over the pixels that floor
+        // kept, the coordinate RMS is the old target; over all of them, each pixel's error is what
+        // its own modulation predicts, σ_c = √(2/N)·σ/B · period/2π, to within 30% in RMS.
+        let phase = &result.cameras[ci].phase;
+        let sigma = phase.stats.noise.sigma_dn as f64;
+        let (mut se_bright, mut n_bright, mut z2, mut n) = (0f64, 0usize, 0f64, 0usize);
+        for (i, &coord) in phase.coord.iter().enumerate() {
+            let truth = rig.casts[ci].proj[i][0] as f64;
+            if !coord.is_finite() || !truth.is_finite() || rig.casts[ci].flags[i] & 3 != 3 {
+                continue;
+            }
+            let e = coord as f64 - truth;
+            let b = phase.modulation[i] as f64;
+            if b >= 10.0 {
+                se_bright += e * e;
+                n_bright += 1;
+            }
+            let predicted = (0.5f64).sqrt() * sigma / b * period / std::f64::consts::TAU;
+            z2 += (e / predicted).powi(2);
+            n += 1;
+        }
+        let rms_bright = (se_bright / n_bright as f64).sqrt();
+        let z_rms = (z2 / n as f64).sqrt();
+        eprintln!(
+            "{}: RMS {rms_bright:.4} px over B ≥ 10 DN, normalised RMS {z_rms:.3}",
+            c.id
+        );
+        assert!(rms_bright <= 0.08, "B ≥ 10 DN: RMS {rms_bright}; {figures}");
+        assert!(z_rms <= 1.3, "normalised RMS {z_rms}; {figures}");
+        assert!(m.decoded_fraction >= 0.97, "{figures}");
         assert!(m.depth_rms_um <= 15.0, "{figures}");
         // The ridges are in the cloud: the height the decoded points show above the true base
         // surface regresses onto the true ridge height with slope 1 ± 20%.
@@ -140,4 +171,87 @@ fn sixteen_bit_frames_decode_like_eight_bit() {
         m16.proj_coord_rms_px <= m8.proj_coord_rms_px * 1.02,
         "{figures}"
     );
+}
+
+/// Thresholds measured from the data: a 3-step + unit-cue scheme at 16 periods and the default
+/// scheme, at sensor noise σ = 0.5, 2 and 5 DN. The decoder's noise estimate is within 20% of
+/// the simulated σ (with 8-bit quantisation's 1/√12 DN added in quadrature); it keeps ≥ 97% of
+/// the pixels truth says are lit and decodable, and makes no fringe-order error.
+///
+/// "Decodable" comes from truth: the pixel's surface point is seen by camera and projector, and
+/// its fine-level modulation in the *noise-free* render of the same scene is at least 3σ (below
+/// that no decoder measures its phase to better than ~0.3 rad).
+#[test]
+fn data_derived_thresholds_across_noise_and_schemes() {
+    use rollscan::hw::sim::render::{HIT, LIT};
+    let three_step = PatternSchedule {
+        levels: vec![
+            PatternLevel {
+                periods: 1.0,
+                steps: 3,
+            },
+            PatternLevel {
+                periods: 16.0,
+                steps: 3,
+            },
+        ],
+        ..PatternSchedule::default()
+    };
+    for (name, schedule) in [
+        ("3-step 1/16", three_step),
+        ("default", PatternSchedule::default()),
+    ] {
+        // The noise-free render's fine modulation, per camera and pixel.
+        let mut clean = Config::load(None).unwrap();
+        clean.file.patterns = schedule.clone();
+        clean.file.sim.render.noise_dn = 0.0;
+        clean.file.decode.noise_dn = 0.05;
+        let (_, clean_result) = run_full(&clean);
+        for sigma in [0.5, 2.0, 5.0] {
+            let mut cfg = Config::load(None).unwrap();
+            cfg.file.patterns = schedule.clone();
+            cfg.file.sim.render.noise_dn = sigma;
+            let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
+            let (report, result) = run_full(&cfg);
+            let effective = (sigma * sigma + 1.0 / 12.0).sqrt();
+            for (ci, (c, cam)) in report.cameras.iter().zip(&result.cameras).enumerate() {
+                let m = &c.metrics;
+                let st = &cam.phase.stats;
+                let b_true = &clean_result.cameras[ci].phase.modulation;
+                let flags = &rig.casts[ci].flags;
+                let decodable: Vec<usize> = (0..flags.len())
+                    .filter(|&i| {
+                        flags[i] & (HIT | LIT) == HIT | LIT && b_true[i] as f64 >= 3.0 * effective
+                    })
+                    .collect();
+                let kept = decodable
+                    .iter()
+                    .filter(|&&i| cam.phase.coord[i].is_finite())
+                    .count() as f64
+                    / decodable.len() as f64;
+                let figures = format!(
+                    "{name} σ={sigma} {}: kept {kept:.4} of {} decodable\n{m:#?}\n{st:#?}",
+                    c.id,
+                    decodable.len()
+                );
+                eprintln!(
+                    "{name} σ={sigma} {}: kept {kept:.4} of decodable, {:.4} of seen, order errors {}, noise {:.3} ({:?}, {} px), grown {}",
+                    c.id,
+                    m.decoded_fraction,
+                    m.fringe_order_errors,
+                    st.noise.sigma_dn,
+                    st.noise.method,
+                    st.noise.samples,
+                    st.counts.decoded_grown
+                );
+                assert_eq!(m.fringe_order_errors, 0, "{figures}");
+                assert!(
+                    (st.noise.sigma_dn as f64 / effective - 1.0).abs() <= 0.2,
+                    "noise {} vs {effective}: {figures}",
+                    st.noise.sigma_dn
+                );
+                assert!(kept >= 0.97, "{figures}");
+            }
+        }
+    }
 }

@@ -156,8 +156,24 @@ fn smooth_view_cosines(n: &mut [[f32; 4]], w: usize, r: usize) {
     }
 }
 
-/// Merges the views into one cloud with normals, gray colours and per-point origins.
-pub fn merge_views(views: &[MergeView], params: &MergeParams) -> PointCloud {
+/// Where one view's triangulated points went in the merge.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct MergeCounts {
+    /// Triangulated points offered.
+    pub offered: usize,
+    pub kept: usize,
+    /// Skipped by `stride`.
+    pub stride: usize,
+    /// No normal: the grid stencil around the point lacks a valid pair of neighbours in a
+    /// direction (isolated points, one-pixel slivers).
+    pub no_normal_stencil: usize,
+    /// The same surface is kept from a camera that views it more squarely.
+    pub seen_better_elsewhere: usize,
+}
+
+/// Merges the views into one cloud with normals, gray colours and per-point origins; also returns
+/// each view's counts, so no point is dropped without a cause.
+pub fn merge_views(views: &[MergeView], params: &MergeParams) -> (PointCloud, Vec<MergeCounts>) {
     // The views at once: each view's smoothing has serial stretches the others can fill.
     let normals: Vec<Vec<[f32; 4]>> = views
         .par_iter()
@@ -179,23 +195,44 @@ pub fn merge_views(views: &[MergeView], params: &MergeParams) -> PointCloud {
         origin: Some(Vec::new()),
         ..PointCloud::default()
     };
+    let mut counts = Vec::with_capacity(views.len());
     for (ci, view) in views.iter().enumerate() {
         let w = view.points.width as usize;
-        let kept: Vec<Vec<u32>> = (0..view.points.height as usize)
+        let mut c = MergeCounts {
+            offered: view.points.valid(),
+            ..MergeCounts::default()
+        };
+        // One pass per row: the kept pixels and the two counted causes.
+        let per_row: Vec<(Vec<u32>, usize, usize)> = (0..view.points.height as usize)
             .into_par_iter()
-            .filter(|row| row % stride == 0)
             .map(|row| {
-                (0..w)
-                    .step_by(stride)
-                    .map(|col| (row * w + col) as u32)
-                    .filter(|&i| {
-                        let i = i as usize;
-                        let q = normals[ci][i][3];
-                        q.is_finite() && !better_elsewhere(views, &normals, ci, i, q, tol2)
-                    })
-                    .collect()
+                let (mut kept, mut no_normal, mut elsewhere) = (Vec::new(), 0usize, 0usize);
+                if row % stride != 0 {
+                    return (kept, 0, 0);
+                }
+                for col in (0..w).step_by(stride) {
+                    let i = row * w + col;
+                    if !view.points.points[i][0].is_finite() {
+                        continue;
+                    }
+                    let q = normals[ci][i][3];
+                    if !q.is_finite() {
+                        no_normal += 1;
+                    } else if better_elsewhere(views, &normals, ci, i, q, tol2) {
+                        elsewhere += 1;
+                    } else {
+                        kept.push(i as u32);
+                    }
+                }
+                (kept, no_normal, elsewhere)
             })
             .collect();
+        c.no_normal_stencil = per_row.iter().map(|r| r.1).sum();
+        c.seen_better_elsewhere = per_row.iter().map(|r| r.2).sum();
+        let kept: Vec<Vec<u32>> = per_row.into_iter().map(|r| r.0).collect();
+        c.kept = kept.iter().map(Vec::len).sum();
+        c.stride = c.offered - c.kept - c.no_normal_stencil - c.seen_better_elsewhere;
+        counts.push(c);
         for i in kept.into_iter().flatten() {
             let iu = i as usize;
             let n = normals[ci][iu];
@@ -208,7 +245,7 @@ pub fn merge_views(views: &[MergeView], params: &MergeParams) -> PointCloud {
             cloud.origin.as_mut().unwrap().push((ci as u16, i));
         }
     }
-    cloud
+    (cloud, counts)
 }
 
 /// Whether another view sees point `i` of view `ci` as the same surface, more squarely.
@@ -306,7 +343,7 @@ mod tests {
                 full_scale: 255.0,
             })
             .collect();
-        let cloud = merge_views(
+        let (cloud, counts) = merge_views(
             &views,
             &MergeParams {
                 normal_span_px: 2,
@@ -315,6 +352,15 @@ mod tests {
         );
         let origin = cloud.origin.as_ref().unwrap();
         let from = |c| origin.iter().filter(|o| o.0 == c).count();
+        for (ci, c) in counts.iter().enumerate() {
+            assert_eq!(c.kept, from(ci as u16));
+            assert_eq!(c.offered, 80 * 60, "every plane pixel triangulates");
+            assert_eq!(
+                c.offered,
+                c.kept + c.stride + c.no_normal_stencil + c.seen_better_elsewhere
+            );
+        }
+        assert!(counts[1].seen_better_elsewhere > 0);
         assert!(from(0) > 0 && from(1) > 0 && cloud.len() < 2 * 80 * 60);
         // The plane's normal is +Z: camera 0 (20 mm off-axis) views it more squarely than camera 1
         // (30 mm), so camera 1 keeps only what camera 0 cannot see.

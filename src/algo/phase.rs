@@ -138,19 +138,35 @@ impl PatternSchedule {
     }
 }
 
-/// Decoder thresholds.
+/// Decoder thresholds. The noise they scale with is measured from each capture
+/// ([`super::noise`]) unless `noise_dn` fixes it.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DecodeParams {
-    /// Smallest accepted modulation `B`, as a fraction of the frame's full scale.
+    /// Floor on every level's modulation `B`, as a fraction of the frame's full scale: below it
+    /// a pixel is taken as unlit whatever the noise.
     pub min_modulation: f32,
-    /// Largest accepted disagreement between a level's phase and the coarser level's prediction,
-    /// radians. A correct order leaves noise × ratio; a wrong one at least 2π minus this.
-    pub max_order_residual_rad: f32,
-    /// Sensor noise σ the decoder assumes, in DN of an 8-bit frame (scaled for 16-bit ones).
-    /// With it, each level that fixes the next one's fringe order must have the modulation to do
-    /// so reliably (see [`level_min_modulation`]).
+    /// The finest level's precision: its modulation must be at least this many noise σ (its
+    /// phase noise is then at most √(2/N)/min_snr rad).
+    pub min_snr: f32,
+    /// Sensor noise σ in DN of an 8-bit frame (scaled for 16-bit ones); 0 measures it from each
+    /// capture (the default).
     pub noise_dn: f32,
+    /// A pixel's own fringe order is trusted only where a wrong order would be at least this
+    /// many σ of its coarser prediction away (6: ~2e-9 per pixel).
+    pub order_sigma: f32,
+    /// Allowance for systematic order residuals (gamma, blur, calibration), radians: a pixel
+    /// whose prediction is precise but misses by more than `order_sigma·σ + order_slack_rad`
+    /// is inconsistent and masked.
+    pub order_slack_rad: f32,
+    /// A pixel whose finest-to-coarsest modulation ratio is below this fraction of the capture's
+    /// median ratio is masked as washed out: it mixes surface points whose fine fringes cancel (a
+    /// silhouette at a grazing angle, a defocused or scattering spot), so its phases are
+    /// averages, not measurements. 0 turns the rule off.
+    pub min_fringe_contrast: f32,
+    /// Largest wrapped fine-phase step between neighbouring pixels an order is grown across,
+    /// radians ([`super::order_growth`]); 0 turns growth off.
+    pub grow_step_rad: f32,
     /// Coordinates within this many pixels of either projector edge are masked: a unit-frequency
     /// phase is cyclic, so noise can wrap a point at one edge to the other.
     pub edge_margin_px: f32,
@@ -159,12 +175,85 @@ pub struct DecodeParams {
 impl Default for DecodeParams {
     fn default() -> Self {
         DecodeParams {
-            min_modulation: 0.04,
-            max_order_residual_rad: 1.2,
-            noise_dn: 2.0,
+            min_modulation: 0.01,
+            min_snr: 3.0,
+            noise_dn: 0.0,
+            order_sigma: 6.0,
+            order_slack_rad: 0.5,
+            min_fringe_contrast: 0.5,
+            grow_step_rad: 1.0,
             edge_margin_px: 8.0,
         }
     }
+}
+
+impl DecodeParams {
+    /// Checks every field against its documented bound; the message names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        let bounds: [(&str, f32, f32, f32); 8] = [
+            ("min_modulation", self.min_modulation, 0.0, 1.0),
+            ("min_snr", self.min_snr, 0.0, 1000.0),
+            ("noise_dn", self.noise_dn, 0.0, 255.0),
+            ("order_sigma", self.order_sigma, 1.0, 20.0),
+            ("order_slack_rad", self.order_slack_rad, 0.0, PI),
+            ("min_fringe_contrast", self.min_fringe_contrast, 0.0, 1.0),
+            ("grow_step_rad", self.grow_step_rad, 0.0, PI),
+            ("edge_margin_px", self.edge_margin_px, 0.0, 10_000.0),
+        ];
+        for (key, v, lo, hi) in bounds {
+            if !(v.is_finite() && v >= lo && v <= hi) {
+                return Err(format!("{key}: must be in [{lo}, {hi}], not {v}"));
+            }
+        }
+        if self.min_modulation >= 1.0 || self.min_modulation <= 0.0 {
+            return Err(format!(
+                "min_modulation: must be in (0, 1), not {}",
+                self.min_modulation
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Where a camera's pixels went, by cause (each pixel counted once, under the first cause that
+/// applies in this order).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct DecodeCounts {
+    pub pixels: usize,
+    pub decoded: usize,
+    /// Decoded from their own temporal order.
+    pub decoded_temporal: usize,
+    /// Decoded with an order grown from a neighbour.
+    pub decoded_grown: usize,
+    /// Some frame at full scale.
+    pub saturated: usize,
+    /// A level's modulation under `min_modulation`: nothing lit there (background, shadow).
+    pub unlit: usize,
+    /// The finest level's modulation under `min_snr`·σ: too dim to measure precisely.
+    pub low_modulation: usize,
+    /// Fine fringes washed out relative to the coarse ones (`min_fringe_contrast`).
+    pub washed_out: usize,
+    /// A precise prediction contradicted (motion, multipath, a wrong schedule).
+    pub inconsistent_order: usize,
+    /// Order not reliable and no reliable neighbour to grow it from.
+    pub unreliable_order: usize,
+    /// Within `edge_margin_px` of a projector edge.
+    pub projector_edge: usize,
+}
+
+/// What the decoder measured and decided for one camera.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct DecodeStats {
+    pub noise: super::noise::NoiseEstimate,
+    pub counts: DecodeCounts,
+    /// The finest level's modulation floor used, frame DN.
+    pub fine_min_modulation_dn: f32,
+    /// Median finest/coarsest modulation ratio of the well-lit pixels (the fringe contrast the
+    /// optics leave at the finest frequency); 1 for a one-level schedule.
+    pub fringe_contrast: f32,
+    /// Median |order residual| of the decoded pixels at the finest transition, radians (0 for a
+    /// one-level schedule): near the noise for a right schedule, near π/2 for a wrong one.
+    pub median_order_residual_rad: f32,
 }
 
 /// A camera's decoded projector coordinate and quality, row-major.
@@ -174,10 +263,11 @@ pub struct PhaseMap {
     pub height: u32,
     /// Projector coordinate along the encoded axis, pixels; NaN where masked.
     pub coord: Vec<f32>,
-    /// Modulation `B` of the finest level, in frame DN (0 where masked out early).
+    /// Modulation `B` of the finest level, in frame DN (0 where masked).
     pub modulation: Vec<f32>,
     /// Mean intensity `A` over the finest level (the texture), in frame DN.
     pub texture: Vec<f32>,
+    pub stats: DecodeStats,
 }
 
 impl PhaseMap {
@@ -216,10 +306,24 @@ pub enum DecodeError {
     Schedule(String),
 }
 
+/// Per-pixel decode states after classification (see [`DecodeCounts`]).
+const SATURATED: u8 = 2;
+const LOW_MODULATION: u8 = 3;
+const INCONSISTENT: u8 = 4;
+const WASHED_OUT: u8 = 6;
+const UNLIT: u8 = 7;
+use super::order_growth::{CANDIDATE, GROWN, SEED};
+
 /// Decodes one camera's frames (in schedule order) into projector coordinates.
 ///
 /// `full_scale` is the largest sample value (255 for 8-bit frames); a sample at or above it marks
 /// the pixel saturated. `extent` is the projector extent along the encoded axis.
+///
+/// Four passes: (1) per row and level, wrapped phase, modulation and the phase-shift residual;
+/// (2) the capture's noise from those ([`super::noise`]); (3) per pixel, temporal unwrapping with
+/// thresholds from the noise, marking each pixel a seed (order trusted), a candidate (fine phase
+/// good, order not trusted) or masked; (4) orders grown from seeds into candidates
+/// ([`super::order_growth`]).
 pub fn decode_phase<T: Sample>(
     frames: &[&[T]],
     width: u32,
@@ -247,79 +351,198 @@ pub fn decode_phase<T: Sample>(
             });
         }
     }
-    let levels = level_tables(schedule, params, full_scale);
-    let limits = Limits {
-        full_scale,
-        max_res: params.max_order_residual_rad,
-        lo: params.edge_margin_px,
-        hi: extent as f32 - params.edge_margin_px,
-        scale: (extent / (std::f64::consts::TAU * schedule.levels.last().unwrap().periods)) as f32,
-    };
+    let levels = level_tables(schedule);
+    let nl = levels.len();
     let w = width as usize;
-    let mut coord = vec![f32::NAN; n_px];
-    let mut modulation = vec![0f32; n_px];
+    // Pass 1.
+    let mut fields = LevelFields::new(nl, n_px);
     let mut texture = vec![0f32; n_px];
-    coord
-        .par_chunks_mut(w)
-        .zip(modulation.par_chunks_mut(w))
+    fields
+        .phase
+        .par_chunks_mut(nl * w)
+        .zip(fields.modulation.par_chunks_mut(nl * w))
+        .zip(fields.residual_var.par_chunks_mut(w))
+        .zip(fields.lo.par_chunks_mut(w))
+        .zip(fields.hi.par_chunks_mut(w))
         .zip(texture.par_chunks_mut(w))
         .enumerate()
         .for_each_init(
-            || RowScratch::new(levels.len(), w),
-            |scratch, (row, ((coord, modulation), texture))| {
+            || RowScratch::new(w),
+            |scratch, (row, (((((phase, modulation), rv), lo), hi), texture))| {
                 let span = row * w..(row + 1) * w;
                 let rows: Vec<&[T]> = frames.iter().map(|f| &f[span.clone()]).collect();
-                decode_row(&rows, &levels, &limits, scratch, coord, modulation, texture);
+                let out = RowOut {
+                    phase,
+                    modulation,
+                    residual_var: rv,
+                    lo,
+                    hi,
+                    texture,
+                };
+                measure_row(&rows, &levels, scratch, out);
             },
         );
+    // Pass 2.
+    let floor = params.min_modulation * full_scale;
+    let noise = if params.noise_dn > 0.0 {
+        super::noise::NoiseEstimate {
+            sigma_dn: params.noise_dn * full_scale / 255.0,
+            method: super::noise::NoiseMethod::Configured,
+            samples: 0,
+        }
+    } else {
+        estimate_noise(&fields, &levels, w, full_scale, floor)
+    };
+    let sigma = noise.sigma_dn.max(1e-3 * full_scale / 255.0);
+    // Pass 3.
+    let fine_floor = floor.max(params.min_snr * sigma);
+    let fringe_contrast = fringe_contrast(&fields, w, full_scale);
+    let rules = Rules {
+        min_ratio: params.min_fringe_contrast * fringe_contrast,
+        floor,
+        fine_floor,
+        sigma,
+        z: params.order_sigma,
+        slack: params.order_slack_rad,
+        full_scale,
+    };
+    let mut state = vec![LOW_MODULATION; n_px];
+    let mut abs = vec![f32::NAN; n_px];
+    let mut resid = vec![f32::NAN; n_px];
+    let mut tolerance = vec![f32::INFINITY; n_px];
+    state
+        .par_chunks_mut(w)
+        .zip(abs.par_chunks_mut(w))
+        .zip(resid.par_chunks_mut(w))
+        .zip(tolerance.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(row, (((state, abs), resid), tol))| {
+            let out = ClassifyOut {
+                state,
+                abs,
+                resid,
+                tol,
+            };
+            classify_row(&fields, &levels, &rules, row, w, out);
+        });
+    // Pass 4.
+    let fine = &fields.phase;
+    let fine_wrapped: Vec<f32> = if params.grow_step_rad > 0.0 && nl > 1 {
+        (0..n_px)
+            .into_par_iter()
+            .map(|i| fine[(i / w) * nl * w + (nl - 1) * w + i % w])
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let grown = if fine_wrapped.is_empty() {
+        0
+    } else {
+        // A candidate's own prediction: its temporal value plus the residual it missed by.
+        let predicted: Vec<f32> = abs.iter().zip(&resid).map(|(a, e)| a + e).collect();
+        let input = super::order_growth::GrowthInput {
+            wrapped: &fine_wrapped,
+            predicted: &predicted,
+            tolerance: &tolerance,
+            rim_states: &[UNLIT, SATURATED, WASHED_OUT],
+        };
+        super::order_growth::grow_orders(w, &mut state, &input, &mut abs, params.grow_step_rad)
+    };
+    // Coordinates, edge margin and the counts.
+    let scale = (extent / (std::f64::consts::TAU * schedule.levels[nl - 1].periods)) as f32;
+    let (lo, hi) = (params.edge_margin_px, extent as f32 - params.edge_margin_px);
+    let mut coord = vec![f32::NAN; n_px];
+    let mut modulation = vec![0f32; n_px];
+    let _ = grown;
+    let row_counts: Vec<DecodeCounts> = coord
+        .par_chunks_mut(w)
+        .zip(modulation.par_chunks_mut(w))
+        .enumerate()
+        .map(|(row, (coord, modulation))| {
+            let mut counts = DecodeCounts::default();
+            for col in 0..w {
+                let i = row * w + col;
+                match state[i] {
+                    SEED | GROWN => {
+                        let c = abs[i] * scale;
+                        if c >= lo && c <= hi {
+                            coord[col] = c;
+                            modulation[col] = fields.at(&fields.modulation, nl - 1, row, col, w);
+                            counts.decoded += 1;
+                            if state[i] == GROWN {
+                                counts.decoded_grown += 1;
+                            } else {
+                                counts.decoded_temporal += 1;
+                            }
+                        } else {
+                            counts.projector_edge += 1;
+                        }
+                    }
+                    CANDIDATE => counts.unreliable_order += 1,
+                    SATURATED => counts.saturated += 1,
+                    INCONSISTENT => counts.inconsistent_order += 1,
+                    WASHED_OUT => counts.washed_out += 1,
+                    UNLIT => counts.unlit += 1,
+                    _ => counts.low_modulation += 1,
+                }
+            }
+            counts
+        })
+        .collect();
+    let mut counts = DecodeCounts {
+        pixels: n_px,
+        ..DecodeCounts::default()
+    };
+    for r in &row_counts {
+        counts.decoded += r.decoded;
+        counts.decoded_temporal += r.decoded_temporal;
+        counts.decoded_grown += r.decoded_grown;
+        counts.saturated += r.saturated;
+        counts.unlit += r.unlit;
+        counts.low_modulation += r.low_modulation;
+        counts.washed_out += r.washed_out;
+        counts.inconsistent_order += r.inconsistent_order;
+        counts.unreliable_order += r.unreliable_order;
+        counts.projector_edge += r.projector_edge;
+    }
+    let mut r: Vec<f32> = resid
+        .iter()
+        .zip(&coord)
+        .filter(|(r, c)| r.is_finite() && c.is_finite())
+        .map(|(r, _)| r.abs())
+        .collect();
+    let median_order_residual_rad = if r.is_empty() {
+        0.0
+    } else {
+        let mid = r.len() / 2;
+        *r.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1
+    };
     Ok(PhaseMap {
         width,
         height,
         coord,
         modulation,
         texture,
+        stats: DecodeStats {
+            noise,
+            counts,
+            fine_min_modulation_dn: fine_floor,
+            fringe_contrast,
+            median_order_residual_rad,
+        },
     })
 }
 
 /// Per level: first frame index, `(sin δ_n, cos δ_n)` per step, and 2/N.
 struct LevelTable {
     first: usize,
+    steps: u32,
     trig: Vec<(f32, f32)>,
     two_over_n: f32,
     ratio_to_previous: f32,
-    min_b: f32,
 }
 
-/// Smallest modulation (DN) at which level `k` may fix the next level's fringe order.
-///
-/// The next level's predicted phase carries the noise of this level's phase times the frequency
-/// ratio r: σ_pred ≈ r·√(2/N)·σ_n/B (N steps, sensor noise σ_n). A wrong order slips past the
-/// residual check only if the prediction error exceeds 2π − max_residual, so σ_pred is held to a
-/// fifth of that (a 5σ margin, ~6e-7 per pixel). The finest level has no successor; it, and every
-/// level, also needs the configured floor `min_modulation`.
-pub fn level_min_modulation(
-    schedule: &PatternSchedule,
-    k: usize,
-    params: &DecodeParams,
-    full_scale: f32,
-) -> f32 {
-    let floor = params.min_modulation * full_scale;
-    let Some(next) = schedule.levels.get(k + 1) else {
-        return floor;
-    };
-    let l = &schedule.levels[k];
-    let ratio = (next.periods / l.periods) as f32;
-    let sigma_n = params.noise_dn * full_scale / 255.0;
-    let needed = 5.0 * ratio * (2.0 / l.steps as f32).sqrt() * sigma_n
-        / (2.0 * PI - params.max_order_residual_rad);
-    floor.max(needed)
-}
-
-fn level_tables(
-    schedule: &PatternSchedule,
-    params: &DecodeParams,
-    full_scale: f32,
-) -> Vec<LevelTable> {
+fn level_tables(schedule: &PatternSchedule) -> Vec<LevelTable> {
     let mut first = 0;
     let patterns = schedule.patterns();
     schedule
@@ -335,6 +558,7 @@ fn level_tables(
                 .collect();
             let t = LevelTable {
                 first,
+                steps: l.steps,
                 trig,
                 two_over_n: 2.0 / l.steps as f32,
                 ratio_to_previous: if k == 0 {
@@ -342,7 +566,6 @@ fn level_tables(
                 } else {
                     (l.periods / schedule.levels[k - 1].periods) as f32
                 },
-                min_b: level_min_modulation(schedule, k, params, full_scale),
             };
             first += l.steps as usize;
             t
@@ -350,134 +573,351 @@ fn level_tables(
         .collect()
 }
 
-struct Limits {
-    full_scale: f32,
-    max_res: f32,
-    lo: f32,
-    hi: f32,
-    scale: f32,
+/// Pass 1's whole-image results. `phase` and `modulation` are laid out row by row, each row
+/// holding its `levels` rows of `w` values, so a row of the image is one contiguous chunk.
+struct LevelFields {
+    levels: usize,
+    /// Wrapped phase per level, (−π, π].
+    phase: Vec<f32>,
+    /// Modulation B per level, DN; negative marks a saturated pixel.
+    modulation: Vec<f32>,
+    /// Σ RSS / Σ (N − 3) over the levels with N ≥ 4 (NaN if none).
+    residual_var: Vec<f32>,
+    /// min over levels of A − B, and max of A + B (how near black and full scale it goes).
+    lo: Vec<f32>,
+    hi: Vec<f32>,
 }
 
-/// Per-thread row buffers: wrapped phase per level, and the running validity.
+impl LevelFields {
+    fn new(levels: usize, n: usize) -> LevelFields {
+        LevelFields {
+            levels,
+            phase: vec![0.0; levels * n],
+            modulation: vec![0.0; levels * n],
+            residual_var: vec![f32::NAN; n],
+            lo: vec![0.0; n],
+            hi: vec![0.0; n],
+        }
+    }
+
+    #[inline]
+    fn at(&self, v: &[f32], k: usize, row: usize, col: usize, w: usize) -> f32 {
+        v[row * self.levels * w + k * w + col]
+    }
+}
+
+struct RowOut<'a> {
+    phase: &'a mut [f32],
+    modulation: &'a mut [f32],
+    residual_var: &'a mut [f32],
+    lo: &'a mut [f32],
+    hi: &'a mut [f32],
+    texture: &'a mut [f32],
+}
+
+/// Per-thread row buffers.
 struct RowScratch {
     s: Vec<f32>,
     c: Vec<f32>,
-    phase: Vec<Vec<f32>>,
-    /// 1.0 while the pixel is still valid, 0.0 once masked (a float, so the loops vectorise).
-    ok: Vec<f32>,
+    sum: Vec<f32>,
+    sq: Vec<f32>,
     max: Vec<f32>,
+    rss: Vec<f32>,
 }
 
 impl RowScratch {
-    fn new(levels: usize, w: usize) -> RowScratch {
+    fn new(w: usize) -> RowScratch {
         RowScratch {
             s: vec![0.0; w],
             c: vec![0.0; w],
-            phase: vec![vec![0.0; w]; levels],
-            ok: vec![1.0; w],
+            sum: vec![0.0; w],
+            sq: vec![0.0; w],
             max: vec![0.0; w],
+            rss: vec![0.0; w],
         }
     }
 }
 
-/// Decodes one image row. Written as simple loops over the row, with no branches inside,
-/// so the compiler vectorises every step (this is what makes a 1.3-megapixel camera decode
-/// in a few milliseconds per core).
-#[allow(clippy::too_many_arguments)]
-fn decode_row<T: Sample>(
-    rows: &[&[T]],
-    levels: &[LevelTable],
-    lim: &Limits,
-    sc: &mut RowScratch,
-    coord: &mut [f32],
-    modulation: &mut [f32],
-    texture: &mut [f32],
-) {
-    let w = coord.len();
-    sc.ok[..w].iter_mut().for_each(|o| *o = 1.0);
-    sc.max[..w].iter_mut().for_each(|m| *m = 0.0);
-    texture.iter_mut().for_each(|t| *t = 0.0);
+/// Pass 1 on one image row. Simple loops over the row with no branches inside, so the compiler
+/// vectorises every step (what makes a 1.3-megapixel camera decode in milliseconds per core).
+fn measure_row<T: Sample>(rows: &[&[T]], levels: &[LevelTable], sc: &mut RowScratch, out: RowOut) {
+    let w = out.texture.len();
     let last = levels.len() - 1;
+    sc.max.iter_mut().for_each(|m| *m = 0.0);
+    sc.rss.iter_mut().for_each(|m| *m = 0.0);
+    out.lo.iter_mut().for_each(|m| *m = f32::INFINITY);
+    out.hi.iter_mut().for_each(|m| *m = f32::NEG_INFINITY);
+    let mut dof = 0u32;
     for (k, l) in levels.iter().enumerate() {
-        sc.s.iter_mut().for_each(|v| *v = 0.0);
-        sc.c.iter_mut().for_each(|v| *v = 0.0);
-        // One pass per frame accumulates S, C, the saturation maximum and (finest level) the
-        // texture sum.
-        let finest = if k == last { 1.0 } else { 0.0 };
+        for v in [&mut sc.s, &mut sc.c, &mut sc.sum, &mut sc.sq] {
+            v.iter_mut().for_each(|x| *x = 0.0);
+        }
         for (n, &(sn, cn)) in l.trig.iter().enumerate() {
             let r = &rows[l.first + n][..w];
             let acc = sc.s[..w]
                 .iter_mut()
                 .zip(sc.c[..w].iter_mut())
-                .zip(sc.max[..w].iter_mut());
-            for ((((sv, cv), mx), t), v) in acc.zip(texture.iter_mut()).zip(r) {
+                .zip(sc.max[..w].iter_mut())
+                .zip(sc.sum[..w].iter_mut())
+                .zip(sc.sq[..w].iter_mut());
+            for (((((sv, cv), mx), sm), sq), v) in acc.zip(r) {
                 let v = v.value();
                 *sv += v * sn;
                 *cv += v * cn;
                 *mx = mx.max(v);
-                *t += v * finest;
+                *sm += v;
+                *sq += v * v;
             }
         }
-        // B ≥ min_b  ⇔  S² + C² ≥ (min_b / (2/N))².
-        let thr = (l.min_b / l.two_over_n).powi(2);
-        let phase = &mut sc.phase[k][..w];
-        for (((p, ok), &s), &c) in phase
-            .iter_mut()
-            .zip(sc.ok[..w].iter_mut())
-            .zip(&sc.s[..w])
-            .zip(&sc.c[..w])
-        {
+        let inv_n = l.two_over_n * 0.5;
+        let phase = &mut out.phase[k * w..(k + 1) * w];
+        let modulation = &mut out.modulation[k * w..(k + 1) * w];
+        for i in 0..w {
+            let (s, c) = (sc.s[i], sc.c[i]);
             let m2 = s * s + c * c;
-            *ok = if m2 >= thr { *ok } else { 0.0 };
-            *p = fast_atan2(-s, c);
+            let b = l.two_over_n * m2.sqrt();
+            let a = sc.sum[i] * inv_n;
+            phase[i] = fast_atan2(-s, c);
+            modulation[i] = b;
+            out.lo[i] = out.lo[i].min(a - b);
+            out.hi[i] = out.hi[i].max(a + b);
+            if l.steps >= 4 {
+                sc.rss[i] += sc.sq[i] - sc.sum[i] * a - l.two_over_n * m2;
+            }
+        }
+        if l.steps >= 4 {
+            dof += l.steps - 3;
         }
         if k == last {
-            for ((m, &s), &c) in modulation.iter_mut().zip(&sc.s[..w]).zip(&sc.c[..w]) {
-                *m = l.two_over_n * (s * s + c * c).sqrt();
+            for (t, &sm) in out.texture.iter_mut().zip(&sc.sum[..w]) {
+                *t = sm * inv_n;
             }
         }
     }
-    // Texture: mean of the finest level.
-    let inv_n = levels[last].two_over_n * 0.5;
-    texture.iter_mut().for_each(|t| *t *= inv_n);
-    // Hierarchical unwrapping, coarsest level first (its phase, at most one period across the
-    // projector, is absolute once mapped to [0, 2π)).
-    const TAU: f32 = 2.0 * PI;
-    let (first, rest) = sc.phase.split_first_mut().unwrap();
-    for p in first[..w].iter_mut() {
-        *p = if *p < 0.0 { *p + TAU } else { *p };
+    let inv_dof = if dof > 0 { 1.0 / dof as f32 } else { f32::NAN };
+    for (rv, &rss) in out.residual_var.iter_mut().zip(&sc.rss[..w]) {
+        *rv = rss.max(0.0) * inv_dof;
     }
-    let mut abs: &mut Vec<f32> = first;
-    for (k, phase) in rest.iter_mut().enumerate() {
-        let ratio = levels[k + 1].ratio_to_previous;
-        for ((p, ok), &prev) in phase[..w]
-            .iter_mut()
-            .zip(sc.ok[..w].iter_mut())
-            .zip(&abs[..w])
-        {
-            let predicted = prev * ratio;
-            let order = round_small((predicted - *p) * (1.0 / TAU));
-            let a = *p + TAU * order;
-            *ok = if (predicted - a).abs() <= lim.max_res {
-                *ok
-            } else {
-                0.0
-            };
-            *p = a;
+    for (h, &mx) in out.hi.iter_mut().zip(&sc.max[..w]) {
+        // Keep the sample maximum too: a pixel is saturated when any sample reached full scale.
+        *h = h.max(mx);
+    }
+}
+
+/// Degrees of freedom of the phase-shift residuals over the schedule.
+fn residual_dof(levels: &[LevelTable]) -> u32 {
+    levels.iter().map(|l| l.steps.saturating_sub(3)).sum()
+}
+
+/// Pass 2: the capture's noise, from a sample of the pixels (every 2nd row and column) that are
+/// well lit and clear of black and full scale; the margin is refined once with the first
+/// estimate. Falls back to 2 DN (8-bit) when the frames have too few usable pixels.
+fn estimate_noise(
+    f: &LevelFields,
+    levels: &[LevelTable],
+    w: usize,
+    full_scale: f32,
+    floor: f32,
+) -> super::noise::NoiseEstimate {
+    use super::noise::{NoiseEstimate, NoiseMethod, from_order_residuals, from_residuals};
+    let nl = levels.len();
+    let h = f.lo.len() / w.max(1);
+    let dof = residual_dof(levels);
+    let sample = |margin: f32| -> Option<NoiseEstimate> {
+        let usable = |row: usize, col: usize| {
+            let i = row * w + col;
+            f.lo[i] >= margin
+                && f.hi[i] <= full_scale - margin
+                && (0..nl).all(|k| f.at(&f.modulation, k, row, col, w) >= floor.max(margin))
+        };
+        let pixels = (0..h)
+            .into_par_iter()
+            .step_by(2)
+            .flat_map_iter(|r| (0..w).step_by(2).map(move |c| (r, c)));
+        if dof > 0 {
+            let v: Vec<f32> = pixels
+                .filter(|&(r, c)| usable(r, c))
+                .map(|(r, c)| f.residual_var[r * w + c])
+                .collect();
+            from_residuals(v, dof)
+        } else if nl > 1 {
+            let k = nl - 2;
+            let (lk, ln) = (&levels[k], &levels[k + 1]);
+            let r2 = ln.ratio_to_previous.powi(2);
+            let v: Vec<(f32, f32)> = pixels
+                .filter(|&(r, c)| usable(r, c))
+                .map(|(r, c)| {
+                    // The coarser level's absolute phase is only needed mod 2π/r here: at the
+                    // finest transition of a 2-level schedule it is the unit level itself.
+                    let pk = absolute_phase(f, levels, r, c, w, k);
+                    let pn = f.at(&f.phase, k + 1, r, c, w);
+                    let mut e = pk * ln.ratio_to_previous - pn;
+                    e -= std::f32::consts::TAU * (e / std::f32::consts::TAU).round();
+                    let (bk, bn) = (
+                        f.at(&f.modulation, k, r, c, w),
+                        f.at(&f.modulation, k + 1, r, c, w),
+                    );
+                    let g = r2 * lk.two_over_n / (bk * bk) + ln.two_over_n / (bn * bn);
+                    (e, g)
+                })
+                .collect();
+            from_order_residuals(v)
+        } else {
+            None
         }
-        abs = phase;
+    };
+    let first = sample(0.01 * full_scale);
+    let refined = first.and_then(|e| sample((2.0 * e.sigma_dn).max(0.004 * full_scale)));
+    refined.or(first).unwrap_or(NoiseEstimate {
+        sigma_dn: 2.0 * full_scale / 255.0,
+        method: NoiseMethod::Configured,
+        samples: 0,
+    })
+}
+
+/// Median finest/coarsest modulation ratio over well-lit pixels (coarsest B ≥ 10% of full scale),
+/// sampled every 2nd row and column; 1 when there is one level or too few such pixels.
+fn fringe_contrast(f: &LevelFields, w: usize, full_scale: f32) -> f32 {
+    let nl = f.levels;
+    if nl < 2 {
+        return 1.0;
     }
-    for ((((out, m), &a), &ok), &mx) in coord
-        .iter_mut()
-        .zip(modulation.iter_mut())
-        .zip(&abs[..w])
-        .zip(&sc.ok[..w])
-        .zip(&sc.max[..w])
-    {
-        let c = a * lim.scale;
-        let good = ok > 0.0 && mx < lim.full_scale && c >= lim.lo && c <= lim.hi;
-        *out = if good { c } else { f32::NAN };
-        *m = if good { *m } else { 0.0 };
+    let h = f.lo.len() / w.max(1);
+    let mut r: Vec<f32> = (0..h)
+        .into_par_iter()
+        .step_by(2)
+        .flat_map_iter(|row| (0..w).step_by(2).map(move |c| (row, c)))
+        .filter_map(|(row, c)| {
+            let (b0, bn) = (
+                f.at(&f.modulation, 0, row, c, w),
+                f.at(&f.modulation, nl - 1, row, c, w),
+            );
+            (b0 >= 0.1 * full_scale && f.hi[row * w + c] < full_scale).then(|| bn / b0)
+        })
+        .collect();
+    if r.len() < super::noise::MIN_SAMPLES {
+        return 1.0;
+    }
+    let mid = r.len() / 2;
+    *r.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1
+}
+
+/// Temporal absolute phase of level `k` at a pixel (plain rounding, no checks).
+fn absolute_phase(
+    f: &LevelFields,
+    levels: &[LevelTable],
+    r: usize,
+    c: usize,
+    w: usize,
+    k: usize,
+) -> f32 {
+    use std::f32::consts::TAU;
+    let mut a = f.at(&f.phase, 0, r, c, w);
+    if a < 0.0 {
+        a += TAU;
+    }
+    for (j, l) in levels.iter().enumerate().take(k + 1).skip(1) {
+        let p = f.at(&f.phase, j, r, c, w);
+        let pred = a * l.ratio_to_previous;
+        a = p + TAU * ((pred - p) / TAU).round();
+    }
+    a
+}
+
+struct ClassifyOut<'a> {
+    state: &'a mut [u8],
+    abs: &'a mut [f32],
+    resid: &'a mut [f32],
+    tol: &'a mut [f32],
+}
+
+struct Rules {
+    /// Smallest finest/coarsest modulation ratio.
+    min_ratio: f32,
+    floor: f32,
+    fine_floor: f32,
+    sigma: f32,
+    z: f32,
+    slack: f32,
+    full_scale: f32,
+}
+
+/// Pass 3 on one row: modulation rules per level, then temporal unwrapping with a per-pixel
+/// order test. At the transition k → k+1 the prediction `r·Φ_k` has noise
+/// `σ_pred = σ·√(r²·(2/N_k)/B_k² + (2/N_{k+1})/B_{k+1}²)`; rounding picks the order, and the pixel
+/// keeps it (a seed) only if `|e| ≤ min(2π − z·σ_pred, z·σ_pred + slack)`: a wrong order then
+/// lies ≥ z·σ_pred away (the first bound), and a precise prediction that misses is flagged
+/// inconsistent (the second). A pixel whose prediction is too noisy for either becomes a
+/// candidate for growth; a grown value must then agree with its own prediction within 3σ_pred
+/// (`tol`; infinite when an earlier transition was already untrusted, since the last prediction
+/// then rests on a guessed order).
+fn classify_row(
+    f: &LevelFields,
+    levels: &[LevelTable],
+    rules: &Rules,
+    row: usize,
+    w: usize,
+    out: ClassifyOut,
+) {
+    use std::f32::consts::TAU;
+    let ClassifyOut {
+        state,
+        abs,
+        resid,
+        tol,
+    } = out;
+    let nl = levels.len();
+    for col in 0..w {
+        let i = row * w + col;
+        if f.hi[i] >= rules.full_scale {
+            state[col] = SATURATED;
+            continue;
+        }
+        let b = |k: usize| f.at(&f.modulation, k, row, col, w);
+        if (0..nl).any(|k| b(k) < rules.floor) {
+            state[col] = UNLIT;
+            continue;
+        }
+        if b(nl - 1) < rules.fine_floor {
+            state[col] = LOW_MODULATION;
+            continue;
+        }
+        if nl > 1 && b(nl - 1) < rules.min_ratio * b(0) {
+            state[col] = WASHED_OUT;
+            continue;
+        }
+        let mut a = f.at(&f.phase, 0, row, col, w);
+        if a < 0.0 {
+            a += TAU;
+        }
+        let mut st = SEED;
+        for k in 1..nl {
+            let l = &levels[k];
+            let p = f.at(&f.phase, k, row, col, w);
+            let pred = a * l.ratio_to_previous;
+            let next = p + TAU * round_small((pred - p) * (1.0 / TAU));
+            let e = pred - next;
+            let (bk, bn) = (b(k - 1), b(k));
+            let g = l.ratio_to_previous.powi(2) * levels[k - 1].two_over_n / (bk * bk)
+                + l.two_over_n / (bn * bn);
+            let sp = rules.sigma * g.sqrt();
+            let trust = TAU - rules.z * sp;
+            let consistent = rules.z * sp + rules.slack;
+            if e.abs() > consistent && consistent < trust {
+                st = INCONSISTENT;
+                break;
+            }
+            if k == nl - 1 {
+                resid[col] = e;
+                tol[col] = if st == SEED { 3.0 * sp } else { f32::INFINITY };
+            }
+            if e.abs() > trust.min(consistent) {
+                st = CANDIDATE;
+            }
+            a = next;
+        }
+        state[col] = st;
+        abs[col] = if st == INCONSISTENT { f32::NAN } else { a };
     }
 }
 

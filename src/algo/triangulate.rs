@@ -259,6 +259,7 @@ mod tests {
                 coord,
                 modulation: vec![1.0; n],
                 texture: vec![1.0; n],
+                stats: Default::default(),
             };
             let pts = triangulate(&phase, &rays, &proj, FringeOrientation::Vertical);
             let mut worst = 0f64;
