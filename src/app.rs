@@ -4,6 +4,7 @@
 //! `simulate` records a frame set with ground truth; `replay` decodes recorded frame sets into scan
 //! folders. A scan folder appears whole or not at all ([`crate::output::StagingDir`]).
 
+use crate::algo::finger_check::{FingerCheck, check_finger};
 use crate::algo::metrics::{
     DecodeMetrics, DistortionMetrics, PixelTruth, decode_metrics, grid_distortion, ncc, pool,
 };
@@ -34,6 +35,12 @@ pub struct Report {
     pub stages: Vec<StageTime>,
     pub cameras: Vec<CameraReport>,
     pub cloud: CloudReport,
+    /// The finger check before the unwrap (absent when `finger.check` is off).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub finger: Option<FingerCheck>,
+    /// Why the folder has no print.png: the cloud is not a finger, or no print was asked for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub no_print: Option<String>,
     /// Present when the capture has ground truth (simulated rig or simulated frame set).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub decode: Option<DecodeReport>,
@@ -170,6 +177,100 @@ pub fn unwrap_and_render(
     })
 }
 
+/// The stages after the cloud: the finger check, then (if it passes and a print is wanted) the
+/// unwrap and render.
+pub struct PrintStage {
+    pub finger: Option<FingerCheck>,
+    pub out: Option<UnwrapOut>,
+    /// Why there is no print (None when there is one).
+    pub no_print: Option<String>,
+}
+
+impl PrintStage {
+    /// The unwrap section of the report, when there is a print.
+    pub fn report(&self) -> Option<UnwrapReport> {
+        self.out.as_ref().map(unwrap_report)
+    }
+
+    /// Whether the cloud was refused as not a finger.
+    pub fn refused(&self) -> bool {
+        self.finger.as_ref().is_some_and(|f| !f.is_finger)
+    }
+}
+
+/// Checks the cloud is a finger (`[finger]`) and unwraps it unless `print` is false, timing the
+/// stages into `stages`. A cloud that is not a finger gets no unwrap at all, so the unwrap's cost
+/// is bounded by a finger's size.
+pub fn print_stage(
+    points: &[[f32; 3]],
+    cfg: &Config,
+    unwrap: &UnwrapParams,
+    print: bool,
+    stages: &mut Vec<StageTime>,
+) -> Result<PrintStage> {
+    if let Some(i) = points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+        anyhow::bail!("point {i} of the cloud has a non-finite coordinate");
+    }
+    let fp = &cfg.file.finger;
+    let finger = fp.check.then(|| {
+        let t0 = Instant::now();
+        let c = check_finger(points, fp);
+        stages.push(StageTime {
+            stage: "finger check".into(),
+            wall_ms: t0.elapsed().as_secs_f64() * 1e3,
+        });
+        c
+    });
+    if let Some(reason) = finger.as_ref().and_then(|f| f.reason.clone()) {
+        tracing::warn!("not a finger: {reason}; writing the cloud without a print");
+        return Ok(PrintStage {
+            finger,
+            out: None,
+            no_print: Some(format!("not a finger: {reason}")),
+        });
+    }
+    if !print {
+        return Ok(PrintStage {
+            finger,
+            out: None,
+            no_print: Some("no print asked for (--no-unwrap or output.print = false)".into()),
+        });
+    }
+    let out = unwrap_and_render(points, unwrap, stages)?;
+    Ok(PrintStage {
+        finger,
+        out: Some(out),
+        no_print: None,
+    })
+}
+
+/// When a decoded capture is refused as not a finger, checks whether the schedule is wrong
+/// instead (a wrong `orientation` triangulates a distorted surface that may not look like a
+/// finger); if so, that is the error, naming the key.
+pub fn refuse_wrong_schedule(
+    fs: &FrameSet,
+    result: &ScanResult,
+    cfg: &Config,
+    ps: &PrintStage,
+) -> Result<()> {
+    if !ps.refused() {
+        return Ok(());
+    }
+    match pipeline::diagnose_schedule(fs, result, &cfg.file.checks, &cfg.file.finger) {
+        Some(msg) => anyhow::bail!(
+            "the cloud is not finger-shaped ({}); {msg}",
+            ps.no_print.as_deref().unwrap_or("")
+        ),
+        None => Ok(()),
+    }
+}
+
+/// What a job wrote, and whether the cloud was refused as not a finger.
+pub struct Written {
+    pub dir: PathBuf,
+    pub refused: bool,
+}
+
 impl UnwrapReport {
     /// The report of an unwrap with no truth metrics yet.
     pub fn empty(out: &UnwrapOut) -> UnwrapReport {
@@ -220,6 +321,8 @@ pub struct CameraReport {
     pub decode: crate::algo::phase::DecodeStats,
     /// Decoded pixels whose ray does not meet the projector's stripe surface in front of both.
     pub triangulation_failed: usize,
+    /// Triangulated points outside the working volume (`[checks]`).
+    pub outside_working_volume: usize,
     pub merge: crate::algo::merge::MergeCounts,
 }
 
@@ -394,7 +497,9 @@ fn camera_reports(result: &ScanResult) -> Vec<CameraReport> {
                 decoded_pixels: decoded,
                 points_in_cloud: origin.iter().filter(|o| o.0 as usize == i).count(),
                 decode: c.phase.stats,
-                triangulation_failed: decoded.saturating_sub(c.points.valid()),
+                triangulation_failed: decoded
+                    .saturating_sub(c.points.valid() + c.outside_working_volume),
+                outside_working_volume: c.outside_working_volume,
                 merge: result.merge.get(i).copied().unwrap_or_default(),
             }
         })
@@ -528,7 +633,7 @@ impl SimScanner {
     }
 
     /// Captures, decodes and unwraps scan number `n`.
-    pub fn scan(&self, cfg: &Config, n: u64) -> Result<(FrameSet, ScanResult, UnwrapOut, Report)> {
+    pub fn scan(&self, cfg: &Config, n: u64) -> Result<(FrameSet, ScanResult, PrintStage, Report)> {
         let (fs, result) = self.capture_and_decode(cfg, n)?;
         let (result, out, report) = self.unwrap_and_report(cfg, &fs, result)?;
         Ok((fs, result, out, report))
@@ -556,11 +661,19 @@ impl SimScanner {
         cfg: &Config,
         fs: &FrameSet,
         mut result: ScanResult,
-    ) -> Result<(ScanResult, UnwrapOut, Report)> {
+    ) -> Result<(ScanResult, PrintStage, Report)> {
         // The decode metrics need only the decode: measure them while the cloud is unwrapped.
         let mut stages = std::mem::take(&mut result.stages);
         let (out, (decode, decode_ms)) = rayon::join(
-            || unwrap_and_render(&result.cloud.points, &cfg.file.unwrap, &mut stages),
+            || {
+                print_stage(
+                    &result.cloud.points,
+                    cfg,
+                    &cfg.file.unwrap,
+                    cfg.file.output.print,
+                    &mut stages,
+                )
+            },
             || {
                 let t0 = Instant::now();
                 let d = decode_report(fs, &result, &sim_truth(&self.rig));
@@ -569,10 +682,12 @@ impl SimScanner {
         );
         result.stages = stages;
         tracing::debug!("decode metrics against truth: {decode_ms:.0} ms (beside the unwrap)");
-        let out = out?;
-        let mut unwrap = unwrap_report(&out);
+        let ps = out?;
+        let mut unwrap = ps.report();
         let t0 = Instant::now();
-        self.measure_unwrap(&result.cloud, &out, &mut unwrap);
+        if let (Some(out), Some(u)) = (&ps.out, unwrap.as_mut()) {
+            self.measure_unwrap(&result.cloud, out, u);
+        }
         let decode = Some(decode);
         // Measuring against truth is the simulator's cost, not the scanner's: its own stage
         // (the decode part ran alongside the unwrap).
@@ -594,20 +709,26 @@ impl SimScanner {
                 file: "cloud.ply",
                 points: result.cloud.len(),
             },
+            finger: ps.finger.clone(),
+            no_print: ps.no_print.clone(),
             decode,
-            unwrap: Some(unwrap),
+            unwrap,
         };
-        Ok((result, out, report))
+        Ok((result, ps, report))
     }
 }
 
 /// `rollscan scan`: one scan on the configured rig into the spool; returns the scan folder.
-pub fn scan(cfg: &Config, seed: Option<u64>, spool: Option<&Path>) -> Result<PathBuf> {
+pub fn scan(cfg: &Config, seed: Option<u64>, spool: Option<&Path>) -> Result<Written> {
     let scanner = SimScanner::new(cfg, seed)?;
-    let (_, result, out, report) = scanner.scan(cfg, 0)?;
+    let (_, result, ps, report) = scanner.scan(cfg, 0)?;
     log_decode(&report);
     let spool = spool.unwrap_or(&cfg.file.output.spool_dir);
-    write_scan(spool, cfg, &result, Some(&out), &report, None)
+    let dir = write_scan(spool, cfg, &result, ps.out.as_ref(), &report, None)?;
+    Ok(Written {
+        dir,
+        refused: ps.refused(),
+    })
 }
 
 /// `rollscan scan --count N`: N scans on the simulated rig through the two-stage pipeline
@@ -631,11 +752,11 @@ pub fn scan_many(
                 .map_err(|e| format!("scan {n}: {e:#}"))
         },
         move |(fs, result)| {
-            let (result, out, report) = s2
+            let (result, ps, report) = s2
                 .unwrap_and_report(&c2, &fs, result)
                 .map_err(|e| format!("{e:#}"))?;
             log_decode(&report);
-            write_scan(&spool, &c2, &result, Some(&out), &report, None)
+            write_scan(&spool, &c2, &result, ps.out.as_ref(), &report, None)
                 .map_err(|e| format!("{e:#}"))
         },
         1,
@@ -659,7 +780,7 @@ pub fn unwrap_ply(
     ply: &Path,
     method: Option<Method>,
     spool: &Path,
-) -> Result<PathBuf> {
+) -> Result<Written> {
     let t0 = Instant::now();
     let bytes = std::fs::read(ply).with_context(|| format!("{}: cannot read", ply.display()))?;
     let cloud =
@@ -672,7 +793,7 @@ pub fn unwrap_ply(
     if let Some(m) = method {
         p.method = m;
     }
-    let out = unwrap_and_render(&cloud.points, &p, &mut stages)
+    let ps = print_stage(&cloud.points, cfg, &p, true, &mut stages)
         .with_context(|| format!("{}", ply.display()))?;
     let report = Report {
         rollscan_version: env!("CARGO_PKG_VERSION"),
@@ -688,17 +809,25 @@ pub fn unwrap_ply(
             file: "",
             points: cloud.len(),
         },
+        finger: ps.finger.clone(),
+        no_print: ps.no_print.clone(),
         decode: None,
-        unwrap: Some(unwrap_report(&out)),
+        unwrap: ps.report(),
     };
     let target = spool.join(&report.scan_id);
     let stage = StagingDir::new(&target)
         .with_context(|| format!("cannot create a folder in {}", spool.display()))?;
-    out.write(&stage, cfg, &cloud.points)?;
+    if let Some(out) = &ps.out {
+        out.write(&stage, cfg, &cloud.points)?;
+    }
     stage.write("report.json", &serde_json::to_vec_pretty(&report)?)?;
-    stage
+    let dir = stage
         .commit()
-        .with_context(|| format!("committing {}", target.display()))
+        .with_context(|| format!("committing {}", target.display()))?;
+    Ok(Written {
+        dir,
+        refused: ps.refused(),
+    })
 }
 
 /// `rollscan simulate`: records capture 0 of the simulated rig, with truth, as a frame set.
@@ -717,8 +846,9 @@ pub fn simulate(cfg: &Config, seed: Option<u64>, out: &Path) -> Result<PathBuf> 
     Ok(replay::write_frameset(out, &fs, Some(&truth))?)
 }
 
-/// `rollscan replay`: decodes one recorded frame set into a scan folder in `spool`.
-pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path) -> Result<PathBuf> {
+/// `rollscan replay`: decodes one recorded frame set into a scan folder in `spool` (with a print
+/// unless `print` is false or the cloud is not a finger).
+pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path, print: bool) -> Result<Written> {
     let t0 = Instant::now();
     let set = replay::read_frameset(dir)?;
     let truth = replay::read_camera_truth(&set)?;
@@ -734,8 +864,15 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path) -> Result<PathBuf> {
             wall_ms: load_ms,
         },
     );
-    let out = unwrap_and_render(&result.cloud.points, &cfg.file.unwrap, &mut result.stages)
-        .with_context(|| format!("{}: unwrapping failed", dir.display()))?;
+    let ps = print_stage(
+        &result.cloud.points,
+        cfg,
+        &cfg.file.unwrap,
+        print && cfg.file.output.print,
+        &mut result.stages,
+    )
+    .with_context(|| format!("{}: unwrapping failed", dir.display()))?;
+    refuse_wrong_schedule(fs, &result, cfg, &ps).with_context(|| format!("{}", dir.display()))?;
     let decode = truth.as_ref().map(|t| {
         let refs: Vec<CameraTruthRef> = t
             .iter()
@@ -764,11 +901,14 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path) -> Result<PathBuf> {
             file: "cloud.ply",
             points: result.cloud.len(),
         },
+        finger: ps.finger.clone(),
+        no_print: ps.no_print.clone(),
         decode,
-        unwrap: Some(unwrap_report(&out)),
+        unwrap: ps.report(),
     };
     let mut report = report;
-    if let (Some(cams), Some((ut, print))) = (&truth, replay::read_unwrap_truth(&set)?)
+    if let (Some(cams), Some((ut, print)), Some(out)) =
+        (&truth, replay::read_unwrap_truth(&set)?, ps.out.as_ref())
         && let Some(u) = report.unwrap.as_mut()
     {
         // The truth print, sampled at (s, t): ridges are dark, so the signal is 127.5 − gray.
@@ -783,14 +923,18 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path) -> Result<PathBuf> {
         unwrap_metrics(
             &ut,
             &result.cloud,
-            &out,
+            out,
             |c, i| cams[c as usize].st[i as usize],
             |_, _, s, t| [signal(s, t), signal(-s, t)],
             u,
         );
     }
     log_decode(&report);
-    write_scan(spool, cfg, &result, Some(&out), &report, None)
+    let dir = write_scan(spool, cfg, &result, ps.out.as_ref(), &report, None)?;
+    Ok(Written {
+        dir,
+        refused: ps.refused(),
+    })
 }
 
 fn log_decode(report: &Report) {
@@ -843,11 +987,18 @@ pub fn process_capture(
     let mut result =
         pipeline::process(fs, prepared, &cfg.process_params()).context("decoding failed")?;
     result.stages.insert(0, capture);
-    let (result, out, report) = match processor {
+    let (result, ps, report) = match processor {
         Processor::Sim(s) => s.unwrap_and_report(cfg, fs, result)?,
         Processor::Hardware(_) => {
-            let out = unwrap_and_render(&result.cloud.points, &cfg.file.unwrap, &mut result.stages)
-                .context("unwrapping failed")?;
+            let ps = print_stage(
+                &result.cloud.points,
+                cfg,
+                &cfg.file.unwrap,
+                cfg.file.output.print,
+                &mut result.stages,
+            )
+            .context("unwrapping failed")?;
+            refuse_wrong_schedule(fs, &result, cfg, &ps)?;
             let report = Report {
                 rollscan_version: env!("CARGO_PKG_VERSION"),
                 scan_id: new_scan_id(),
@@ -862,10 +1013,12 @@ pub fn process_capture(
                     file: "cloud.ply",
                     points: result.cloud.len(),
                 },
+                finger: ps.finger.clone(),
+                no_print: ps.no_print.clone(),
                 decode: None,
-                unwrap: Some(unwrap_report(&out)),
+                unwrap: ps.report(),
             };
-            (result, out, report)
+            (result, ps, report)
         }
     };
     log_decode(&report);
@@ -874,7 +1027,7 @@ pub fn process_capture(
         spool,
         cfg,
         &result,
-        Some(&out),
+        ps.out.as_ref(),
         &report,
         record.then_some(fs),
     )?;

@@ -119,6 +119,8 @@ pub struct OutputParams {
     pub ply: PlyEncoding,
     /// Also write ridges.ply: the cloud coloured by ridge (blue) and valley (red).
     pub ridges_ply: bool,
+    /// Unwrap the cloud into print.png and stretch.png; false writes the cloud only.
+    pub print: bool,
 }
 
 impl Default for OutputParams {
@@ -127,6 +129,7 @@ impl Default for OutputParams {
             spool_dir: PathBuf::from("scans"),
             ply: PlyEncoding::Binary,
             ridges_ply: false,
+            print: true,
         }
     }
 }
@@ -148,6 +151,8 @@ pub struct FileConfig {
     pub decode: DecodeParams,
     pub merge: MergeParams,
     pub unwrap: UnwrapParams,
+    pub finger: crate::algo::finger_check::FingerParams,
+    pub checks: crate::algo::plausibility::CheckParams,
     pub sim: SimParams,
 }
 
@@ -223,6 +228,14 @@ impl Config {
         f.decode.validate().map_err(|e| {
             let (key, why) = e.split_once(": ").unwrap_or(("", &e));
             self.invalid(&format!("decode.{key}"), why)
+        })?;
+        f.finger.validate().map_err(|e| {
+            let (key, why) = e.split_once(": ").unwrap_or(("", &e));
+            self.invalid(&format!("finger.{key}"), why)
+        })?;
+        f.checks.validate().map_err(|e| {
+            let (key, why) = e.split_once(": ").unwrap_or(("", &e));
+            self.invalid(&format!("checks.{key}"), why)
         })?;
         let m = &f.merge;
         if !(m.overlap_tolerance_mm > 0.0 && m.overlap_tolerance_mm.is_finite()) {
@@ -313,6 +326,7 @@ impl Config {
         ProcessParams {
             decode: self.file.decode,
             merge: self.file.merge,
+            checks: self.file.checks,
         }
     }
 }

@@ -14,6 +14,7 @@ pub mod bench;
 pub mod config;
 pub mod daemon;
 pub mod hw;
+pub mod import;
 pub mod notify;
 pub mod output;
 pub mod pipeline;

@@ -59,6 +59,43 @@ enum Mode {
         /// Spool folder (overrides output.spool_dir).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Write the cloud (cloud.ply, report.json) without unwrapping it (as output.print =
+        /// false).
+        #[arg(long)]
+        no_unwrap: bool,
+    },
+    /// Turn another system's frames and calibration into a rollscan frame set (docs/import.md).
+    Import {
+        /// The folder of frames (BMP, PNG, TIFF, PGM/PPM; 8- or 16-bit, gray or colour).
+        src: PathBuf,
+        /// OpenCV FileStorage calibration, YAML or XML (rig, stereoCalibrate or SLStudio layout).
+        #[arg(long)]
+        calibration: PathBuf,
+        /// The pattern schedule: `N-step:P1,P2,…` (e.g. `3-step:1,16`) or `P1xN1,P2xN2,…`.
+        #[arg(long)]
+        schedule: String,
+        /// Fringe orientation of the schedule.
+        #[arg(long, value_enum, default_value = "vertical")]
+        orientation: Orientation,
+        /// Sign of the phase step between consecutive frames (+1 or -1).
+        #[arg(long, default_value_t = 1, allow_negative_numbers = true)]
+        shift_sign: i32,
+        /// Which files are a camera's frames: ID=GLOB, GLOB relative to SRC (e.g.
+        /// `cam0=left/*.bmp`); repeatable. Default: `*` for one camera, `ID/*` for several.
+        #[arg(long, value_parser = parse_frames_arg)]
+        frames: Vec<(String, String)>,
+        /// Capture order of the matched files.
+        #[arg(long, value_enum, default_value = "natural")]
+        sort: rollscan::import::frames::SortRule,
+        /// How colour frames become gray.
+        #[arg(long, value_enum, default_value = "luma")]
+        gray: rollscan::import::frames::GrayRule,
+        /// The camera's id, for a stereo or SLStudio calibration (which names none).
+        #[arg(long, default_value = "camera")]
+        camera_id: String,
+        /// The frame set folder to create (must not exist).
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Unwrap a PLY point cloud (any scanner's) into a folder with print.png and report.json.
     Unwrap {
@@ -94,6 +131,23 @@ enum Mode {
     },
 }
 
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Orientation {
+    Vertical,
+    Horizontal,
+}
+
+fn parse_frames_arg(s: &str) -> Result<(String, String), String> {
+    s.split_once('=')
+        .map(|(a, b)| (a.to_string(), b.to_string()))
+        .filter(|(a, b)| !a.is_empty() && !b.is_empty())
+        .ok_or_else(|| format!("{s:?} is not ID=GLOB"))
+}
+
+/// Exit status when every job ran but some cloud was refused as not a finger (its folder holds
+/// cloud.ply and a report saying why); 1 is a failure, 2 a usage error (clap).
+const EXIT_NOT_A_FINGER: u8 = 3;
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let level = match (cli.quiet, cli.verbose) {
@@ -121,8 +175,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
     match cli.mode {
         Mode::Scan { seed, out, count } => {
             if count == 1 {
-                let dir = rollscan::app::scan(&cfg, seed, out.as_deref())?;
-                println!("{}", dir.display());
+                let w = rollscan::app::scan(&cfg, seed, out.as_deref())?;
+                println!("{}", w.dir.display());
+                if w.refused {
+                    return Ok(ExitCode::from(EXIT_NOT_A_FINGER));
+                }
             } else {
                 let (dirs, failed) = rollscan::app::scan_many(&cfg, seed, out.as_deref(), count)?;
                 for d in &dirs {
@@ -138,12 +195,22 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let dir = rollscan::app::simulate(&cfg, seed, &out)?;
             println!("{}", dir.display());
         }
-        Mode::Replay { dirs, out } => {
+        Mode::Replay {
+            dirs,
+            out,
+            no_unwrap,
+        } => {
             let spool = out.unwrap_or_else(|| cfg.file.output.spool_dir.clone());
-            let mut failed = 0;
+            let (mut failed, mut refused) = (0, 0);
             for d in &dirs {
-                match rollscan::app::replay_one(&cfg, d, &spool) {
-                    Ok(p) => println!("{}", p.display()),
+                match rollscan::app::replay_one(&cfg, d, &spool, !no_unwrap) {
+                    Ok(w) => {
+                        println!("{}", w.dir.display());
+                        if w.refused {
+                            tracing::error!("{}: not a finger, no print", d.display());
+                            refused += 1;
+                        }
+                    }
                     Err(e) => {
                         tracing::error!("{}: {e:#}", d.display());
                         failed += 1;
@@ -154,11 +221,53 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 tracing::error!("{failed} of {} frame sets failed", dirs.len());
                 return Ok(ExitCode::FAILURE);
             }
+            if refused > 0 {
+                return Ok(ExitCode::from(EXIT_NOT_A_FINGER));
+            }
+        }
+        Mode::Import {
+            src,
+            calibration,
+            schedule,
+            orientation,
+            shift_sign,
+            frames,
+            sort,
+            gray,
+            camera_id,
+            out,
+        } => {
+            use rollscan::algo::phase::FringeOrientation;
+            let orientation = match orientation {
+                Orientation::Vertical => FringeOrientation::Vertical,
+                Orientation::Horizontal => FringeOrientation::Horizontal,
+            };
+            let schedule = rollscan::import::parse_schedule(&schedule, orientation, shift_sign)
+                .map_err(|e| anyhow::anyhow!("--schedule: {e}"))?;
+            let opts = rollscan::import::ImportOptions {
+                src,
+                calibration,
+                schedule,
+                frames,
+                sort,
+                gray,
+                camera_id,
+            };
+            let dir = rollscan::import::import(&opts, &out)?;
+            println!("{}", dir.display());
         }
         Mode::Unwrap { cloud, method, out } => {
             let spool = out.unwrap_or_else(|| cfg.file.output.spool_dir.clone());
-            let dir = rollscan::app::unwrap_ply(&cfg, &cloud, method, &spool)?;
-            println!("{}", dir.display());
+            let w = rollscan::app::unwrap_ply(&cfg, &cloud, method, &spool)?;
+            println!("{}", w.dir.display());
+            if w.refused {
+                tracing::error!(
+                    "{}: not a finger, no print (the reason is in {})",
+                    cloud.display(),
+                    w.dir.join("report.json").display()
+                );
+                return Ok(ExitCode::from(EXIT_NOT_A_FINGER));
+            }
         }
         Mode::Daemon { socket } => rollscan::daemon::run(cfg, cli.config.clone(), socket)?,
         Mode::Ctl { socket, command } => {

@@ -5,8 +5,12 @@
 //! builds them once and every capture with that calibration reuses them.
 
 use crate::algo::camera::RayTable;
+use crate::algo::finger_check::{FingerParams, check_finger};
 use crate::algo::merge::{MergeCounts, MergeParams, MergeView, merge_views};
-use crate::algo::phase::{DecodeParams, FringeOrientation, PhaseMap, decode_phase};
+use crate::algo::phase::{
+    DecodeParams, FringeOrientation, PatternSchedule, PhaseMap, decode_phase,
+};
+use crate::algo::plausibility::{CheckParams, WorkingVolume};
 use crate::algo::triangulate::{CameraPoints, Triangulator};
 use crate::types::{FrameSet, Pixels, PointCloud, RigCalibration};
 use serde::Serialize;
@@ -17,6 +21,7 @@ use std::time::Instant;
 pub struct ProcessParams {
     pub decode: DecodeParams,
     pub merge: MergeParams,
+    pub checks: CheckParams,
 }
 
 /// Wall time of one stage.
@@ -31,6 +36,8 @@ pub struct CameraResult {
     pub id: String,
     pub phase: PhaseMap,
     pub points: CameraPoints,
+    /// Triangulated points dropped as outside the working volume.
+    pub outside_working_volume: usize,
 }
 
 pub struct ScanResult {
@@ -50,6 +57,9 @@ pub enum PipelineError {
     },
     #[error("frame set does not match its calibration: {0}")]
     Mismatch(String),
+    /// The points are not where the rig can measure: a wrong schedule or calibration.
+    #[error("{0}")]
+    Implausible(String),
 }
 
 /// Calibration-derived state reused across captures: per camera, its ray table and the
@@ -134,7 +144,198 @@ pub fn decode_camera(
         id: dev.id.clone(),
         phase,
         points,
+        outside_working_volume: 0,
     })
+}
+
+/// The cameras' points had they been triangulated with `schedule` (mirrored coordinates for a
+/// flipped shift sign, the other axis for the other orientation) although they were decoded with
+/// `decoded`.
+fn triangulate_as(
+    cameras: &[CameraResult],
+    fs: &FrameSet,
+    decoded: &PatternSchedule,
+    schedule: &PatternSchedule,
+) -> Vec<CameraPoints> {
+    let proj = &fs.calibration.projector.model;
+    let (e_dec, e_alt) = (
+        decoded.extent(proj.width, proj.height),
+        schedule.extent(proj.width, proj.height),
+    );
+    let flip = decoded.shift_sign != schedule.shift_sign;
+    cameras
+        .iter()
+        .zip(&fs.calibration.cameras)
+        .map(|(c, dev)| {
+            let mut phase = c.phase.clone();
+            for v in phase.coord.iter_mut().filter(|v| v.is_finite()) {
+                let u = if flip { e_dec as f32 - *v } else { *v };
+                *v = u * (e_alt / e_dec) as f32;
+            }
+            Triangulator::new(RayTable::new(&dev.model), proj, schedule.orientation)
+                .triangulate(&phase)
+        })
+        .collect()
+}
+
+fn inside_fraction(points: &[CameraPoints], volume: &WorkingVolume) -> f64 {
+    let (mut inside, mut total) = (0, 0);
+    for p in points {
+        let (i, n) = volume.count(&p.points);
+        inside += i;
+        total += n;
+    }
+    inside as f64 / total.max(1) as f64
+}
+
+/// The schedules a capture might really have been shown with, besides `s`, each with the key
+/// to name if it fits the data better.
+fn alternative_schedules(s: &PatternSchedule) -> Vec<(PatternSchedule, String)> {
+    let other = match s.orientation {
+        FringeOrientation::Vertical => FringeOrientation::Horizontal,
+        FringeOrientation::Horizontal => FringeOrientation::Vertical,
+    };
+    let name = |o: FringeOrientation| match o {
+        FringeOrientation::Vertical => "vertical",
+        FringeOrientation::Horizontal => "horizontal",
+    };
+    vec![
+        (
+            PatternSchedule {
+                shift_sign: -s.shift_sign,
+                ..s.clone()
+            },
+            format!(
+                "patterns.shift_sign is likely wrong: with shift_sign = {}",
+                -s.shift_sign
+            ),
+        ),
+        (
+            PatternSchedule {
+                orientation: other,
+                ..s.clone()
+            },
+            format!(
+                "patterns.orientation is likely wrong: with orientation = \"{}\"",
+                name(other)
+            ),
+        ),
+        (
+            PatternSchedule {
+                orientation: other,
+                shift_sign: -s.shift_sign,
+                ..s.clone()
+            },
+            format!(
+                "patterns.orientation and patterns.shift_sign are likely wrong: with \
+                 orientation = \"{}\" and shift_sign = {}",
+                name(other),
+                -s.shift_sign
+            ),
+        ),
+    ]
+}
+
+/// After a capture decoded but its cloud was refused (not a finger), asks whether another
+/// schedule explains the data: one under which the cameras' points (every 8th) lie in the working
+/// volume *and* pass the same finger check. Returns the message naming the key.
+pub fn diagnose_schedule(
+    fs: &FrameSet,
+    result: &ScanResult,
+    checks: &CheckParams,
+    finger: &FingerParams,
+) -> Option<String> {
+    let volume = checks.volume(&fs.calibration)?;
+    alternative_schedules(&fs.schedule)
+        .into_iter()
+        .filter_map(|(alt, msg)| {
+            let pts = triangulate_as(&result.cameras, fs, &fs.schedule, &alt);
+            let f = inside_fraction(&pts, &volume);
+            let union: Vec<[f32; 3]> = pts
+                .iter()
+                .flat_map(|p| p.points.iter().step_by(8))
+                .filter(|q| q[0].is_finite() && volume.contains(q))
+                .copied()
+                .collect();
+            let limits = FingerParams {
+                min_points: finger.min_points.min(union.len().max(1)),
+                ..*finger
+            };
+            let c = check_finger(&union, &limits);
+            (f >= checks.min_inside_fraction && c.is_finger).then(|| {
+                (
+                    f,
+                    format!(
+                        "{msg}, {:.0}% of the points lie in the working volume and they pass the \
+                         finger check (cross-section radius {:.1} mm)",
+                        100.0 * f,
+                        c.radius_mm
+                    ),
+                )
+            })
+        })
+        .max_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, m)| m)
+}
+
+/// Checks the cameras' points against the working volume. Passes (dropping and counting the
+/// points outside) when enough are inside; else tries the other shift sign and orientation and
+/// names the key that explains the data, or the calibration.
+fn check_working_volume(
+    cameras: &mut [CameraResult],
+    fs: &FrameSet,
+    params: &CheckParams,
+) -> Result<(), PipelineError> {
+    let Some(volume) = params.volume(&fs.calibration) else {
+        return Ok(());
+    };
+    let (mut inside, mut total) = (0, 0);
+    for c in cameras.iter() {
+        let (i, n) = volume.count(&c.points.points);
+        inside += i;
+        total += n;
+    }
+    let fraction = inside as f64 / total.max(1) as f64;
+    if total == 0 || fraction >= params.min_inside_fraction {
+        for c in cameras.iter_mut() {
+            use rayon::prelude::*;
+            c.outside_working_volume = c
+                .points
+                .points
+                .par_iter_mut()
+                .filter(|p| p[0].is_finite() && !volume.contains(p))
+                .map(|p| *p = [f32::NAN; 3])
+                .count();
+        }
+        return Ok(());
+    }
+    let s = &fs.schedule;
+    let best = alternative_schedules(s)
+        .into_iter()
+        .map(|(alt, msg)| {
+            let pts = triangulate_as(cameras, fs, s, &alt);
+            (inside_fraction(&pts, &volume), msg)
+        })
+        .max_by(|a, b| a.0.total_cmp(&b.0));
+    let c = volume.centre_mm;
+    let here = format!(
+        "only {:.1}% of the {total} triangulated points lie inside the working volume \
+         (centre [{:.1}, {:.1}, {:.1}] mm, radius {:.1} mm)",
+        100.0 * fraction,
+        c[0],
+        c[1],
+        c[2],
+        volume.radius_mm
+    );
+    Err(PipelineError::Implausible(match best {
+        Some((f, msg)) if f >= params.min_inside_fraction => {
+            format!("{here}; {msg}, {:.1}% would", 100.0 * f)
+        }
+        _ => format!(
+            "{here}: check the calibration (device poses, millimetres) or checks.volume_radius_mm \
+             and checks.volume_centre_mm"
+        ),
+    }))
 }
 
 /// Runs decode, triangulation and merge on a whole frame set.
@@ -160,6 +361,9 @@ pub fn process(
     for ci in 0..fs.frames.len() {
         cameras.push(decode_camera(fs, prepared, ci, params, &mut stages)?);
     }
+    timed(&mut stages, "working volume".into(), || {
+        check_working_volume(&mut cameras, fs, &params.checks)
+    })?;
     let (cloud, merge) = timed(&mut stages, "merge".into(), || {
         let views: Vec<MergeView> = cameras
             .iter()

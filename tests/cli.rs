@@ -503,6 +503,20 @@ fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
             failed.to_str().unwrap(),
         ]);
         let e = stderr(&o);
+        if ["empty", "few", "plane", "line"].contains(&tag) {
+            // Clouds that parse but are no finger are refused by the finger check before any
+            // unwrap: exit status 3, the file named, a report saying why (issue 9).
+            assert_eq!(o.status.code(), Some(3), "{tag}: {e}");
+            assert!(
+                e.contains("bad.ply") && e.contains("not a finger"),
+                "{tag}: {e}"
+            );
+            let dirs = entries(&failed);
+            assert_eq!(dirs.len(), 1, "{tag}");
+            assert_eq!(entries(&failed.join(&dirs[0])), ["report.json"], "{tag}");
+            std::fs::remove_dir_all(&failed).unwrap();
+            continue;
+        }
         assert!(!o.status.success(), "{tag}: succeeded");
         assert!(
             e.contains("bad.ply") && e.contains(expect),

@@ -3,12 +3,14 @@
 //! Conventions (OpenCV's): a world point `X` maps to camera coordinates `Xc = R·X + t`
 //! (millimetres); the camera looks along +Zc, image x to the right, y down; pixel centres sit at
 //! integer coordinates. Distortion acts on normalised coordinates `(x, y) = (Xc/Zc, Yc/Zc)` with
-//! radial `k1, k2, k3` and tangential `p1, p2` terms.
+//! radial `k1, k2, k3` and tangential `p1, p2` terms, and optionally OpenCV's rational radial
+//! denominator `k4, k5, k6` (its 8-coefficient model).
 
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
-/// Brown–Conrady distortion coefficients, in OpenCV's order `k1, k2, p1, p2, k3`.
+/// Brown–Conrady distortion coefficients, in OpenCV's order `k1, k2, p1, p2, k3[, k4, k5, k6]`.
+/// The rational terms are written only when nonzero, so five-term files stay as they were.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Distortion {
     pub k1: f64,
@@ -16,6 +18,16 @@ pub struct Distortion {
     pub p1: f64,
     pub p2: f64,
     pub k3: f64,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub k4: f64,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub k5: f64,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub k6: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl Distortion {
@@ -26,7 +38,8 @@ impl Distortion {
     /// Maps undistorted normalised coordinates to distorted ones.
     pub fn apply(&self, x: f64, y: f64) -> (f64, f64) {
         let r2 = x * x + y * y;
-        let radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3));
+        let radial = (1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3)))
+            / (1.0 + r2 * (self.k4 + r2 * (self.k5 + r2 * self.k6)));
         let xd = x * radial + 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x);
         let yd = y * radial + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y;
         (xd, yd)
@@ -235,6 +248,7 @@ mod tests {
                 p1: 0.001,
                 p2: -0.0007,
                 k3: 0.0,
+                ..Default::default()
             },
             rotation,
             translation_mm,

@@ -5,7 +5,9 @@ pub mod base;
 pub mod camera;
 pub mod classic;
 pub mod curvature;
+pub mod decode;
 pub mod error;
+pub mod finger_check;
 pub mod flatten;
 pub mod geodesic;
 pub mod hull;
@@ -17,6 +19,7 @@ pub mod noise;
 pub mod normals;
 pub mod order_growth;
 pub mod phase;
+pub mod plausibility;
 pub mod triangulate;
 pub mod unwrap;
 

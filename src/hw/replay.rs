@@ -96,8 +96,12 @@ pub struct FrameEntry {
     pub camera: String,
     /// Index into the pattern schedule.
     pub pattern: usize,
-    pub sequence: u64,
-    pub timestamp_us: u64,
+    /// The camera's frame number; optional (imported sets from other systems may have none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sequence: Option<u64>,
+    /// Exposure start, device clock, µs; optional like `sequence`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub timestamp_us: Option<u64>,
     pub file: String,
 }
 
@@ -141,7 +145,7 @@ pub struct Manifest {
     pub format: String,
     pub version: u32,
     pub created_by: String,
-    /// "simulated" or "hardware".
+    /// "simulated", "hardware" or "imported".
     pub source: String,
     pub bit_depth: u8,
     pub patterns: PatternSchedule,
@@ -184,12 +188,43 @@ pub struct CameraTruthRef<'a> {
     pub ridge: &'a [f32],
 }
 
+/// How a frame set is labelled when written.
+pub struct WriteOptions<'a> {
+    /// `source` in the manifest: "simulated", "hardware" or "imported".
+    pub source: &'a str,
+    /// Write the frames' sequence numbers and timestamps (false when the source has none).
+    pub timing: bool,
+}
+
 /// Writes `fs` (and truth) as a frame set folder at `dir`, atomically: nothing appears at `dir`
 /// unless every file was written.
 pub fn write_frameset(
     dir: &Path,
     fs: &FrameSet,
     truth: Option<&TruthFiles>,
+) -> Result<PathBuf, FrameSetError> {
+    let source = if truth.is_some() {
+        "simulated"
+    } else {
+        "hardware"
+    };
+    write_frameset_with(
+        dir,
+        fs,
+        truth,
+        &WriteOptions {
+            source,
+            timing: true,
+        },
+    )
+}
+
+/// [`write_frameset`] with the manifest's labels given.
+pub fn write_frameset_with(
+    dir: &Path,
+    fs: &FrameSet,
+    truth: Option<&TruthFiles>,
+    opts: &WriteOptions,
 ) -> Result<PathBuf, FrameSetError> {
     let io = |why: std::io::Error| FrameSetError::File {
         path: dir.to_path_buf(),
@@ -213,8 +248,8 @@ pub fn write_frameset(
             frames.push(FrameEntry {
                 camera: cam.id.clone(),
                 pattern: k,
-                sequence: f.sequence,
-                timestamp_us: f.timestamp_us,
+                sequence: opts.timing.then_some(f.sequence),
+                timestamp_us: opts.timing.then_some(f.timestamp_us),
                 file,
             });
         }
@@ -281,12 +316,7 @@ pub fn write_frameset(
         format: FORMAT.into(),
         version: VERSION,
         created_by: format!("rollscan {}", env!("CARGO_PKG_VERSION")),
-        source: if truth.is_some() {
-            "simulated"
-        } else {
-            "hardware"
-        }
-        .into(),
+        source: opts.source.into(),
         bit_depth,
         patterns: fs.schedule.clone(),
         projector: DeviceEntry::from_device(&fs.calibration.projector),
@@ -517,8 +547,8 @@ fn read_frame(
         } else {
             Pixels::U16(img.samples16)
         },
-        sequence: f.sequence,
-        timestamp_us: f.timestamp_us,
+        sequence: f.sequence.unwrap_or(0),
+        timestamp_us: f.timestamp_us.unwrap_or(0),
     })
 }
 

@@ -249,6 +249,7 @@ impl Default for SimCamera {
                 p1: 2e-4,
                 p2: -1e-4,
                 k3: 0.0,
+                ..Default::default()
             },
             position_mm: [0.0, 0.0, 110.0],
             look_at_mm: [0.0, 0.0, 0.0],

@@ -1,0 +1,615 @@
+//! Decoding one camera's frame stack into projector coordinates (the schedule, thresholds and
+//! results are in [`super::phase`]).
+//!
+//! Three passes, each over image rows in parallel, with per-thread row buffers so no per-level
+//! image is ever allocated (fresh pages cost ~0.5 ms per MB here, more than the arithmetic):
+//! 1. every 4th row: wrapped phase, modulation and phase-shift residual per level, from which the
+//!    capture's noise ([`super::noise`]) and fringe contrast are measured;
+//! 2. every row again: the same measurements, then per pixel the modulation rules and temporal
+//!    unwrapping with a per-pixel order test, marking it a seed (order trusted), a candidate (fine
+//!    phase good, order not trusted) or masked by cause;
+//! 3. orders grown from seeds into candidates ([`super::order_growth`]), then coordinates, the
+//!    edge margin and the counts.
+
+use super::noise::{NoiseEstimate, NoiseMethod, from_order_residuals, from_residuals};
+use super::order_growth::{CANDIDATE, Candidate, GROWN, SEED, grow_orders};
+use super::phase::{
+    DecodeCounts, DecodeError, DecodeParams, DecodeStats, PatternSchedule, PhaseMap, Sample,
+    fast_atan2, round_small,
+};
+use rayon::prelude::*;
+use std::f32::consts::TAU;
+
+/// Per-pixel states besides those of [`super::order_growth`].
+const SATURATED: u8 = 2;
+const LOW_MODULATION: u8 = 3;
+const INCONSISTENT: u8 = 4;
+const WASHED_OUT: u8 = 6;
+const UNLIT: u8 = 7;
+
+/// Decodes one camera's frames (in schedule order) into projector coordinates.
+///
+/// `full_scale` is the largest sample value (255 for 8-bit frames); a sample at or above it marks
+/// the pixel saturated. `extent` is the projector extent along the encoded axis.
+pub fn decode_phase<T: Sample>(
+    frames: &[&[T]],
+    width: u32,
+    height: u32,
+    full_scale: f32,
+    schedule: &PatternSchedule,
+    extent: f64,
+    params: &DecodeParams,
+) -> Result<PhaseMap, DecodeError> {
+    schedule.validate().map_err(DecodeError::Schedule)?;
+    let expected = schedule.frame_count();
+    if frames.len() != expected {
+        return Err(DecodeError::FrameCount {
+            expected,
+            got: frames.len(),
+        });
+    }
+    let n_px = width as usize * height as usize;
+    for (index, f) in frames.iter().enumerate() {
+        if f.len() != n_px {
+            return Err(DecodeError::FrameSize {
+                index,
+                expected: n_px,
+                got: f.len(),
+            });
+        }
+    }
+    let levels = level_tables(schedule);
+    let nl = levels.len();
+    let (w, h) = (width as usize, height as usize);
+    let row_of =
+        |row: usize| -> Vec<&[T]> { frames.iter().map(|f| &f[row * w..(row + 1) * w]).collect() };
+    let floor = params.min_modulation * full_scale;
+
+    // Pass 1: samples for the noise and the fringe contrast.
+    let samples: Vec<Samples> = (0..h)
+        .into_par_iter()
+        .step_by(4)
+        .map_init(
+            || RowScratch::new(nl, w),
+            |sc, row| {
+                measure_row(&row_of(row), &levels, sc, None);
+                collect_samples(sc, &levels, full_scale, floor)
+            },
+        )
+        .collect();
+    let noise = if params.noise_dn > 0.0 {
+        NoiseEstimate {
+            sigma_dn: params.noise_dn * full_scale / 255.0,
+            method: NoiseMethod::Configured,
+            samples: 0,
+        }
+    } else {
+        estimate_noise(&samples, residual_dof(&levels), full_scale, floor)
+    };
+    let fringe_contrast = median_contrast(&samples);
+    drop(samples);
+    let sigma = noise.sigma_dn.max(1e-3 * full_scale / 255.0);
+    let fine_floor = floor.max(params.min_snr * sigma);
+    let rules = Rules {
+        min_ratio: params.min_fringe_contrast * fringe_contrast,
+        floor,
+        fine_floor,
+        sigma,
+        z: params.order_sigma,
+        slack: params.order_slack_rad,
+        full_scale,
+    };
+
+    // Pass 2. `coord` holds the absolute fine phase until the last pass.
+    let mut coord = vec![f32::NAN; n_px];
+    let mut modulation = vec![0f32; n_px];
+    let mut texture = vec![0f32; n_px];
+    let mut state = vec![UNLIT; n_px];
+    let per_row: Vec<(Vec<Candidate>, ResidualHistogram)> = coord
+        .par_chunks_mut(w)
+        .zip(modulation.par_chunks_mut(w))
+        .zip(texture.par_chunks_mut(w))
+        .zip(state.par_chunks_mut(w))
+        .enumerate()
+        .map_init(
+            || RowScratch::new(nl, w),
+            |sc, (row, (((abs, modulation), texture), state))| {
+                measure_row(&row_of(row), &levels, sc, Some(texture));
+                let fine = &sc.modulation[nl - 1];
+                modulation.copy_from_slice(&fine[..w]);
+                classify_row(sc, &levels, &rules, row, state, abs)
+            },
+        )
+        .collect();
+    let mut histogram = ResidualHistogram::default();
+    let mut candidates = Vec::new();
+    for (c, hist) in per_row {
+        candidates.extend(c);
+        histogram.add(&hist);
+    }
+
+    // Pass 3.
+    if params.grow_step_rad > 0.0 && nl > 1 {
+        grow_orders(
+            w,
+            &mut state,
+            &candidates,
+            &mut coord,
+            params.grow_step_rad,
+            &[UNLIT, SATURATED, WASHED_OUT],
+        );
+    }
+    let scale = (extent / (std::f64::consts::TAU * schedule.levels[nl - 1].periods)) as f32;
+    let (lo, hi) = (params.edge_margin_px, extent as f32 - params.edge_margin_px);
+    let row_counts: Vec<DecodeCounts> = coord
+        .par_chunks_mut(w)
+        .zip(modulation.par_chunks_mut(w))
+        .zip(state.par_chunks(w))
+        .map(|((coord, modulation), state)| {
+            let mut n = DecodeCounts::default();
+            for ((c, m), &s) in coord.iter_mut().zip(modulation.iter_mut()).zip(state) {
+                let mut keep = false;
+                match s {
+                    SEED | GROWN => {
+                        let x = *c * scale;
+                        if x >= lo && x <= hi {
+                            *c = x;
+                            keep = true;
+                            n.decoded += 1;
+                            if s == GROWN {
+                                n.decoded_grown += 1;
+                            } else {
+                                n.decoded_temporal += 1;
+                            }
+                        } else {
+                            n.projector_edge += 1;
+                        }
+                    }
+                    CANDIDATE => n.unreliable_order += 1,
+                    SATURATED => n.saturated += 1,
+                    INCONSISTENT => n.inconsistent_order += 1,
+                    WASHED_OUT => n.washed_out += 1,
+                    LOW_MODULATION => n.low_modulation += 1,
+                    _ => n.unlit += 1,
+                }
+                if !keep {
+                    *c = f32::NAN;
+                    *m = 0.0;
+                }
+            }
+            n
+        })
+        .collect();
+    let mut counts = DecodeCounts {
+        pixels: n_px,
+        ..DecodeCounts::default()
+    };
+    for r in &row_counts {
+        counts.add(r);
+    }
+    Ok(PhaseMap {
+        width,
+        height,
+        coord,
+        modulation,
+        texture,
+        stats: DecodeStats {
+            noise,
+            counts,
+            fine_min_modulation_dn: fine_floor,
+            fringe_contrast,
+            median_order_residual_rad: histogram.median(),
+        },
+    })
+}
+
+/// Per level: first frame index, `(sin δ_n, cos δ_n)` per step, and 2/N.
+struct LevelTable {
+    first: usize,
+    steps: u32,
+    trig: Vec<(f32, f32)>,
+    two_over_n: f32,
+    ratio_to_previous: f32,
+}
+
+fn level_tables(schedule: &PatternSchedule) -> Vec<LevelTable> {
+    let mut first = 0;
+    let patterns = schedule.patterns();
+    schedule
+        .levels
+        .iter()
+        .enumerate()
+        .map(|(k, l)| {
+            let trig = (0..l.steps as usize)
+                .map(|n| {
+                    let s = patterns[first + n].shift_rad;
+                    (s.sin() as f32, s.cos() as f32)
+                })
+                .collect();
+            let t = LevelTable {
+                first,
+                steps: l.steps,
+                trig,
+                two_over_n: 2.0 / l.steps as f32,
+                ratio_to_previous: if k == 0 {
+                    1.0
+                } else {
+                    (l.periods / schedule.levels[k - 1].periods) as f32
+                },
+            };
+            first += l.steps as usize;
+            t
+        })
+        .collect()
+}
+
+/// Degrees of freedom of the phase-shift residuals over the schedule.
+fn residual_dof(levels: &[LevelTable]) -> u32 {
+    levels.iter().map(|l| l.steps.saturating_sub(3)).sum()
+}
+
+/// Per-thread row buffers: one row's measurements per level.
+struct RowScratch {
+    /// Wrapped phase per level, (−π, π].
+    phase: Vec<Vec<f32>>,
+    /// Modulation B per level, DN.
+    modulation: Vec<Vec<f32>>,
+    /// min over levels of A − B, and max of A + B and of the samples.
+    lo: Vec<f32>,
+    hi: Vec<f32>,
+    /// Σ RSS / Σ (N − 3) over the levels with N ≥ 4 (NaN if none).
+    residual_var: Vec<f32>,
+    s: Vec<f32>,
+    c: Vec<f32>,
+    sum: Vec<f32>,
+    sq: Vec<f32>,
+    max: Vec<f32>,
+    rss: Vec<f32>,
+}
+
+impl RowScratch {
+    fn new(levels: usize, w: usize) -> RowScratch {
+        RowScratch {
+            phase: vec![vec![0.0; w]; levels],
+            modulation: vec![vec![0.0; w]; levels],
+            lo: vec![0.0; w],
+            hi: vec![0.0; w],
+            residual_var: vec![0.0; w],
+            s: vec![0.0; w],
+            c: vec![0.0; w],
+            sum: vec![0.0; w],
+            sq: vec![0.0; w],
+            max: vec![0.0; w],
+            rss: vec![0.0; w],
+        }
+    }
+}
+
+/// Measures one image row: per level S, C (so φ and B), the mean A, the phase-shift residual, and
+/// the sample maximum. Every slice is cut to exactly the row width, so the loops have no bounds
+/// checks and no branches, and the compiler vectorises them.
+fn measure_row<T: Sample>(
+    rows: &[&[T]],
+    levels: &[LevelTable],
+    sc: &mut RowScratch,
+    texture: Option<&mut [f32]>,
+) {
+    let w = sc.lo.len();
+    let last = levels.len() - 1;
+    sc.max.iter_mut().for_each(|m| *m = 0.0);
+    sc.rss.iter_mut().for_each(|m| *m = 0.0);
+    sc.lo.iter_mut().for_each(|m| *m = f32::INFINITY);
+    sc.hi.iter_mut().for_each(|m| *m = f32::NEG_INFINITY);
+    let mut dof = 0u32;
+    let mut texture = texture;
+    for (k, l) in levels.iter().enumerate() {
+        for v in [&mut sc.s, &mut sc.c, &mut sc.sum, &mut sc.sq] {
+            v.iter_mut().for_each(|x| *x = 0.0);
+        }
+        for (n, &(sn, cn)) in l.trig.iter().enumerate() {
+            let r = &rows[l.first + n][..w];
+            let (sv, cv, mx) = (&mut sc.s[..w], &mut sc.c[..w], &mut sc.max[..w]);
+            let (sm, sq) = (&mut sc.sum[..w], &mut sc.sq[..w]);
+            for i in 0..w {
+                let v = r[i].value();
+                sv[i] += v * sn;
+                cv[i] += v * cn;
+                mx[i] = mx[i].max(v);
+                sm[i] += v;
+                sq[i] += v * v;
+            }
+        }
+        let inv_n = l.two_over_n * 0.5;
+        let two_over_n = l.two_over_n;
+        // Branch-free: the residual only counts for levels of 4 or more steps.
+        let rss_weight = if l.steps >= 4 { 1.0 } else { 0.0 };
+        let (phase, modulation) = (&mut sc.phase[k][..w], &mut sc.modulation[k][..w]);
+        let (lo, hi) = (&mut sc.lo[..w], &mut sc.hi[..w]);
+        let (ss, cc, sum, sq, rss) = (
+            &sc.s[..w],
+            &sc.c[..w],
+            &sc.sum[..w],
+            &sc.sq[..w],
+            &mut sc.rss[..w],
+        );
+        for i in 0..w {
+            let (s, c) = (ss[i], cc[i]);
+            let m2 = s * s + c * c;
+            let b = two_over_n * m2.sqrt();
+            let a = sum[i] * inv_n;
+            phase[i] = fast_atan2(-s, c);
+            modulation[i] = b;
+            lo[i] = lo[i].min(a - b);
+            hi[i] = hi[i].max(a + b);
+            rss[i] += rss_weight * (sq[i] - sum[i] * a - two_over_n * m2);
+        }
+        if l.steps >= 4 {
+            dof += l.steps - 3;
+        }
+        if k == last
+            && let Some(t) = texture.as_deref_mut()
+        {
+            for (t, &sm) in t.iter_mut().zip(&sc.sum[..w]) {
+                *t = sm * inv_n;
+            }
+        }
+    }
+    let inv_dof = if dof > 0 { 1.0 / dof as f32 } else { f32::NAN };
+    for (rv, &rss) in sc.residual_var.iter_mut().zip(&sc.rss[..w]) {
+        *rv = rss.max(0.0) * inv_dof;
+    }
+    // A pixel is saturated when any sample reached full scale: keep the sample maximum in `hi`.
+    for (h, &mx) in sc.hi.iter_mut().zip(&sc.max[..w]) {
+        *h = h.max(mx);
+    }
+}
+
+/// One sampled pixel for the noise estimate: how close it comes to black and full scale, its
+/// weakest modulation, its residual variance, and its order residual with that residual's
+/// variance per unit σ² (at the finest transition).
+#[derive(Clone, Copy)]
+struct NoiseSample {
+    lo: f32,
+    hi: f32,
+    min_b: f32,
+    residual_var: f32,
+    order_residual: f32,
+    order_g: f32,
+}
+
+#[derive(Default)]
+struct Samples {
+    noise: Vec<NoiseSample>,
+    /// Finest/coarsest modulation ratios of well-lit pixels.
+    contrast: Vec<f32>,
+}
+
+/// Samples every 2nd pixel of a measured row that is lit on every level.
+fn collect_samples(sc: &RowScratch, levels: &[LevelTable], full_scale: f32, floor: f32) -> Samples {
+    let nl = levels.len();
+    let w = sc.lo.len();
+    let mut out = Samples::default();
+    for col in (0..w).step_by(2) {
+        let b = |k: usize| sc.modulation[k][col];
+        let min_b = (0..nl).map(b).fold(f32::INFINITY, f32::min);
+        if min_b < floor || sc.hi[col] >= full_scale {
+            continue;
+        }
+        let (mut order_residual, mut order_g) = (f32::NAN, f32::NAN);
+        if nl > 1 {
+            let a = absolute_phase(sc, levels, col, nl - 2);
+            let ln = &levels[nl - 1];
+            let mut e = a * ln.ratio_to_previous - sc.phase[nl - 1][col];
+            e -= TAU * (e / TAU).round();
+            let (bk, bn) = (b(nl - 2), b(nl - 1));
+            order_residual = e;
+            order_g = ln.ratio_to_previous.powi(2) * levels[nl - 2].two_over_n / (bk * bk)
+                + ln.two_over_n / (bn * bn);
+            if b(0) >= 0.1 * full_scale {
+                out.contrast.push(bn / b(0));
+            }
+        }
+        out.noise.push(NoiseSample {
+            lo: sc.lo[col],
+            hi: sc.hi[col],
+            min_b,
+            residual_var: sc.residual_var[col],
+            order_residual,
+            order_g,
+        });
+    }
+    out
+}
+
+/// Temporal absolute phase of level `k` at a pixel of a measured row (plain rounding).
+fn absolute_phase(sc: &RowScratch, levels: &[LevelTable], col: usize, k: usize) -> f32 {
+    let mut a = sc.phase[0][col];
+    if a < 0.0 {
+        a += TAU;
+    }
+    for (j, l) in levels.iter().enumerate().take(k + 1).skip(1) {
+        let p = sc.phase[j][col];
+        let pred = a * l.ratio_to_previous;
+        a = p + TAU * ((pred - p) / TAU).round();
+    }
+    a
+}
+
+/// The capture's noise from the sampled pixels that are clear of black and full scale by a
+/// margin (first 1% of full scale, then 2σ of that first estimate): from the phase-shift
+/// residuals when the schedule has them, else from the order residuals. Falls back to 2 DN
+/// (8-bit) when the frames have too few usable pixels.
+fn estimate_noise(samples: &[Samples], dof: u32, full_scale: f32, floor: f32) -> NoiseEstimate {
+    let all = || samples.iter().flat_map(|s| s.noise.iter());
+    let estimate = |margin: f32| {
+        let usable = |s: &&NoiseSample| {
+            s.lo >= margin && s.hi <= full_scale - margin && s.min_b >= floor.max(margin)
+        };
+        if dof > 0 {
+            from_residuals(all().filter(usable).map(|s| s.residual_var).collect(), dof)
+        } else {
+            from_order_residuals(
+                all()
+                    .filter(usable)
+                    .map(|s| (s.order_residual, s.order_g))
+                    .collect(),
+            )
+        }
+    };
+    let first = estimate(0.01 * full_scale);
+    let refined = first.and_then(|e| estimate((2.0 * e.sigma_dn).max(0.004 * full_scale)));
+    refined.or(first).unwrap_or(NoiseEstimate {
+        sigma_dn: 2.0 * full_scale / 255.0,
+        method: NoiseMethod::Configured,
+        samples: 0,
+    })
+}
+
+/// Median finest/coarsest modulation ratio (1 with one level or too few well-lit pixels).
+fn median_contrast(samples: &[Samples]) -> f32 {
+    let mut r: Vec<f32> = samples
+        .iter()
+        .flat_map(|s| s.contrast.iter().copied())
+        .collect();
+    if r.len() < super::noise::MIN_SAMPLES {
+        return 1.0;
+    }
+    let mid = r.len() / 2;
+    *r.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1
+}
+
+struct Rules {
+    /// Smallest finest/coarsest modulation ratio.
+    min_ratio: f32,
+    floor: f32,
+    fine_floor: f32,
+    sigma: f32,
+    z: f32,
+    slack: f32,
+    full_scale: f32,
+}
+
+/// |order residual| of the seeds in 1024 bins over [0, π]: the median without storing them.
+#[derive(Clone)]
+struct ResidualHistogram([u32; 1024]);
+
+impl Default for ResidualHistogram {
+    fn default() -> Self {
+        ResidualHistogram([0; 1024])
+    }
+}
+
+impl ResidualHistogram {
+    fn push(&mut self, e: f32) {
+        let b = (e.abs() * (1024.0 / std::f32::consts::PI)) as usize;
+        self.0[b.min(1023)] += 1;
+    }
+
+    fn add(&mut self, o: &ResidualHistogram) {
+        for (a, b) in self.0.iter_mut().zip(o.0.iter()) {
+            *a += b;
+        }
+    }
+
+    fn median(&self) -> f32 {
+        let n: u64 = self.0.iter().map(|&c| c as u64).sum();
+        let mut seen = 0u64;
+        for (i, &c) in self.0.iter().enumerate() {
+            seen += c as u64;
+            if n > 0 && 2 * seen >= n {
+                return (i as f32 + 0.5) * std::f32::consts::PI / 1024.0;
+            }
+        }
+        0.0
+    }
+}
+
+/// Classifies one measured row: modulation rules per level, then temporal unwrapping with a
+/// per-pixel order test. At the transition k → k+1 the prediction `r·Φ_k` has noise
+/// `σ_pred = σ·√(r²·(2/N_k)/B_k² + (2/N_{k+1})/B_{k+1}²)`; rounding picks the order, and the pixel
+/// keeps it (a seed) only if `|e| ≤ min(2π − z·σ_pred, z·σ_pred + slack)`: a wrong order then
+/// lies ≥ z·σ_pred away (the first bound), and a precise prediction that misses is flagged
+/// inconsistent (the second). A pixel whose prediction is too noisy for either becomes a
+/// candidate for growth; a grown value must then agree with its own prediction within 3σ_pred
+/// (infinite when an earlier transition was already untrusted, since the last prediction then
+/// rests on a guessed order). Writes the absolute fine phase of seeds into `abs`; returns the
+/// row's candidates and the seeds' residual histogram.
+fn classify_row(
+    sc: &RowScratch,
+    levels: &[LevelTable],
+    rules: &Rules,
+    row: usize,
+    state: &mut [u8],
+    abs: &mut [f32],
+) -> (Vec<Candidate>, ResidualHistogram) {
+    let nl = levels.len();
+    let w = state.len();
+    let mut candidates = Vec::new();
+    let mut hist = ResidualHistogram::default();
+    for col in 0..w {
+        let b = |k: usize| sc.modulation[k][col];
+        if sc.hi[col] >= rules.full_scale {
+            state[col] = SATURATED;
+            continue;
+        }
+        if (0..nl).any(|k| b(k) < rules.floor) {
+            state[col] = UNLIT;
+            continue;
+        }
+        if b(nl - 1) < rules.fine_floor {
+            state[col] = LOW_MODULATION;
+            continue;
+        }
+        if nl > 1 && b(nl - 1) < rules.min_ratio * b(0) {
+            state[col] = WASHED_OUT;
+            continue;
+        }
+        let mut a = sc.phase[0][col];
+        if a < 0.0 {
+            a += TAU;
+        }
+        let (mut st, mut e_last, mut tol) = (SEED, 0.0, f32::INFINITY);
+        for k in 1..nl {
+            let l = &levels[k];
+            let p = sc.phase[k][col];
+            let pred = a * l.ratio_to_previous;
+            let next = p + TAU * round_small((pred - p) * (1.0 / TAU));
+            let e = pred - next;
+            let (bk, bn) = (b(k - 1), b(k));
+            let g = l.ratio_to_previous.powi(2) * levels[k - 1].two_over_n / (bk * bk)
+                + l.two_over_n / (bn * bn);
+            let sp = rules.sigma * g.sqrt();
+            let trust = TAU - rules.z * sp;
+            let consistent = rules.z * sp + rules.slack;
+            if e.abs() > consistent && consistent < trust {
+                st = INCONSISTENT;
+                break;
+            }
+            if k == nl - 1 {
+                e_last = e;
+                if st == SEED {
+                    tol = 3.0 * sp;
+                }
+            }
+            if e.abs() > trust.min(consistent) {
+                st = CANDIDATE;
+            }
+            a = next;
+        }
+        state[col] = st;
+        match st {
+            SEED => {
+                abs[col] = a;
+                hist.push(e_last);
+            }
+            CANDIDATE => candidates.push(Candidate {
+                index: (row * w + col) as u32,
+                wrapped: sc.phase[nl - 1][col],
+                predicted: a + e_last,
+                tolerance: tol,
+            }),
+            _ => {}
+        }
+    }
+    (candidates, hist)
+}

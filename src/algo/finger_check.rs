@@ -1,0 +1,276 @@
+//! Is this cloud a finger? A cheap check before the unwrap, whose cost should be bounded by a
+//! finger's size, never by a stray object's.
+//!
+//! The cloud's principal axes (PCA) give its extent and the finger axis (the longest); the points
+//! projected onto the plane across that axis are fitted with a circle (Kåsa's algebraic fit), which
+//! gives the cross-section radius, how well a round cross-section explains them (the median
+//! absolute radial residual, robust to the tip cap) and the angle the points cover around the
+//! axis. A finger seen by a scanner's cameras is elongated or at least round in cross-section,
+//! 3–14 mm in radius, covering ≥ 90° of its circumference; a flat plate fits a circle of huge
+//! radius or covers a few degrees, a sphere's cap projects to a filled half-disk with a large
+//! residual, and a 200 mm object is too long. Everything is O(n) with a 3 × 3 eigenproblem.
+
+use nalgebra::{Matrix3, SymmetricEigen, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Limits of what counts as a finger (config `[finger]`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FingerParams {
+    /// Run the check before the unwrap.
+    pub check: bool,
+    /// Fewest points.
+    pub min_points: usize,
+    /// Longest principal extent, mm.
+    pub max_extent_mm: f64,
+    /// Cross-section radius range, mm.
+    pub min_radius_mm: f64,
+    pub max_radius_mm: f64,
+    /// Largest median |radial residual| of the cross-section circle, as a fraction of its radius.
+    pub max_residual_ratio: f64,
+    /// Smallest angle the points cover around the axis, degrees.
+    pub min_coverage_deg: f64,
+}
+
+impl Default for FingerParams {
+    fn default() -> Self {
+        FingerParams {
+            check: true,
+            min_points: 2000,
+            max_extent_mm: 80.0,
+            min_radius_mm: 3.0,
+            max_radius_mm: 14.0,
+            max_residual_ratio: 0.12,
+            min_coverage_deg: 90.0,
+        }
+    }
+}
+
+impl FingerParams {
+    /// Checks every field against its documented bound; the message names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(1..=100_000_000).contains(&self.min_points) {
+            return Err(format!(
+                "min_points: must be in [1, 1e8], not {}",
+                self.min_points
+            ));
+        }
+        for (k, v, lo, hi) in [
+            ("max_extent_mm", self.max_extent_mm, 1.0, 1000.0),
+            ("min_radius_mm", self.min_radius_mm, 0.0, 100.0),
+            ("max_radius_mm", self.max_radius_mm, 0.1, 100.0),
+            ("max_residual_ratio", self.max_residual_ratio, 0.0, 1.0),
+            ("min_coverage_deg", self.min_coverage_deg, 0.0, 360.0),
+        ] {
+            if !(v.is_finite() && v >= lo && v <= hi) {
+                return Err(format!("{k}: must be in [{lo}, {hi}], not {v}"));
+            }
+        }
+        if self.min_radius_mm >= self.max_radius_mm {
+            return Err(format!(
+                "min_radius_mm: must be below max_radius_mm ({} ≥ {})",
+                self.min_radius_mm, self.max_radius_mm
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What the check measured, and its verdict.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FingerCheck {
+    pub is_finger: bool,
+    /// Why not, naming the measurement and the config key.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    pub points: usize,
+    /// Extents along the principal axes, longest first, mm.
+    pub extent_mm: [f64; 3],
+    /// Unit finger axis (longest principal axis), world.
+    pub axis: [f64; 3],
+    pub radius_mm: f64,
+    /// Median |radial residual| / radius.
+    pub residual_ratio: f64,
+    pub coverage_deg: f64,
+}
+
+/// Measures `points` (mm) and decides whether they are a finger under `p`.
+pub fn check_finger(points: &[[f32; 3]], p: &FingerParams) -> FingerCheck {
+    let n = points.len();
+    let mut out = FingerCheck {
+        is_finger: false,
+        reason: None,
+        points: n,
+        extent_mm: [0.0; 3],
+        axis: [0.0; 3],
+        radius_mm: f64::NAN,
+        residual_ratio: f64::NAN,
+        coverage_deg: 0.0,
+    };
+    if n < p.min_points.max(3) {
+        out.reason = Some(format!(
+            "{n} points, fewer than finger.min_points = {}",
+            p.min_points
+        ));
+        return out;
+    }
+    let v = |q: &[f32; 3]| Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+    let mean = points.iter().map(v).sum::<Vector3<f64>>() / n as f64;
+    let cov = points.iter().fold(Matrix3::zeros(), |acc, q| {
+        let d = v(q) - mean;
+        acc + d * d.transpose()
+    }) / n as f64;
+    let eig = SymmetricEigen::new(cov);
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let axes: Vec<Vector3<f64>> = order
+        .iter()
+        .map(|&k| eig.eigenvectors.column(k).into())
+        .collect();
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for q in points {
+        let d = v(q) - mean;
+        for k in 0..3 {
+            let x = d.dot(&axes[k]);
+            lo[k] = lo[k].min(x);
+            hi[k] = hi[k].max(x);
+        }
+    }
+    out.extent_mm = [0, 1, 2].map(|k| hi[k] - lo[k]);
+    out.axis = [axes[0].x, axes[0].y, axes[0].z];
+    if out.extent_mm[0] > p.max_extent_mm {
+        out.reason = Some(format!(
+            "{:.0} mm long, more than finger.max_extent_mm = {}",
+            out.extent_mm[0], p.max_extent_mm
+        ));
+        return out;
+    }
+    // Kåsa fit in the cross-section plane: x² + y² + D·x + E·y + F = 0, least squares.
+    let xy: Vec<(f64, f64)> = points
+        .iter()
+        .map(|q| {
+            let d = v(q) - mean;
+            (d.dot(&axes[1]), d.dot(&axes[2]))
+        })
+        .collect();
+    let (mut a, mut b) = (Matrix3::<f64>::zeros(), Vector3::<f64>::zeros());
+    for &(x, y) in &xy {
+        let row = Vector3::new(x, y, 1.0);
+        a += row * row.transpose();
+        b += row * -(x * x + y * y);
+    }
+    let Some(sol) = a.lu().solve(&b) else {
+        out.reason = Some("the cross-section is degenerate (all points on a line)".into());
+        return out;
+    };
+    let (cx, cy) = (-sol.x / 2.0, -sol.y / 2.0);
+    let r2 = cx * cx + cy * cy - sol.z;
+    if !(r2.is_finite() && r2 > 0.0) {
+        out.reason = Some("no circle fits the cross-section".into());
+        return out;
+    }
+    let r = r2.sqrt();
+    out.radius_mm = r;
+    let mut res: Vec<f64> = xy
+        .iter()
+        .map(|&(x, y)| ((x - cx).hypot(y - cy) - r).abs())
+        .collect();
+    let mid = res.len() / 2;
+    out.residual_ratio = *res.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1 / r;
+    let mut bins = [false; 72];
+    for &(x, y) in &xy {
+        let t = (y - cy).atan2(x - cx) + std::f64::consts::PI;
+        bins[((t / std::f64::consts::TAU * 72.0) as usize).min(71)] = true;
+    }
+    out.coverage_deg = bins.iter().filter(|&&b| b).count() as f64 * 5.0;
+    out.reason = if r < p.min_radius_mm || r > p.max_radius_mm {
+        Some(format!(
+            "cross-section radius {r:.1} mm, outside finger.min_radius_mm..max_radius_mm = {}..{}",
+            p.min_radius_mm, p.max_radius_mm
+        ))
+    } else if out.residual_ratio > p.max_residual_ratio {
+        Some(format!(
+            "the cross-section is not round: median residual {:.2} of the radius, more than \
+             finger.max_residual_ratio = {}",
+            out.residual_ratio, p.max_residual_ratio
+        ))
+    } else if out.coverage_deg < p.min_coverage_deg {
+        Some(format!(
+            "the points cover {:.0}° around the axis, less than finger.min_coverage_deg = {}",
+            out.coverage_deg, p.min_coverage_deg
+        ))
+    } else {
+        None
+    };
+    out.is_finger = out.reason.is_none();
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The visible half of an elliptic cylinder with a cap: a finger.
+    fn finger_cloud() -> Vec<[f32; 3]> {
+        let mut pts = Vec::new();
+        for i in 0..200 {
+            let y = -30.0 + 38.0 * i as f64 / 199.0;
+            let scale = if y > 0.0 {
+                (1.0 - (y / 8.0).powi(2)).max(0.0).sqrt()
+            } else {
+                1.0
+            };
+            for j in 0..60 {
+                let t = std::f64::consts::PI * (0.1 + 0.8 * j as f64 / 59.0);
+                pts.push([
+                    (8.0 * scale * t.cos()) as f32,
+                    y as f32,
+                    (6.5 * scale * t.sin()) as f32,
+                ]);
+            }
+        }
+        pts
+    }
+
+    #[test]
+    fn a_finger_passes() {
+        let c = check_finger(&finger_cloud(), &FingerParams::default());
+        assert!(c.is_finger, "{c:#?}");
+        assert!(c.axis[1].abs() > 0.99, "{c:#?}");
+        assert!(c.radius_mm > 6.0 && c.radius_mm < 9.0, "{c:#?}");
+    }
+
+    #[test]
+    fn a_sphere_a_plate_and_a_long_object_are_refused() {
+        let p = FingerParams::default();
+        // The cap of a 10 mm sphere facing +Z.
+        let sphere = crate::algo::test_shapes::fibonacci_sphere(20_000, 10.0)
+            .into_iter()
+            .filter(|q| q[2] > 0.0)
+            .collect::<Vec<_>>();
+        let c = check_finger(&sphere, &p);
+        assert!(!c.is_finger, "{c:#?}");
+        assert!(c.reason.as_ref().unwrap().contains("finger."), "{c:#?}");
+        let plate: Vec<[f32; 3]> = (0..10_000)
+            .map(|i| {
+                [
+                    (i % 100) as f32 * 0.3,
+                    (i / 100) as f32 * 0.3,
+                    0.01 * (i % 7) as f32,
+                ]
+            })
+            .collect();
+        let c = check_finger(&plate, &p);
+        assert!(!c.is_finger, "{c:#?}");
+        let long: Vec<[f32; 3]> = finger_cloud()
+            .into_iter()
+            .map(|q| [q[0], q[1] * 5.0, q[2]])
+            .collect();
+        let c = check_finger(&long, &p);
+        assert!(
+            c.reason.as_ref().unwrap().contains("max_extent_mm"),
+            "{c:#?}"
+        );
+    }
+}
