@@ -212,7 +212,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                         }
                     }
                     Err(e) => {
-                        tracing::error!("{}: {e:#}", d.display());
+                        // The error names the frame set (its file, or the folder as context).
+                        tracing::error!("{e:#}");
                         failed += 1;
                     }
                 }

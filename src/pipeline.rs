@@ -153,6 +153,7 @@ pub fn decode_camera(
 /// `decoded`.
 fn triangulate_as(
     cameras: &[CameraResult],
+    prepared: &Prepared,
     fs: &FrameSet,
     decoded: &PatternSchedule,
     schedule: &PatternSchedule,
@@ -165,15 +166,18 @@ fn triangulate_as(
     let flip = decoded.shift_sign != schedule.shift_sign;
     cameras
         .iter()
-        .zip(&fs.calibration.cameras)
-        .map(|(c, dev)| {
+        .zip(&prepared.triangulators)
+        .map(|(c, t)| {
             let mut phase = c.phase.clone();
             for v in phase.coord.iter_mut().filter(|v| v.is_finite()) {
                 let u = if flip { e_dec as f32 - *v } else { *v };
                 *v = u * (e_alt / e_dec) as f32;
             }
-            Triangulator::new(RayTable::new(&dev.model), proj, schedule.orientation)
-                .triangulate(&phase)
+            if schedule.orientation == prepared.orientation {
+                t.triangulate(&phase)
+            } else {
+                Triangulator::new(t.rays().clone(), proj, schedule.orientation).triangulate(&phase)
+            }
         })
         .collect()
 }
@@ -241,6 +245,7 @@ fn alternative_schedules(s: &PatternSchedule) -> Vec<(PatternSchedule, String)> 
 /// volume *and* pass the same finger check. Returns the message naming the key.
 pub fn diagnose_schedule(
     fs: &FrameSet,
+    prepared: &Prepared,
     result: &ScanResult,
     checks: &CheckParams,
     finger: &FingerParams,
@@ -249,7 +254,7 @@ pub fn diagnose_schedule(
     alternative_schedules(&fs.schedule)
         .into_iter()
         .filter_map(|(alt, msg)| {
-            let pts = triangulate_as(&result.cameras, fs, &fs.schedule, &alt);
+            let pts = triangulate_as(&result.cameras, prepared, fs, &fs.schedule, &alt);
             let f = inside_fraction(&pts, &volume);
             let union: Vec<[f32; 3]> = pts
                 .iter()
@@ -283,6 +288,7 @@ pub fn diagnose_schedule(
 /// names the key that explains the data, or the calibration.
 fn check_working_volume(
     cameras: &mut [CameraResult],
+    prepared: &Prepared,
     fs: &FrameSet,
     params: &CheckParams,
 ) -> Result<(), PipelineError> {
@@ -313,7 +319,7 @@ fn check_working_volume(
     let best = alternative_schedules(s)
         .into_iter()
         .map(|(alt, msg)| {
-            let pts = triangulate_as(cameras, fs, s, &alt);
+            let pts = triangulate_as(cameras, prepared, fs, s, &alt);
             (inside_fraction(&pts, &volume), msg)
         })
         .max_by(|a, b| a.0.total_cmp(&b.0));
@@ -362,7 +368,7 @@ pub fn process(
         cameras.push(decode_camera(fs, prepared, ci, params, &mut stages)?);
     }
     timed(&mut stages, "working volume".into(), || {
-        check_working_volume(&mut cameras, fs, &params.checks)
+        check_working_volume(&mut cameras, prepared, fs, &params.checks)
     })?;
     let (cloud, merge) = timed(&mut stages, "merge".into(), || {
         let views: Vec<MergeView> = cameras

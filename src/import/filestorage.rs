@@ -5,7 +5,8 @@
 //! Only what OpenCV writes is read: the YAML header `%YAML:1.0` or `%YAML 1.2`, block maps by
 //! indentation, `!!opencv-matrix` maps with `rows`, `cols`, `dt` and `data`, flow sequences of
 //! scalars (which may run over several lines). Anything else is an error naming the line.
-//! Bounds: a matrix has at most 64 rows and columns, and exactly rows × cols finite values.
+//! Bounds: a matrix has at most 64 rows and columns, and exactly rows × cols finite values; maps
+//! nest at most 16 deep.
 
 use std::fmt::Write as _;
 
@@ -32,6 +33,8 @@ pub struct Matrix {
 
 /// Largest matrix side accepted.
 pub const MAX_MATRIX_SIDE: usize = 64;
+/// Deepest nesting of maps accepted.
+pub const MAX_DEPTH: usize = 16;
 
 impl Node {
     pub fn get(&self, key: &str) -> Option<&Node> {
@@ -192,14 +195,20 @@ fn yaml_lines(text: &str) -> Result<Vec<Line>, String> {
 fn parse_yaml(text: &str) -> Result<Node, String> {
     let lines = yaml_lines(text)?;
     let mut pos = 0;
-    let node = yaml_map(&lines, &mut pos, 0)?;
+    let node = yaml_map(&lines, &mut pos, 0, 0)?;
     if pos < lines.len() {
         return Err(format!("line {}: unexpected indentation", lines[pos].no));
     }
     Ok(node)
 }
 
-fn yaml_map(lines: &[Line], pos: &mut usize, indent: usize) -> Result<Node, String> {
+fn yaml_map(lines: &[Line], pos: &mut usize, indent: usize, depth: usize) -> Result<Node, String> {
+    if depth > MAX_DEPTH {
+        return Err(format!(
+            "line {}: nested more than {MAX_DEPTH} levels deep",
+            lines.get(*pos).map_or(0, |l| l.no)
+        ));
+    }
     let mut map = Vec::new();
     while *pos < lines.len() && lines[*pos].indent == indent {
         let l = &lines[*pos];
@@ -225,7 +234,7 @@ fn yaml_map(lines: &[Line], pos: &mut usize, indent: usize) -> Result<Node, Stri
             if child <= indent {
                 return Err(format!("line {}: {key}: no value", l.no));
             }
-            let Node::Map(inner) = yaml_map(lines, pos, child)? else {
+            let Node::Map(inner) = yaml_map(lines, pos, child, depth + 1)? else {
                 unreachable!("yaml_map returns a map")
             };
             match tag {
@@ -272,8 +281,8 @@ fn parse_xml(text: &str) -> Result<Node, String> {
 }
 
 fn xml_node(e: roxmltree::Node, depth: usize) -> Result<Node, String> {
-    if depth > 16 {
-        return Err("nested more than 16 levels deep".into());
+    if depth > MAX_DEPTH {
+        return Err(format!("nested more than {MAX_DEPTH} levels deep"));
     }
     let at = || {
         format!(
@@ -475,6 +484,14 @@ mod tests {
         assert_eq!(parse(&to_xml(&n)).unwrap(), n);
     }
 
+    fn deep_yaml() -> String {
+        let mut t = String::from("%YAML:1.0\n");
+        for d in 0..40 {
+            t += &format!("{}k{d}:\n", " ".repeat(d));
+        }
+        t + &format!("{}v: 1\n", " ".repeat(40))
+    }
+
     #[test]
     fn malformed_files_name_the_line() {
         for (t, want) in [
@@ -489,6 +506,7 @@ mod tests {
             ("%YAML:1.0\nK: [ 1, 2\n", "unterminated"),
             ("%YAML:1.0\nK 5\n", "line 2"),
             ("%YAML:1.0\na: 1\na: 2\n", "appears twice"),
+            (&deep_yaml(), "nested more than 16"),
             (
                 "<?xml version=\"1.0\"?><opencv_storage><K type_id=\"opencv-matrix\"><rows>1</rows><cols>2</cols><dt>d</dt><data>1 nan</data></K></opencv_storage>",
                 "finite",
