@@ -94,13 +94,16 @@ pub struct UnwrapOut {
 }
 
 impl UnwrapOut {
-    /// Writes print.png, stretch.png and (if asked) ridges.ply into a staged folder.
+    /// Writes print.png, mask.png, stretch.png and (if asked) ridges.ply into a staged folder.
     fn write(&self, stage: &StagingDir, cfg: &Config, points: &[[f32; 3]]) -> Result<()> {
         let p = &self.print;
         let png = output::png_gray8(p.width, p.height, &p.gray, Some(p.ppi));
         stage
             .write("print.png", &png)
             .context("writing print.png")?;
+        let mask: Vec<u8> = p.mask.iter().map(|&m| if m { 255 } else { 0 }).collect();
+        let png = output::png_gray8(p.width, p.height, &mask, Some(p.ppi));
+        stage.write("mask.png", &png).context("writing mask.png")?;
         let s = &self.stretch;
         let png = output::png_rgb8(s.width, s.height, &s.rgb, Some(p.ppi));
         stage
@@ -249,14 +252,22 @@ pub fn print_stage(
 /// finger); if so, that is the error, naming the key.
 pub fn refuse_wrong_schedule(
     fs: &FrameSet,
-    result: &ScanResult,
+    prepared: &Prepared,
+    result: &mut ScanResult,
     cfg: &Config,
     ps: &PrintStage,
 ) -> Result<()> {
     if !ps.refused() {
         return Ok(());
     }
-    match pipeline::diagnose_schedule(fs, result, &cfg.file.checks, &cfg.file.finger) {
+    let t0 = Instant::now();
+    let found =
+        pipeline::diagnose_schedule(fs, prepared, result, &cfg.file.checks, &cfg.file.finger);
+    result.stages.push(StageTime {
+        stage: "schedule diagnosis".into(),
+        wall_ms: t0.elapsed().as_secs_f64() * 1e3,
+    });
+    match found {
         Some(msg) => anyhow::bail!(
             "the cloud is not finger-shaped ({}); {msg}",
             ps.no_print.as_deref().unwrap_or("")
@@ -806,7 +817,7 @@ pub fn unwrap_ply(
         stages,
         cameras: Vec::new(),
         cloud: CloudReport {
-            file: "",
+            file: if ps.out.is_some() { "" } else { "cloud.ply" },
             points: cloud.len(),
         },
         finger: ps.finger.clone(),
@@ -817,8 +828,15 @@ pub fn unwrap_ply(
     let target = spool.join(&report.scan_id);
     let stage = StagingDir::new(&target)
         .with_context(|| format!("cannot create a folder in {}", spool.display()))?;
-    if let Some(out) = &ps.out {
-        out.write(&stage, cfg, &cloud.points)?;
+    match &ps.out {
+        Some(out) => out.write(&stage, cfg, &cloud.points)?,
+        // Refused: the folder keeps the cloud it judged beside the report saying why.
+        None => stage
+            .write(
+                "cloud.ply",
+                &crate::ply::ply_bytes(&cloud, cfg.file.output.ply),
+            )
+            .context("writing cloud.ply")?,
     }
     stage.write("report.json", &serde_json::to_vec_pretty(&report)?)?;
     let dir = stage
@@ -872,7 +890,8 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path, print: bool) -> Result
         &mut result.stages,
     )
     .with_context(|| format!("{}: unwrapping failed", dir.display()))?;
-    refuse_wrong_schedule(fs, &result, cfg, &ps).with_context(|| format!("{}", dir.display()))?;
+    refuse_wrong_schedule(fs, &prepared, &mut result, cfg, &ps)
+        .with_context(|| format!("{}", dir.display()))?;
     let decode = truth.as_ref().map(|t| {
         let refs: Vec<CameraTruthRef> = t
             .iter()
@@ -998,7 +1017,7 @@ pub fn process_capture(
                 &mut result.stages,
             )
             .context("unwrapping failed")?;
-            refuse_wrong_schedule(fs, &result, cfg, &ps)?;
+            refuse_wrong_schedule(fs, prepared, &mut result, cfg, &ps)?;
             let report = Report {
                 rollscan_version: env!("CARGO_PKG_VERSION"),
                 scan_id: new_scan_id(),

@@ -53,7 +53,13 @@ fn scan_writes_a_complete_private_scan_folder() {
     files.sort();
     assert_eq!(
         files,
-        ["cloud.ply", "print.png", "report.json", "stretch.png"]
+        [
+            "cloud.ply",
+            "mask.png",
+            "print.png",
+            "report.json",
+            "stretch.png"
+        ]
     );
     let print =
         rollscan::output::read_gray_png(&std::fs::read(dir.join("print.png")).unwrap()).unwrap();
@@ -61,6 +67,57 @@ fn scan_writes_a_complete_private_scan_folder() {
         print.pixels_per_metre,
         Some(19_685),
         "print.png must say 500 ppi"
+    );
+    // The foreground (issue 10): one region, no holes; inside it no white pixel, outside plain
+    // white.
+    let mask =
+        rollscan::output::read_gray_png(&std::fs::read(dir.join("mask.png")).unwrap()).unwrap();
+    assert_eq!((mask.width, mask.height), (print.width, print.height));
+    let (w, h) = (mask.width as usize, mask.height as usize);
+    let fg: Vec<bool> = mask.samples8.iter().map(|&v| v == 255).collect();
+    let inside = fg.iter().filter(|&&f| f).count();
+    assert!(inside > w * h / 4, "foreground {inside} of {}", w * h);
+    for (i, (&f, &g)) in fg.iter().zip(&print.samples8).enumerate() {
+        assert!(f == (g != 255), "pixel {i}: mask {f}, print {g}");
+    }
+    let reach = |want: bool, seeds: Vec<usize>| {
+        let mut seen = vec![false; w * h];
+        let mut stack = seeds;
+        for &s in &stack {
+            seen[s] = true;
+        }
+        while let Some(i) = stack.pop() {
+            let (r, c) = (i / w, i % w);
+            for j in [
+                (c > 0).then(|| i - 1),
+                (c + 1 < w).then(|| i + 1),
+                (r > 0).then(|| i - w),
+                (r + 1 < h).then(|| i + w),
+            ]
+            .into_iter()
+            .flatten()
+            {
+                if fg[j] == want && !seen[j] {
+                    seen[j] = true;
+                    stack.push(j);
+                }
+            }
+        }
+        seen.iter().filter(|&&s| s).count()
+    };
+    let first = fg.iter().position(|&f| f).unwrap();
+    assert_eq!(
+        reach(true, vec![first]),
+        inside,
+        "the foreground is not one region"
+    );
+    let border: Vec<usize> = (0..w * h)
+        .filter(|&i| !fg[i] && (i < w || i >= w * (h - 1) || i % w == 0 || i % w == w - 1))
+        .collect();
+    assert_eq!(
+        reach(false, border),
+        w * h - inside,
+        "the foreground has holes"
     );
     use std::os::unix::fs::PermissionsExt;
     let mode = std::fs::metadata(dir.join("cloud.ply"))
@@ -513,7 +570,9 @@ fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
             );
             let dirs = entries(&failed);
             assert_eq!(dirs.len(), 1, "{tag}");
-            assert_eq!(entries(&failed.join(&dirs[0])), ["report.json"], "{tag}");
+            let mut files = entries(&failed.join(&dirs[0]));
+            files.sort();
+            assert_eq!(files, ["cloud.ply", "report.json"], "{tag}");
             std::fs::remove_dir_all(&failed).unwrap();
             continue;
         }

@@ -167,7 +167,13 @@ fn whole_scan_folders(spool: &Path) -> Vec<PathBuf> {
     for e in entries(spool) {
         assert!(e.starts_with("scan-"), "stray entry {e} in the spool");
         let p = spool.join(&e);
-        for f in ["cloud.ply", "print.png", "stretch.png", "report.json"] {
+        for f in [
+            "cloud.ply",
+            "print.png",
+            "mask.png",
+            "stretch.png",
+            "report.json",
+        ] {
             assert!(p.join(f).is_file(), "{e} lacks {f}");
         }
         out.push(p);

@@ -345,5 +345,28 @@ fn colour_frames_become_luma() {
             .unwrap();
     let want = (0.299f64 * 200.0 + 0.587 * 100.0 + 0.114 * 50.0).round() as u8;
     assert_eq!(f.pixels, rollscan::types::Pixels::U8(vec![want; 8]));
+    // PGM and 16-bit TIFF read as they are.
+    let pgm = t.path().join("g.pgm");
+    image::GrayImage::from_pixel(4, 2, image::Luma([77]))
+        .save(&pgm)
+        .unwrap();
+    let f = rollscan::import::frames::read_frame(
+        &pgm,
+        (4, 2),
+        rollscan::import::frames::GrayRule::Luma,
+    )
+    .unwrap();
+    assert_eq!(f.pixels, rollscan::types::Pixels::U8(vec![77; 8]));
+    let tif = t.path().join("d.tif");
+    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_pixel(4, 2, image::Luma([40_000]))
+        .save(&tif)
+        .unwrap();
+    let f = rollscan::import::frames::read_frame(
+        &tif,
+        (4, 2),
+        rollscan::import::frames::GrayRule::Luma,
+    )
+    .unwrap();
+    assert_eq!(f.pixels, rollscan::types::Pixels::U16(vec![40_000; 8]));
     let _ = Node::Int(0);
 }

@@ -225,7 +225,9 @@ fn objects_that_are_not_fingers_are_refused() {
         let e = entries(&out);
         assert_eq!(e.len(), 1, "{name}: {e:?}");
         let dir = out.join(&e[0]);
-        assert_eq!(entries(&dir), ["report.json"], "{name}");
+        let mut files = entries(&dir);
+        files.sort();
+        assert_eq!(files, ["cloud.ply", "report.json"], "{name}");
         let r: serde_json::Value =
             serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap();
         let no_print = r["no_print"].as_str().unwrap();

@@ -127,6 +127,7 @@ fn print_ridge_period_matches_the_truth_print() {
         origin_mm: [0.0, 0.0],
         gray: tp.gray.clone(),
         signal: tp.gray.iter().map(|&g| 127.5 - g as f32).collect(),
+        mask: vec![true; tp.gray.len()],
     };
     let k = tp.ppi / 25.4;
     let core = rig.finger.ridges.core_mm;

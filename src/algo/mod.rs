@@ -9,6 +9,7 @@ pub mod decode;
 pub mod error;
 pub mod finger_check;
 pub mod flatten;
+pub mod foreground;
 pub mod geodesic;
 pub mod hull;
 pub mod knn;

@@ -257,8 +257,10 @@ pub struct Print {
     /// Print-frame (u, w) of pixel (0, 0)'s centre, mm.
     pub origin_mm: [f64; 2],
     pub gray: Vec<u8>,
-    /// Normalised ridge signal per pixel (NaN off the print).
+    /// Normalised ridge signal per pixel (NaN off the print and in filled holes).
     pub signal: Vec<f32>,
+    /// The foreground: finger pixels (mask.png), one region with a smooth boundary and no holes.
+    pub mask: Vec<bool>,
 }
 
 impl Print {
@@ -374,20 +376,32 @@ pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Pri
         .map(|(v, m)| if v.is_finite() { (v - m).powi(2) } else { 0.0 })
         .collect();
     let var = normalised_smooth(&sq, &valid, width, height, sig, 0.01);
+    // The foreground (one region, smooth boundary, holes filled: algo::foreground), with the
+    // measured signal kept where it exists and the holes filled with their surroundings' level,
+    // so print.png has no white holes and a plain white background.
+    let covered: Vec<bool> = (0..raw.len())
+        .map(|i| raw[i].is_finite() && var[i] > 0.0)
+        .collect();
+    let mask = super::foreground::print_foreground(&covered, width, height, 0.5 * k);
     let signal: Vec<f32> = (0..raw.len())
         .map(|i| {
-            if raw[i].is_finite() && var[i] > 0.0 {
+            if covered[i] && mask[i] {
                 ((raw[i] - mean[i]) / var[i].sqrt()) as f32
             } else {
                 f32::NAN
             }
         })
         .collect();
-    let gray = signal
+    let mut level: Vec<f64> = signal.iter().map(|&s| s as f64).collect();
+    super::foreground::fill_in(&mut level, &mask, width, height, 0.1 * k);
+    let gray = level
         .iter()
-        .map(|s| {
-            if s.is_finite() {
+        .zip(&mask)
+        .map(|(s, &m)| {
+            if m && s.is_finite() {
                 (128.0 - 60.0 * s).round().clamp(0.0, 254.0) as u8
+            } else if m {
+                128
             } else {
                 255
             }
@@ -400,6 +414,7 @@ pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Pri
         origin_mm: [u0, w0],
         gray,
         signal,
+        mask,
     })
 }
 
