@@ -147,9 +147,10 @@ fn three_step_sixteen_period_scheme_decodes() {
         "rms {} > {bound}: {m:#?}",
         m.proj_coord_rms_px
     );
-    // A ratio of 16 needs twice the coarse-level modulation of a ratio of 8 to fix orders as
-    // reliably (phase::level_min_modulation), so fewer of the dim, oblique pixels qualify.
-    assert!(m.decoded_fraction >= 0.90, "{m:#?}");
+    // A ratio of 16 makes the coarse prediction twice as noisy as a ratio of 8: more of the dim,
+    // oblique pixels take their order by growth from a trusted neighbour, and a few find none.
+    // (With the former fixed thresholds this scheme kept ≥ 90%; data-derived ones keep ~98%.)
+    assert!(m.decoded_fraction >= 0.95, "{m:#?}");
 }
 
 /// 16-bit frames decode like 8-bit ones (thresholds are fractions of full scale): on the same
