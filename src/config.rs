@@ -254,6 +254,12 @@ impl Config {
                 return Err(self.invalid(key, format!("must be > 0, not {v}")));
             }
         }
+        if !(u.print_length_radii.is_finite() && (0.0..=20.0).contains(&u.print_length_radii)) {
+            return Err(self.invalid(
+                "unwrap.print_length_radii",
+                format!("must be in [0, 20], not {}", u.print_length_radii),
+            ));
+        }
         if u.flatten.landmarks < 3 {
             return Err(self.invalid("unwrap.flatten.landmarks", "at least 3"));
         }

@@ -674,3 +674,38 @@ fn classic_methods_run_through_scan_and_replay() {
         }
     }
 }
+
+/// The print ends at the distal segment (`unwrap.print_length_radii`, issue 10): shorter than the
+/// whole scanned finger, and still covering the truth print area (no truth grid point unmapped).
+#[test]
+fn the_print_ends_at_the_distal_segment() {
+    let t = TempDir::new("print-length");
+    let height = |extra: &str, tag: &str| {
+        let cfg = t.path().join(format!("{tag}.toml"));
+        let base = std::fs::read_to_string(small_rig()).unwrap();
+        std::fs::write(&cfg, format!("{base}\n{extra}")).unwrap();
+        let spool = t.path().join(tag);
+        let o = rollscan(&[
+            "--config",
+            cfg.to_str().unwrap(),
+            "scan",
+            "--out",
+            spool.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{tag}: {}", stderr(&o));
+        let r: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(only_scan_folder(&spool).join("report.json")).unwrap(),
+        )
+        .unwrap();
+        (
+            r["unwrap"]["print"]["height_px"].as_u64().unwrap(),
+            r["unwrap"]["distortion"]["unmapped_points"]
+                .as_u64()
+                .unwrap(),
+        )
+    };
+    let (bounded, unmapped) = height("", "default");
+    let (whole, _) = height("[unwrap]\nprint_length_radii = 0.0\n", "whole");
+    assert!(bounded < whole, "bounded {bounded} px, whole {whole} px");
+    assert_eq!(unmapped, 0, "the truth print area must stay in the print");
+}

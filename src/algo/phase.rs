@@ -1,5 +1,6 @@
-//! Phase-shifting patterns and their decoding: wrapped phase and modulation per frequency,
-//! hierarchical temporal unwrapping, and masks (modulation, saturation, fringe-order consistency).
+//! Phase-shifting patterns, the decoder's thresholds and its results (`PhaseMap`, with the
+//! noise it measured and every pixel counted by cause); the decoder itself is
+//! [`super::decode`].
 //!
 //! A level with `f` periods across the projector's extent `E` (its width for vertical fringes)
 //! and `N` steps shows, at step `n`, the intensity `½ + ½·cos(2π·f·c/E + σ·2πn/N)` at projector

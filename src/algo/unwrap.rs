@@ -66,6 +66,11 @@ pub struct UnwrapParams {
     pub springs: super::classic::SpringParams,
     /// Print resolution.
     pub ppi: f64,
+    /// The print ends this many finger radii from the tip along the axis: the distal segment a
+    /// rolled print covers, tip to the first-joint crease, is about 3 radii long on every finger
+    /// (an 8 mm index finger's 24 mm, an 11 mm thumb's 33 mm); 3.5 leaves a margin. 0 keeps
+    /// everything the scan saw.
+    pub print_length_radii: f64,
 }
 
 /// The per-point ridge signal drawn into the print (both are positive on ridge crests).
@@ -88,6 +93,7 @@ impl Default for UnwrapParams {
             flatten: FlattenParams::default(),
             springs: super::classic::SpringParams::default(),
             ppi: 500.0,
+            print_length_radii: 3.5,
         }
     }
 }
@@ -194,9 +200,21 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         .filter(|&k| on_mesh[k] && raw[k][0].is_finite())
         .collect();
     let (q, shift) = procrustes(&used, |k| Vector2::new(raw[k][0], raw[k][1]), reference);
+    // The print's lower end: `print_length_radii` finger radii below the highest (tip-most) grid
+    // row with data.
+    let row_y = |k: usize| g.y0 + (k / g.nu) as f64 * g.dy;
+    let y_tip = (0..raw.len())
+        .filter(|&k| on_mesh[k] && raw[k][0].is_finite())
+        .map(row_y)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let y_end = if p.print_length_radii > 0.0 {
+        y_tip - p.print_length_radii * base.frame.radius_mm
+    } else {
+        f64::NEG_INFINITY
+    };
     let vertex_uw: Vec<[f64; 2]> = (0..raw.len())
         .map(|k| {
-            if !(on_mesh[k] && raw[k][0].is_finite()) {
+            if !(on_mesh[k] && raw[k][0].is_finite()) || row_y(k) < y_end {
                 return [f64::NAN; 2];
             }
             let v = q * Vector2::new(raw[k][0], raw[k][1]) + shift;
