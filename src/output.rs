@@ -100,6 +100,17 @@ impl StagingDir {
 
     /// Writes one file (relative path; sub-folders are created) and fsyncs it.
     pub fn write(&self, rel: &str, bytes: &[u8]) -> io::Result<()> {
+        // Only plain relative names: a device id or file name taken from a foreign file must not
+        // write outside the folder.
+        let p = Path::new(rel);
+        if rel.is_empty()
+            || p.components()
+                .any(|c| !matches!(c, std::path::Component::Normal(_)))
+        {
+            return Err(io::Error::other(format!(
+                "{rel:?} is not a plain relative path inside the folder"
+            )));
+        }
         let path = self.staging.join(rel);
         if let Some(p) = path.parent() {
             fs::DirBuilder::new()
@@ -424,6 +435,11 @@ mod tests {
         assert_eq!(fs::read_dir(&root).unwrap().count(), 0);
         let s = StagingDir::new(&target).unwrap();
         s.write("b.txt", b"y").unwrap();
+        // Names from foreign files cannot leave the folder.
+        for bad in ["../escape.txt", "/tmp/abs.txt", "a/../../x", ""] {
+            assert!(s.write(bad, b"z").is_err(), "{bad:?} was written");
+        }
+        assert!(!root.join("escape.txt").exists());
         s.commit().unwrap();
         assert_eq!(fs::read(target.join("b.txt")).unwrap(), b"y");
         use std::os::unix::fs::PermissionsExt;

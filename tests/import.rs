@@ -98,7 +98,7 @@ fn opencv_written_calibrations_read_to_the_same_numbers() {
 fn malformed_calibrations_name_the_file_and_key() {
     let t = TempDir::new("bad-calib");
     let good = std::fs::read_to_string(data("rig.yml")).unwrap();
-    let cases: [(&str, String, &str); 6] = [
+    let cases: [(&str, String, &str); 7] = [
         (
             "unknown",
             good.replacen("image_width: 912", "image_widht: 912", 1),
@@ -129,6 +129,13 @@ fn malformed_calibrations_name_the_file_and_key() {
             "projector.camera_matrix: fx",
         ),
         ("garbage", "%YAML:1.0\nK: [ 1, 2\n".into(), "unterminated"),
+        // Found by the fuzzer: a key no XML element can carry, which would also have been a
+        // camera folder name in the frame set.
+        (
+            "bad-id",
+            good.replacen("cam-b:", "\"../cam b\":", 1),
+            "not a device id",
+        ),
     ];
     for (tag, text, want) in cases {
         let p = t.path().join(format!("{tag}.yml"));

@@ -42,8 +42,23 @@ const IGNORED: &[&str] = &[
     "flags",
 ];
 
+/// Whether `id` can name a device: 1–64 ASCII letters, digits, `-` and `_`, starting with a
+/// letter (OpenCV's own rule for keys, so it round-trips through YAML and XML, and a safe folder
+/// name in a frame set).
+pub fn valid_device_id(id: &str) -> bool {
+    let mut chars = id.chars();
+    id.len() <= 64
+        && chars.next().is_some_and(|c| c.is_ascii_alphabetic())
+        && chars.all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+}
+
 /// Reads a parsed FileStorage tree; `id` names the camera of a stereo layout. Errors name the key.
 pub fn rig_from_filestorage(root: &Node, id: &str) -> Result<RigCalibration, String> {
+    if !valid_device_id(id) {
+        return Err(format!(
+            "camera id {id:?}: letters, digits, - and _ only, starting with a letter, at most 64"
+        ));
+    }
     let Node::Map(top) = root else {
         return Err("the top level is not a map".into());
     };
@@ -182,6 +197,12 @@ fn rig_layout(top: &[(String, Node)]) -> Result<RigCalibration, String> {
         let Node::Map(fields) = node else {
             return Err(format!("{name}: {}, expected a device map", node.kind()));
         };
+        if !valid_device_id(name) {
+            return Err(format!(
+                "{name:?}: not a device id (letters, digits, - and _ only, starting with a \
+                 letter, at most 64)"
+            ));
+        }
         let k = |f: &str| format!("{name}.{f}");
         for (f, _) in fields {
             let known = [

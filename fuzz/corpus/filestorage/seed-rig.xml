@@ -1,0 +1,87 @@
+<?xml version="1.0"?>
+<opencv_storage>
+<projector>
+  <camera_matrix type_id="opencv-matrix">
+    <rows>3</rows>
+    <cols>3</cols>
+    <dt>d</dt>
+    <data>
+      2500. 0. 455.5 0. 2500. 569.5 0. 0. 1.</data></camera_matrix>
+  <distortion_coefficients type_id="opencv-matrix">
+    <rows>1</rows>
+    <cols>4</cols>
+    <dt>d</dt>
+    <data>
+      0.010999999999999999 -0.002 0.00029999999999999997 -0.0001</data></distortion_coefficients>
+  <R type_id="opencv-matrix">
+    <rows>3</rows>
+    <cols>3</cols>
+    <dt>d</dt>
+    <data>
+      1. 0. 0. 0. 0.91308894031230825 -0.40776045305957015 0.
+      0.40776045305957015 0.91308894031230825</data></R>
+  <T type_id="opencv-matrix">
+    <rows>3</rows>
+    <cols>1</cols>
+    <dt>d</dt>
+    <data>
+      0. -1.3 108.90000000000001</data></T>
+  <image_width>912</image_width>
+  <image_height>1140</image_height></projector>
+<cam-a>
+  <camera_matrix type_id="opencv-matrix">
+    <rows>3</rows>
+    <cols>3</cols>
+    <dt>d</dt>
+    <data>
+      3900.25 0. 639.5 0. 3899.75 511.25 0. 0. 1.</data></camera_matrix>
+  <distortion_coefficients type_id="opencv-matrix">
+    <rows>1</rows>
+    <cols>5</cols>
+    <dt>d</dt>
+    <data>
+      -0.050000000000000003 0.02 0.00020000000000000001 -0.0001 0.001</data></distortion_coefficients>
+  <R type_id="opencv-matrix">
+    <rows>3</rows>
+    <cols>3</cols>
+    <dt>d</dt>
+    <data>
+      0.70710678118654757 0. -0.70710678118654746 0. 1. 0.
+      0.70710678118654746 0. 0.70710678118654757</data></R>
+  <T type_id="opencv-matrix">
+    <rows>3</rows>
+    <cols>1</cols>
+    <dt>d</dt>
+    <data>
+      0. 0. 110.</data></T>
+  <image_width>1280</image_width>
+  <image_height>1024</image_height></cam-a>
+<cam-b>
+  <camera_matrix type_id="opencv-matrix">
+    <rows>3</rows>
+    <cols>3</cols>
+    <dt>f</dt>
+    <data>
+      3901. 0. 640. 0. 3901. 512. 0. 0. 1.</data></camera_matrix>
+  <distortion_coefficients type_id="opencv-matrix">
+    <rows>1</rows>
+    <cols>8</cols>
+    <dt>f</dt>
+    <data>
+      -0.0399999991 0.00999999978 9.99999975e-05 0.000199999995 0.
+      0.00200000009 -0.00100000005 0.000500000024</data></distortion_coefficients>
+  <R type_id="opencv-matrix">
+    <rows>3</rows>
+    <cols>3</cols>
+    <dt>f</dt>
+    <data>
+      0.707106769 0. 0.707106769 0. 1. 0. -0.707106769 0. 0.707106769</data></R>
+  <T type_id="opencv-matrix">
+    <rows>3</rows>
+    <cols>1</cols>
+    <dt>f</dt>
+    <data>
+      0.5 0.25 110.</data></T>
+  <image_width>1280</image_width>
+  <image_height>1024</image_height></cam-b>
+</opencv_storage>
