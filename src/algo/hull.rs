@@ -41,8 +41,18 @@ pub fn hull_radius(points: &[[f32; 3]], base: &BaseSurface) -> Result<Vec<f64>, 
         .flatten()
         .map(|&(_, i)| points[i].iter().map(|&v| v as f64).collect())
         .collect();
-    let hull = chull::ConvexHull::try_new(&cand, 1e-9, None)
-        .map_err(|e| AlgoError::Degenerate(format!("convex hull failed: {e:?}")))?;
+    // chull's round-off check can refuse near-coplanar input (a scan's grid of points on a
+    // smooth surface) depending on its internal iteration order, which varies from run to run:
+    // 3 of 60 runs of the ridged-cylinder test failed. A coarser tolerance, still far below
+    // the scan's micrometre-scale ridges, accepts it (0 of 150 runs failed).
+    let mut hull = Err(chull::ErrorKind::Empty);
+    for eps in [1e-9, 1e-7, 1e-5] {
+        hull = chull::ConvexHull::try_new(&cand, eps, None);
+        if hull.is_ok() {
+            break;
+        }
+    }
+    let hull = hull.map_err(|e| AlgoError::Degenerate(format!("convex hull failed: {e:?}")))?;
     let (verts, idx) = hull.vertices_indices();
     let vx: Vec<Vector3<f64>> = verts
         .iter()
