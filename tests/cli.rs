@@ -5,24 +5,9 @@ mod common;
 use common::*;
 use std::path::{Path, PathBuf};
 
-fn small() -> String {
-    small_rig().display().to_string()
-}
-
 /// Records seed 7 on the small rig into `dir/set`.
 fn record(dir: &Path) -> PathBuf {
-    let set = dir.join("set");
-    let o = rollscan(&[
-        "--config",
-        &small(),
-        "simulate",
-        "--seed",
-        "7",
-        "--out",
-        set.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    set
+    record_small(dir, 7)
 }
 
 /// One scan on the small rig into `spool`.

@@ -167,24 +167,10 @@ fn write_image(path: &Path, f: &rollscan::types::Frame) {
     }
 }
 
-fn small() -> String {
-    small_rig().display().to_string()
-}
-
 /// Records the small rig and exports its frames (`ext`) and calibration (`yml`/`xml`) as another
 /// system would hand them over: one folder per camera, names without leading zeros.
 fn export(dir: &Path, ext: &str, calib_ext: &str) -> (PathBuf, PathBuf, PathBuf) {
-    let set = dir.join("set");
-    let o = rollscan(&[
-        "--config",
-        &small(),
-        "simulate",
-        "--seed",
-        "5",
-        "--out",
-        set.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    let set = record_small(dir, 5);
     let loaded = rollscan::hw::replay::read_frameset(&set).unwrap();
     let src = dir.join("export");
     for (cam, frames) in loaded

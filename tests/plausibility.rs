@@ -6,23 +6,8 @@ mod common;
 use common::*;
 use std::path::{Path, PathBuf};
 
-fn small() -> String {
-    small_rig().display().to_string()
-}
-
 fn record(dir: &Path) -> PathBuf {
-    let set = dir.join("set");
-    let o = rollscan(&[
-        "--config",
-        &small(),
-        "simulate",
-        "--seed",
-        "3",
-        "--out",
-        set.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    set
+    record_small(dir, 3)
 }
 
 fn replay(set: &Path, spool: &Path, extra: &[&str]) -> std::process::Output {

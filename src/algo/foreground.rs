@@ -8,6 +8,7 @@
 //! open-and-close with a soft disk, which rounds the boundary to curvature ≲ 1/σ), its largest
 //! 4-connected region, with every hole (background not reachable from the image border) filled.
 
+use super::order_growth::neighbours;
 use rayon::prelude::*;
 use std::collections::VecDeque;
 
@@ -20,18 +21,6 @@ pub fn print_foreground(covered: &[bool], w: usize, h: usize, smooth_px: f64) ->
     keep_largest_region(&mut mask, w, h);
     fill_holes(&mut mask, w, h);
     mask
-}
-
-fn neighbours(i: usize, w: usize, h: usize) -> impl Iterator<Item = usize> {
-    let (r, c) = (i / w, i % w);
-    [
-        (c > 0).then(|| i - 1),
-        (c + 1 < w).then(|| i + 1),
-        (r > 0).then(|| i - w),
-        (r + 1 < h).then(|| i + w),
-    ]
-    .into_iter()
-    .flatten()
 }
 
 /// Keeps the largest 4-connected region of `true` pixels.

@@ -92,7 +92,8 @@ pub fn grow_orders(
     reached
 }
 
-fn neighbours(i: usize, w: usize, h: usize) -> impl Iterator<Item = usize> {
+/// The 4-neighbours of pixel `i` of a `w × h` row-major image.
+pub(crate) fn neighbours(i: usize, w: usize, h: usize) -> impl Iterator<Item = usize> {
     let (r, c) = (i / w, i % w);
     [
         (c > 0).then(|| i - 1),

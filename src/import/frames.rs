@@ -19,6 +19,19 @@ pub enum GrayRule {
     Blue,
 }
 
+impl GrayRule {
+    /// The gray value of one colour pixel (rounded for luma; fits the channels' type).
+    fn pick(self, r: impl Into<f64>, g: impl Into<f64>, b: impl Into<f64>) -> f64 {
+        let (r, g, b) = (r.into(), g.into(), b.into());
+        match self {
+            GrayRule::Luma => (0.299 * r + 0.587 * g + 0.114 * b).round(),
+            GrayRule::Red => r,
+            GrayRule::Green => g,
+            GrayRule::Blue => b,
+        }
+    }
+}
+
 /// How the files a glob matched are put in capture order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum SortRule {
@@ -133,28 +146,8 @@ pub fn read_frame(path: &Path, want: (u32, u32), gray: GrayRule) -> Result<ReadF
     let img = r
         .decode()
         .map_err(|e| format!("{}: not a readable image: {e}", path.display()))?;
-    let pick8 = |rgb: &[u8]| -> u8 {
-        match gray {
-            GrayRule::Luma => {
-                (0.299 * rgb[0] as f64 + 0.587 * rgb[1] as f64 + 0.114 * rgb[2] as f64).round()
-                    as u8
-            }
-            GrayRule::Red => rgb[0],
-            GrayRule::Green => rgb[1],
-            GrayRule::Blue => rgb[2],
-        }
-    };
-    let pick16 = |rgb: &[u16]| -> u16 {
-        match gray {
-            GrayRule::Luma => {
-                (0.299 * rgb[0] as f64 + 0.587 * rgb[1] as f64 + 0.114 * rgb[2] as f64).round()
-                    as u16
-            }
-            GrayRule::Red => rgb[0],
-            GrayRule::Green => rgb[1],
-            GrayRule::Blue => rgb[2],
-        }
-    };
+    let pick8 = |rgb: &[u8]| gray.pick(rgb[0], rgb[1], rgb[2]) as u8;
+    let pick16 = |rgb: &[u16]| gray.pick(rgb[0], rgb[1], rgb[2]) as u16;
     let pixels = match img {
         DynamicImage::ImageLuma8(b) => Pixels::U8(b.into_raw()),
         DynamicImage::ImageLuma16(b) => Pixels::U16(b.into_raw()),

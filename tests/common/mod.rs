@@ -37,6 +37,28 @@ pub fn small_rig() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/small-rig.toml")
 }
 
+/// The small rig's config path as a string argument.
+pub fn small() -> String {
+    small_rig().display().to_string()
+}
+
+/// Records seed `seed` of the small rig, with truth, into `dir/set`.
+pub fn record_small(dir: &Path, seed: u64) -> PathBuf {
+    let set = dir.join("set");
+    let seed = seed.to_string();
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "simulate",
+        "--seed",
+        &seed,
+        "--out",
+        set.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    set
+}
+
 /// Runs the built `rollscan` with `args`.
 pub fn rollscan(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_rollscan"))
