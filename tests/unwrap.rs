@@ -210,3 +210,152 @@ fn finger_normals_point_outward_and_refinement_beats_plain_mds() {
         "plain {plain:#?}\nrefined {refined:#?}"
     );
 }
+
+/// A developable patch sampled as a scan would be, and the exact unrolling of each sample.
+struct Developable {
+    points: Vec<[f32; 3]>,
+    /// Unrolled plane position of each point, mm.
+    plane: Vec<[f64; 2]>,
+    /// Whether the straight segment between two plane positions stays on the patch (then it is
+    /// the geodesic).
+    inside: Box<dyn Fn([f64; 2], [f64; 2]) -> bool>,
+}
+
+/// A cylinder of radius `r` over `span` radians around its pad (+Z) and `len` mm along +Y,
+/// sampled every `h` mm with a deterministic sub-cell jitter.
+fn cylinder_patch(r: f64, span: f64, len: f64, h: f64) -> Developable {
+    let (nu, nv) = ((r * span / h) as usize, (len / h) as usize);
+    let mut out = Developable {
+        points: Vec::new(),
+        plane: Vec::new(),
+        inside: Box::new(|_, _| true),
+    };
+    for j in 0..nv {
+        for i in 0..nu {
+            let (ju, jv) = jitter(i, j);
+            let s = (i as f64 + ju) * h - 0.5 * r * span;
+            let y = (j as f64 + jv) * h;
+            let th = s / r;
+            out.points
+                .push([(r * th.sin()) as f32, y as f32, (r * th.cos()) as f32]);
+            out.plane.push([s, y]);
+        }
+    }
+    out
+}
+
+/// A cone about +Y, radius `r0` at y = 0 narrowing to `r1` at y = `len` (a tapered finger's
+/// body), over `span` radians around +Z. Unrolled, it is an annular sector about the apex.
+fn cone_patch(r0: f64, r1: f64, span: f64, len: f64, h: f64) -> Developable {
+    let slope = (r0 - r1) / len;
+    let slant = (1.0 + slope * slope).sqrt();
+    // Distance from the apex along the surface, at y = 0 and y = len.
+    let (rho0, rho1) = (r0 / slope * slant, r1 / slope * slant);
+    let k = r0 / rho0; // unrolled angle per radian around the axis
+    let (nu, nv) = ((r0 * span / h) as usize, ((rho0 - rho1) / h) as usize);
+    let mut out = Developable {
+        points: Vec::new(),
+        plane: Vec::new(),
+        inside: Box::new(move |a: [f64; 2], b: [f64; 2]| {
+            // The segment's nearest approach to the apex (the plane origin) must stay outside
+            // the inner arc.
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let t = (-(a[0] * dx + a[1] * dy) / (dx * dx + dy * dy)).clamp(0.0, 1.0);
+            (a[0] + t * dx).hypot(a[1] + t * dy) >= rho1
+        }),
+    };
+    for j in 0..nv {
+        let rho_row = rho0 - j as f64 * h;
+        let ni = (nu as f64 * rho_row / rho0) as usize;
+        for i in 0..ni {
+            let (ju, jv) = jitter(i, j);
+            let rho = rho_row - jv * h;
+            let r = rho * k;
+            let th = ((i as f64 + ju) / ni as f64 - 0.5) * span;
+            let y = len * (rho0 - rho) / (rho0 - rho1);
+            out.points
+                .push([(r * th.sin()) as f32, y as f32, (r * th.cos()) as f32]);
+            let phi = th * k;
+            out.plane.push([rho * phi.sin(), rho * phi.cos()]);
+        }
+    }
+    out
+}
+
+fn jitter(i: usize, j: usize) -> (f64, f64) {
+    let h = (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (j as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
+    let h = h ^ (h >> 29);
+    (
+        (h & 0xffff) as f64 / 65536.0,
+        ((h >> 16) & 0xffff) as f64 / 65536.0,
+    )
+}
+
+/// Mean relative error of print distances against the unrolled ones over a sample of pairs at
+/// least 1 mm apart whose unrolled segment stays on the patch, and the least-squares scale.
+fn developable_error(p: &Developable, method: Method) -> (f64, f64, usize) {
+    let un = unwrap_cloud(
+        &p.points,
+        &UnwrapParams {
+            method,
+            print_length_radii: 0.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let n = p.points.len();
+    let sample: Vec<usize> = (0..n).step_by(n / 400).collect();
+    let at = |k: usize| {
+        let q = p.points[k];
+        un.map_world(&nalgebra::Vector3::new(
+            q[0] as f64,
+            q[1] as f64,
+            q[2] as f64,
+        ))
+    };
+    let uw: Vec<[f64; 2]> = sample.iter().map(|&k| at(k)).collect();
+    let (mut err, mut dg, mut gg, mut pairs) = (0.0, 0.0, 0.0, 0usize);
+    for (a, &i) in sample.iter().enumerate() {
+        for (b, &j) in sample.iter().enumerate().skip(a + 1) {
+            let (pa, pb) = (p.plane[i], p.plane[j]);
+            let g = (pa[0] - pb[0]).hypot(pa[1] - pb[1]);
+            if g < 1.0 || !(p.inside)(pa, pb) || !uw[a][0].is_finite() || !uw[b][0].is_finite() {
+                continue;
+            }
+            let d = (uw[a][0] - uw[b][0]).hypot(uw[a][1] - uw[b][1]);
+            err += (d - g).abs() / g;
+            dg += d * g;
+            gg += g * g;
+            pairs += 1;
+        }
+    }
+    (err / pairs as f64, dg / gg, pairs)
+}
+
+/// Where the skin is developable an unwrap must be an isometry: on a cylinder patch (an
+/// idealised finger body) and on a cone (a tapered one), all-pairs error ≤ 0.2% and the scale
+/// within 0.1%. The cylindrical baseline is exact only on the cylinder.
+#[test]
+fn developable_patches_unwrap_isometrically() {
+    let shapes = [
+        ("cylinder", cylinder_patch(8.0, 3.5, 24.0, 0.06)),
+        ("cone", cone_patch(9.0, 6.5, 3.5, 24.0, 0.06)),
+    ];
+    for (name, patch) in &shapes {
+        for method in [Method::Surface, Method::Equidistant, Method::Cylinder] {
+            let (e, scale, pairs) = developable_error(patch, method);
+            eprintln!(
+                "{name} ({} points), {method:?}: all pairs {:.3}%, scale {:.4} ({pairs} pairs)",
+                patch.points.len(),
+                e * 100.0,
+                scale
+            );
+            if method == Method::Surface {
+                assert!(pairs > 10_000, "{pairs}");
+                assert!(e <= 0.002, "{name}: all pairs {e}");
+                assert!((scale - 1.0).abs() <= 0.001, "{name}: scale {scale}");
+            }
+        }
+    }
+}

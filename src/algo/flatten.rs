@@ -325,12 +325,12 @@ mod tests {
             |i, j| (m.vertex(i as u32) - m.vertex(j as u32)).norm(),
             f64::INFINITY,
         );
-        // What remains is the fast-marching error (first order, ~0.5% on this grid).
-        assert!(e < 0.008, "mean relative distortion {e}");
+        // Measured 0.015% (0.5% with the planar-wavefront fast marching).
+        assert!(e < 0.001, "mean relative distortion {e}");
     }
 
-    /// A cylinder patch (developable) flattens near-isometrically, before and after refinement
-    /// (what remains is the fast-marching error).
+    /// A cylinder patch (developable) flattens isometrically, before and after refinement
+    /// (measured 0.0033% / 0.0036%; 0.5% with the planar-wavefront fast marching).
     #[test]
     fn cylinder_patch_flattens_near_isometrically() {
         let (r, nu, nv) = (7.0, 61, 61);
@@ -355,7 +355,7 @@ mod tests {
             )
             .unwrap();
             let e = distortion(&f, &sample, truth, f64::INFINITY);
-            assert!(e < 0.01, "{sweeps} sweeps: distortion {e}");
+            assert!(e < 0.0005, "{sweeps} sweeps: distortion {e}");
         }
     }
 

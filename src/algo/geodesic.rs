@@ -2,15 +2,18 @@
 //! paths on manifolds", PNAS 95(15), 1998).
 //!
 //! Vertices are accepted in order of distance from a heap. A vertex C of a triangle (A, B, C)
-//! whose other two vertices have distances is updated with a planar wavefront through edge AB:
-//! in the triangle's plane, with C at the origin, find the unit-speed linear field
-//! `T(x) = T₀ + n·x` with `T(A) = T_A`, `T(B) = T_B`; its value at C is valid when the
-//! characteristic reaching C comes through AB (−n inside the angle at C) and T₀ ≥ T_A, T_B;
-//! otherwise C takes the better of the two edge paths. An obtuse angle at C breaks that causality,
-//! so — as Kimmel & Sethian prescribe — the triangle across AB is unfolded into C's plane, and on
-//! from there, until a vertex D falls inside the acute wedge at C; the update then uses the two
-//! virtual triangles (A, D, C) and (D, B, C). The result is first-order accurate in the edge
-//! length and exact on flat meshes for plane waves.
+//! whose other two vertices have distances is updated through edge AB from the *virtual point
+//! source* those distances imply (Novotni & Klein, "Computing geodesic distances on triangular
+//! meshes", WSCG 2002): in the triangle's plane, the point S on the far side of AB with
+//! |SA| = T_A and |SB| = T_B; T_C = |SC| when the straight path S → C crosses AB, otherwise C
+//! takes the better of the two edge paths. Kimmel & Sethian's update assumes a planar wavefront
+//! instead, which overestimates every distance by a first-order amount that depends on the
+//! mesh's directions (1.5% on a flat grid, 0.7% on a cylinder); the point-source update is exact
+//! on flat and developable meshes (cylinder, cone) and second-order on curved ones. Where T_A and
+//! T_B imply no source (|T_A − T_B| ≥ |AB|, from accumulated error), the planar update is the
+//! fallback. An obtuse angle at C breaks causality, so — as Kimmel & Sethian prescribe — the
+//! triangle across AB is unfolded into C's plane, and on from there, until a vertex D falls inside
+//! the acute wedge at C; the update then uses the two virtual triangles (A, D, C) and (D, B, C).
 
 use super::mesh::TriMesh;
 use nalgebra::{Vector2, Vector3};
@@ -158,9 +161,9 @@ impl<'m> FastMarching<'m> {
         let to2 = |p: &Vector3<f64>| Vector2::new((p - pc).dot(&ex), (p - pc).dot(&ey));
         let (qa, qb) = (to2(&pa), to2(&pb));
         if qa.dot(&qb) >= 0.0 {
-            best = best.min(planar(qa, ta, qb, tb));
+            best = best.min(wave(qa, ta, qb, tb));
         } else if let Some((qd, td)) = self.unfold(c, a, b, t, qa, qb) {
-            best = best.min(planar(qa, ta, qd, td)).min(planar(qd, td, qb, tb));
+            best = best.min(wave(qa, ta, qd, td)).min(wave(qd, td, qb, tb));
         }
         best
     }
@@ -236,6 +239,31 @@ fn place(q0: Vector2<f64>, q1: Vector2<f64>, r0: f64, r1: f64) -> Option<Vector2
     Some(base + perp * (side * h))
 }
 
+/// Arrival time at the origin through the segment (qa, qb) with times ta, tb there: from the
+/// virtual point source both times imply, or — where they imply none (|ta − tb| beyond the
+/// segment's length, from accumulated error) — from a planar wave.
+fn wave(qa: Vector2<f64>, ta: f64, qb: Vector2<f64>, tb: f64) -> f64 {
+    point_source(qa, ta, qb, tb).unwrap_or_else(|| planar(qa, ta, qb, tb))
+}
+
+/// The distance from the virtual source S (|S − qa| = ta, |S − qb| = tb, on the far side of the
+/// segment from the origin) to the origin, if the straight path from S crosses the segment;
+/// `Some(∞)` if it passes outside it, `None` if no such S exists.
+fn point_source(qa: Vector2<f64>, ta: f64, qb: Vector2<f64>, tb: f64) -> Option<f64> {
+    let l = (qb - qa).norm();
+    if (ta - tb).abs() >= l * (1.0 - 1e-12) {
+        return None;
+    }
+    let s = place(qa, qb, ta, tb)?;
+    let cross = |u: Vector2<f64>, v: Vector2<f64>| u.x * v.y - u.y * v.x;
+    // The ray S → origin crosses segment AB iff A and B lie on opposite sides of it.
+    let (ca, cb) = (cross(-s, qa - s), cross(-s, qb - s));
+    if ca * cb > 0.0 {
+        return Some(f64::INFINITY);
+    }
+    Some(s.norm())
+}
+
 /// Planar-wave value at the origin from (qa, ta), (qb, tb); ∞ when the wave does not arrive
 /// through the segment between them.
 fn planar(qa: Vector2<f64>, ta: f64, qb: Vector2<f64>, tb: f64) -> f64 {
@@ -304,10 +332,10 @@ mod tests {
                 worst = worst.max((dk - e).abs() / e);
             }
         }
-        // First-order error, largest near the source (measured 1.5% beyond 5 edges).
-        assert!(worst < 0.02, "worst relative error {worst}");
+        // Exact on a flat mesh (the planar-wavefront update was off by up to 1.5% here).
+        assert!(worst < 1e-9, "worst relative error {worst}");
         let far = d[n - 1]; // corner (6, −6) from the centre
-        assert!((far - 72f64.sqrt()).abs() / 72f64.sqrt() < 0.01, "{far}");
+        assert!((far - 72f64.sqrt()).abs() / 72f64.sqrt() < 1e-9, "{far}");
     }
 
     /// A cylinder of radius r, unrolled, is flat: geodesics are straight lines in (r·θ, y).
@@ -325,8 +353,10 @@ mod tests {
             let y = (j as f64 - 40.0) * 0.14;
             let exact = (s * s + y * y).sqrt();
             let got = d[j * n + i];
+            // What remains is the mesh's own: its edges are chords, 2.7e-5 shorter than the
+            // arcs at this spacing (the planar-wavefront update was off by 0.7% at (60, 0)).
             assert!(
-                (got - exact).abs() / exact < 0.01,
+                (got - exact).abs() / exact < 1e-4,
                 "({i},{j}): {got} vs {exact}"
             );
         }
@@ -359,6 +389,8 @@ mod tests {
                 worst = worst.max((d[k] - exact).abs() / exact);
             }
         }
-        assert!(worst < 0.02, "worst relative error {worst}");
+        // Measured 0.52% (1.26% with the planar-wavefront update): on a curved surface the
+        // virtual sources of neighbouring vertices disagree at second order.
+        assert!(worst < 0.007, "worst relative error {worst}");
     }
 }

@@ -144,6 +144,9 @@ pub struct DistortionMetrics {
     pub local_pair_count: usize,
     /// The thesis's variant: against 3D Euclidean distances, all pairs.
     pub euclidean_all_pairs: f64,
+    /// The print's scale against the surface: the least-squares factor `Σ d_2D·d_geo / Σ d_geo²`
+    /// over all pairs (1 = millimetres kept).
+    pub scale: f64,
 }
 
 /// Distortion of 2D positions `uw` of grid points against geodesics from `sources`.
@@ -157,7 +160,7 @@ pub fn grid_distortion(
         unmapped_points: uw.iter().filter(|p| !p[0].is_finite()).count(),
         ..Default::default()
     };
-    let (mut all, mut local, mut euc) = (0.0, 0.0, 0.0);
+    let (mut all, mut local, mut euc, mut dg, mut gg) = (0.0, 0.0, 0.0, 0.0, 0.0);
     for (k, &i) in sources.iter().enumerate() {
         for j in 0..uw.len() {
             let g = geodesic[k][j];
@@ -170,6 +173,8 @@ pub fn grid_distortion(
                 .sum::<f64>())
             .sqrt();
             all += (d2 - g).abs() / g;
+            dg += d2 * g;
+            gg += g * g;
             euc += (d2 - d3).abs() / d3;
             m.pairs += 1;
             if g < 3.0 {
@@ -181,6 +186,7 @@ pub fn grid_distortion(
     if m.pairs > 0 {
         m.all_pairs = all / m.pairs as f64;
         m.euclidean_all_pairs = euc / m.pairs as f64;
+        m.scale = dg / gg;
     }
     if m.local_pair_count > 0 {
         m.local_pairs = local / m.local_pair_count as f64;
