@@ -93,10 +93,18 @@ impl SimRig {
         let f = &params.finger;
         let seed = params.seed;
         let base = Base::new(Shape {
-            a: f.half_width_mm,
-            b: f.half_thickness_mm,
-            c: f.tip_length_mm,
-            body_mm: f.body_length_mm,
+            taper: f.taper,
+            section_exponent: f.section_exponent,
+            pad_exponent: f.pad_exponent,
+            tip_exponent: f.tip_exponent,
+            tip_offset_mm: f.tip_offset_mm,
+            bend_deg: f.bend_deg,
+            ..Shape::elliptic(
+                f.half_width_mm,
+                f.half_thickness_mm,
+                f.tip_length_mm,
+                f.body_length_mm,
+            )
         });
         let pr = &params.print;
         let ridges = RidgeField::new(
@@ -236,11 +244,32 @@ impl SimRig {
 
 fn validate(p: &SimParams) -> Result<(), SimError> {
     let f = &p.finger;
+    // The family's bounds: a child's little finger to a large thumb, and shapes the tabulated
+    // surface represents smoothly (docs/config.md).
+    let ranges = [
+        ("finger.half_width_mm", f.half_width_mm, 3.0, 15.0),
+        ("finger.half_thickness_mm", f.half_thickness_mm, 3.0, 15.0),
+        ("finger.tip_length_mm", f.tip_length_mm, 3.0, 20.0),
+        ("finger.body_length_mm", f.body_length_mm, 5.0, 80.0),
+        ("finger.taper", f.taper, 0.0, 0.5),
+        ("finger.section_exponent", f.section_exponent, 2.0, 6.0),
+        ("finger.pad_exponent", f.pad_exponent, 2.0, 6.0),
+        ("finger.tip_exponent", f.tip_exponent, 2.0, 6.0),
+        ("finger.bend_deg", f.bend_deg, -30.0, 30.0),
+    ];
+    for (k, v, lo, hi) in ranges {
+        if !(v >= lo && v <= hi) {
+            return Err(invalid(k, format!("must be in [{lo}, {hi}], not {v}")));
+        }
+    }
+    let off_max = 0.5 * f.half_width_mm.min(f.half_thickness_mm);
+    if !f.tip_offset_mm.iter().all(|v| v.abs() <= off_max) {
+        return Err(invalid(
+            "finger.tip_offset_mm",
+            format!("each coordinate within ±{off_max} mm (half the smaller semi-axis)"),
+        ));
+    }
     let positive = [
-        ("finger.half_width_mm", f.half_width_mm),
-        ("finger.half_thickness_mm", f.half_thickness_mm),
-        ("finger.tip_length_mm", f.tip_length_mm),
-        ("finger.body_length_mm", f.body_length_mm),
         ("finger.ridge_period_mm", f.ridge_period_mm),
         ("print.ppi", p.print.ppi),
         ("print.s_half_mm", p.print.s_half_mm),

@@ -71,6 +71,17 @@ pub struct FingerParams {
     pub half_thickness_mm: f64,
     pub tip_length_mm: f64,
     pub body_length_mm: f64,
+    /// The shape family (src/hw/sim/finger.rs): radii grow to (1 + taper)× at the body's end.
+    pub taper: f64,
+    /// Superellipse exponents of the cross-section on the nail side and on the pad.
+    pub section_exponent: f64,
+    pub pad_exponent: f64,
+    /// Superellipse exponent of the tip cap's meridian (2 ellipsoidal, larger blunter).
+    pub tip_exponent: f64,
+    /// Displacement of the tip's apex (X, Z), mm.
+    pub tip_offset_mm: [f64; 2],
+    /// Bend of the finger's axis toward the pad over its length, degrees.
+    pub bend_deg: f64,
     pub ridge_period_mm: f64,
     pub ridge_amplitude_mm: f64,
     pub pattern: PatternClass,
@@ -95,6 +106,12 @@ impl Default for FingerParams {
             half_thickness_mm: 6.5,
             tip_length_mm: 8.0,
             body_length_mm: 30.0,
+            taper: 0.0,
+            section_exponent: 2.0,
+            pad_exponent: 2.0,
+            tip_exponent: 2.0,
+            tip_offset_mm: [0.0, 0.0],
+            bend_deg: 0.0,
             ridge_period_mm: 0.47,
             ridge_amplitude_mm: 0.03,
             pattern: PatternClass::Loop,
