@@ -263,6 +263,12 @@ impl Config {
         if u.flatten.landmarks < 3 {
             return Err(self.invalid("unwrap.flatten.landmarks", "at least 3"));
         }
+        if !(0.0..=3.0).contains(&u.flatten.rim_radii) {
+            return Err(self.invalid(
+                "unwrap.flatten.rim_radii",
+                format!("must be in [0, 3], not {}", u.flatten.rim_radii),
+            ));
+        }
         let a = &f.acquire;
         if a.exposure_us == 0 || a.period_us == 0 {
             return Err(self.invalid(

@@ -28,13 +28,21 @@ pub struct FlattenParams {
     pub landmarks: usize,
     /// Stress-majorisation sweeps after MDS (0 = plain landmark MDS).
     pub smacof_sweeps: usize,
+    /// The scan's rim — where views graze and the base is extrapolated, so its geodesics are
+    /// the least reliable — is this many finger radii deep: landmarks are chosen deeper, and
+    /// stress pairs within it are weighted down linearly toward the rim (0 = trust the rim).
+    pub rim_radii: f64,
 }
+
+/// Weight of a stress pair at the very rim, relative to one in the interior.
+const RIM_WEIGHT: f64 = 0.05;
 
 impl Default for FlattenParams {
     fn default() -> Self {
         FlattenParams {
             landmarks: 24,
-            smacof_sweeps: 60,
+            smacof_sweeps: 90,
+            rim_radii: 0.7,
         }
     }
 }
@@ -64,13 +72,42 @@ fn check(mesh: &TriMesh, p: &FlattenParams) -> Result<(), AlgoError> {
     Ok(())
 }
 
-/// Flattens `mesh` (one connected component; vertices not in any triangle get NaN).
-pub fn flatten_mesh(mesh: &TriMesh, p: &FlattenParams) -> Result<Flattening, AlgoError> {
+/// Flattens `mesh` (one connected component; vertices not in any triangle get NaN). `rim_mm` is
+/// the depth of the scan's unreliable rim ([`FlattenParams::rim_radii`] times the finger's
+/// radius; 0 trusts the whole mesh).
+pub fn flatten_mesh(
+    mesh: &TriMesh,
+    p: &FlattenParams,
+    rim_mm: f64,
+) -> Result<Flattening, AlgoError> {
     check(mesh, p)?;
     let used: Vec<u32> = (0..mesh.verts.len() as u32)
         .filter(|&v| !mesh.vert_tris[v as usize].is_empty())
         .collect();
-    let landmarks = farthest_points(mesh, &used, p.landmarks.min(used.len()));
+    // Depth below the scan's rim (geodesic distance to the mesh boundary): landmarks come from
+    // deeper than `rim_mm`, and pairs shallower are down-weighted.
+    let depth: Option<Vec<f64>> = (rim_mm > 0.0).then(|| {
+        FastMarching::new(mesh)
+            .distances(&mesh.boundary_vertices())
+            .to_vec()
+    });
+    let candidates: Vec<u32> = match &depth {
+        Some(d) => {
+            let inner: Vec<u32> = used
+                .iter()
+                .copied()
+                .filter(|&v| d[v as usize] >= rim_mm)
+                .collect();
+            // A scan too small to have an interior keeps every vertex as a candidate.
+            if inner.len() >= p.landmarks {
+                inner
+            } else {
+                used.clone()
+            }
+        }
+        None => used.clone(),
+    };
+    let landmarks = farthest_points(mesh, &candidates, p.landmarks.min(candidates.len()));
     let rows: Vec<Vec<f64>> = landmarks
         .par_iter()
         .map(|&l| FastMarching::new(mesh).distances(&[l]).to_vec())
@@ -82,7 +119,16 @@ pub fn flatten_mesh(mesh: &TriMesh, p: &FlattenParams) -> Result<Flattening, Alg
         return Err(AlgoError::Degenerate("the mesh is not connected".into()));
     }
     let mut uv = landmark_mds(&rows, &landmarks, mesh.verts.len(), &used)?;
-    let pairs = Pairs::new(mesh, &used, &landmarks, &rows);
+    let mut pairs = Pairs::new(mesh, &used, &landmarks, &rows);
+    if let Some(d) = &depth {
+        // Linear from 1 at `rim_mm` deep to RIM_WEIGHT at the rim, by the shallower end.
+        let w = |v: usize| (d[v] / rim_mm).clamp(RIM_WEIGHT, 1.0);
+        for i in 0..mesh.verts.len() {
+            for k in pairs.start[i]..pairs.start[i + 1] {
+                pairs.weight[k] *= w(i).min(w(pairs.other[k] as usize));
+            }
+        }
+    }
     let stress_mds = pairs.stress(&uv);
     for _ in 0..p.smacof_sweeps {
         uv = pairs.guttman_sweep(&uv);
@@ -317,7 +363,7 @@ mod tests {
         let m = grid_mesh(nu, nv, |i, j| {
             [i * h, j * h * 0.8 + 0.1 * i * h, 0.3 * i * h]
         });
-        let f = flatten_mesh(&m, &FlattenParams::default()).unwrap();
+        let f = flatten_mesh(&m, &FlattenParams::default(), 0.0).unwrap();
         let sample: Vec<usize> = (0..nu * nv).step_by(23).collect();
         let e = distortion(
             &f,
@@ -345,13 +391,14 @@ mod tests {
             (ai - aj).hypot(yi - yj)
         };
         let sample: Vec<usize> = (0..nu * nv).step_by(29).collect();
-        for sweeps in [0, 60] {
+        for sweeps in [0, 90] {
             let f = flatten_mesh(
                 &m,
                 &FlattenParams {
                     smacof_sweeps: sweeps,
                     ..Default::default()
                 },
+                0.0,
             )
             .unwrap();
             let e = distortion(&f, &sample, truth, f64::INFINITY);
@@ -383,14 +430,15 @@ mod tests {
                 smacof_sweeps: 0,
                 ..Default::default()
             },
+            0.0,
         )
         .unwrap();
-        let refined = flatten_mesh(&m, &FlattenParams::default()).unwrap();
+        let refined = flatten_mesh(&m, &FlattenParams::default(), 0.0).unwrap();
         let (l0, l1) = (
             distortion(&plain, &sample, truth, 3.0),
             distortion(&refined, &sample, truth, 3.0),
         );
-        // Measured: 4.0% → 3.4% with the default 60 sweeps (2.9% at 200).
+        // Measured: 4.0% → 3.4% with 60 sweeps (2.9% at 200).
         assert!(
             l1 < 0.9 * l0,
             "local distortion: refined {l1}, plain MDS {l0}"

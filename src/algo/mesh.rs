@@ -48,6 +48,19 @@ impl TriMesh {
         (other != NONE && other != t).then_some(other)
     }
 
+    /// Vertices on the mesh's boundary (on an edge with one triangle), sorted.
+    pub fn boundary_vertices(&self) -> Vec<u32> {
+        let mut out: Vec<u32> = self
+            .edge_tris
+            .iter()
+            .filter(|(_, t)| t[1] == NONE)
+            .flat_map(|(e, _)| [e.0, e.1])
+            .collect();
+        out.sort_unstable();
+        out.dedup();
+        out
+    }
+
     /// The vertex of triangle `t` that is neither `a` nor `b`.
     pub fn third(&self, t: u32, a: u32, b: u32) -> u32 {
         let tri = self.tris[t as usize];

@@ -142,7 +142,8 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
     let (mut sphere, mut relaxation) = (None, None);
     let (raw, flattening): (Vec<[f64; 2]>, Option<Flattening>) = match p.method {
         Method::Surface => {
-            let f = flatten_mesh(&base.mesh, &p.flatten)?;
+            let rim = p.flatten.rim_radii * base.frame.radius_mm;
+            let f = flatten_mesh(&base.mesh, &p.flatten, rim)?;
             (f.uv.clone(), Some(f))
         }
         Method::Hull => {
@@ -161,7 +162,8 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
                 })
                 .collect();
             let mesh = super::mesh::TriMesh::grid(g.nu, g.nv, verts).largest_component();
-            let f = flatten_mesh(&mesh, &p.flatten)?;
+            let rim = p.flatten.rim_radii * base.frame.radius_mm;
+            let f = flatten_mesh(&mesh, &p.flatten, rim)?;
             (f.uv.clone(), Some(f))
         }
         Method::Cylinder => {

@@ -12,6 +12,7 @@
 //!   ellipsoidal cap, larger is blunter), its apex displaced by `tip_offset_mm` (weight sin²α);
 //! - the whole axis is bent toward the pad by `bend_deg` over the finger's length (a circular
 //!   arc through the cap's base), so the pad side is concave along the axis.
+//!
 //! The defaults (a = 8, b = 6.5, c = 8, n = m = 2, nothing else) are the elliptic cylinder with
 //! an ellipsoid cap.
 //!
@@ -273,7 +274,8 @@ impl Base {
         let dq = (shape.q_max() - q0) / (nq - 1) as f64;
         let theta = |i: f64| -PI + i * dtheta;
         let qv = |j: f64| q0 + j * dq;
-        let rows: Vec<(Vec<[f64; 3]>, Vec<[f64; 1]>)> = (0..nq)
+        type Row = (Vec<[f64; 3]>, Vec<[f64; 1]>);
+        let rows: Vec<Row> = (0..nq)
             .into_par_iter()
             .map(|j| {
                 let q = qv(j as f64);
@@ -519,10 +521,12 @@ fn solve_monotone(lo: f64, hi: f64, f: impl Fn(f64) -> (f64, f64)) -> f64 {
 /// carrying its corners' (θ, q) so a hit seeds Newton's method.
 #[derive(Clone, Debug)]
 struct Bvh {
-    /// Per triangle: corner positions and (θ, q).
-    tris: Vec<([Vector3<f64>; 3], [[f64; 2]; 3])>,
+    tris: Vec<BvhTri>,
     nodes: Vec<BvhNode>,
 }
+
+/// A triangle's corner positions and their (θ, q).
+type BvhTri = ([Vector3<f64>; 3], [[f64; 2]; 3]);
 
 #[derive(Clone, Copy, Debug)]
 struct BvhNode {

@@ -11,6 +11,7 @@ pub mod projector;
 pub mod render;
 pub mod ridges;
 pub mod rng;
+pub mod shooting;
 pub mod truth;
 
 use crate::algo::camera::Pinhole;

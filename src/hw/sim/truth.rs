@@ -107,7 +107,7 @@ impl SimRig {
     }
 
     /// The `grid_points × grid_points` grid spanning the print area, row by row from the tip.
-    /// Points off the finger are left out.
+    /// Points off the finger, or past its sides (nail edge to nail edge), are left out.
     pub fn grid(&self) -> Vec<GridPoint> {
         let p = &self.params.print;
         let n = p.grid_points;
@@ -116,6 +116,16 @@ impl SimRig {
             let t = p.t_min_mm + (p.t_max_mm - p.t_min_mm) * j as f64 / (n - 1) as f64;
             for i in 0..n {
                 let s = -p.s_half_mm + 2.0 * p.s_half_mm * i as f64 / (n - 1) as f64;
+                // The rolled-print area ends at the nail edges: points past the finger's sides
+                // (base normal turned away from the pad) are not on a rolled print.
+                let pad_side = self
+                    .finger
+                    .base
+                    .param_of_st(s, t)
+                    .is_some_and(|(th, q)| self.finger.base.sample(th, q).normal.z >= 0.0);
+                if !pad_side {
+                    continue;
+                }
                 if let Some((surface, base)) = self.finger.surface_point_st(s, t) {
                     out.push(GridPoint {
                         s_mm: s,
@@ -130,8 +140,8 @@ impl SimRig {
     }
 }
 
-/// Base-surface geodesic distances between grid points, from a fine mesh of the analytic base
-/// surface (ridges removed), independent of the unwrap code's base mesh and flattening.
+/// Base-surface geodesic distances between grid points, shot on the analytic base surface (ridges
+/// removed; [`super::shooting`]), independent of the unwrap code's mesh, solver and flattening.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct GeodesicTruth {
     /// Indices (into the grid) of the source points.
@@ -139,7 +149,7 @@ pub struct GeodesicTruth {
     /// `dist[k][j]`: geodesic distance from `sources[k]` to grid point j, mm (JSON null: none).
     #[serde(deserialize_with = "nan_as_null::rows")]
     pub dist: Vec<Vec<f64>>,
-    /// Spacing of the analytic mesh, mm (about).
+    /// Arc-length step of the shot geodesics, mm.
     pub spacing_mm: f64,
     /// The truth's own error: mean relative error against closed-form geodesics for pairs on
     /// the developable body (unrolled straight lines), and how many pairs that used.
@@ -148,8 +158,8 @@ pub struct GeodesicTruth {
     pub self_check_pairs: usize,
 }
 
-/// A fine (θ, q) mesh of the analytic base surface covering given rolled-domain points, for
-/// truth geodesics.
+/// A fine (θ, q) mesh of the analytic base surface covering given rolled-domain points, on which
+/// the unwrap's own solver can be measured against the shot truth (its bias).
 pub struct TruthMesh {
     mesh: crate::algo::mesh::TriMesh,
     nu: usize,
@@ -245,6 +255,27 @@ pub struct MinutiaPair {
 }
 
 impl SimRig {
+    /// The geodesic shooter over the (θ, q) window of `params` with a margin.
+    fn shooter(&self, params: &[Option<(f64, f64)>]) -> super::shooting::Geodesics {
+        let (mut t0, mut t1, mut q0, mut q1) = (
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        );
+        for &(t, q) in params.iter().flatten() {
+            t0 = t0.min(t);
+            t1 = t1.max(t);
+            q0 = q0.min(q);
+            q1 = q1.max(q);
+        }
+        super::shooting::Geodesics::new(
+            &self.finger.base.shape,
+            (t0 - 0.6, t1 + 0.6),
+            (q0 - 3.0, q1 + 3.0),
+        )
+    }
+
     /// Four minutiae pairs like the thesis's table 4.1: the four minutiae nearest the core, each
     /// with its nearest other minutia, with their 3D and geodesic distances.
     pub fn minutiae_pairs(&self) -> Vec<MinutiaPair> {
@@ -271,7 +302,7 @@ impl SimRig {
             .iter()
             .map(|x| self.finger.base.param_of_st(x.s_mm, x.t_mm))
             .collect();
-        let mesh = TruthMesh::new(self, &params.iter().flatten().copied().collect::<Vec<_>>());
+        let shooter = self.shooter(&params);
         let base_point = |k: usize| {
             self.finger
                 .surface_point_st(m[k].s_mm, m[k].t_mm)
@@ -281,7 +312,8 @@ impl SimRig {
             .par_iter()
             .filter_map(|&(a, b)| {
                 let (pa, pb) = (base_point(a)?, base_point(b)?);
-                let g = mesh.distances(params[a]?, &pa, &[params[b]])[0];
+                let g =
+                    shooter.distances(params[a]?, &[params[b]], 2.0 * (pa - pb).norm() + 1.0)[0];
                 Some(MinutiaPair {
                     a,
                     b,
@@ -304,8 +336,7 @@ impl SimRig {
             .iter()
             .map(|g| base.param_of_st(g.s_mm, g.t_mm))
             .collect();
-        let mesh = TruthMesh::new(self, &params.iter().flatten().copied().collect::<Vec<_>>());
-        let spacing = 0.1;
+        let shooter = self.shooter(&params);
         let n = pr.grid_points;
         let pick: Vec<usize> = (0..n).filter(|i| i % stride == 0 || *i == n - 1).collect();
         let sources: Vec<usize> = (0..grid.len())
@@ -319,22 +350,30 @@ impl SimRig {
                 pick.contains(&i) && pick.contains(&j) && params[k].is_some()
             })
             .collect();
+        // Geodesics are at most ~π/2 times the chord on a finger; the bound only limits how far
+        // the rays run.
+        let reach = |k: usize| {
+            let p = nalgebra::Vector3::from(grid[k].base_mm);
+            grid.iter()
+                .map(|g| (nalgebra::Vector3::from(g.base_mm) - p).norm())
+                .fold(0.0, f64::max)
+                * 1.6
+                + 1.0
+        };
         let dist: Vec<Vec<f64>> = sources
             .par_iter()
             .map(|&k| {
-                let mut d = mesh.distances(
-                    params[k].unwrap(),
-                    &nalgebra::Vector3::from(grid[k].base_mm),
-                    &params,
-                );
+                let mut d = shooter.distances(params[k].unwrap(), &params, reach(k));
                 d[k] = 0.0;
                 d
             })
             .collect();
-        // Self-check on the developable body, away from the cap.
+        // Self-check against closed forms where the body is a straight generalised cylinder
+        // (no taper, no bend): there geodesics unroll to straight lines in (s, t).
         let body = base.cap_arc_mm() + 3.0;
         let (mut err, mut cnt) = (0.0, 0usize);
-        for (k, &s) in sources.iter().enumerate() {
+        let straight = base.shape.taper == 0.0 && base.shape.bend_deg == 0.0;
+        for (k, &s) in sources.iter().enumerate().filter(|_| straight) {
             if grid[s].t_mm < body {
                 continue;
             }
@@ -352,7 +391,7 @@ impl SimRig {
         GeodesicTruth {
             sources,
             dist,
-            spacing_mm: spacing,
+            spacing_mm: super::shooting::STEP_MM,
             self_check_error: if cnt > 0 { err / cnt as f64 } else { f64::NAN },
             self_check_pairs: cnt,
         }

@@ -1,0 +1,244 @@
+//! The finger family (issue: real finger shapes): every unwrap method through the whole simulated
+//! scan, on five shapes in three poses, against the shot geodesic truth; and the unwrap's own
+//! geodesic solver against that truth on each shape.
+//!
+//! The printed tables are what docs/algorithms.md quotes ("The finger family"):
+//! `cargo test --release --test family -- --nocapture`.
+
+use rollscan::algo::unwrap::Method;
+use rollscan::app::{SimScanner, UnwrapReport, unwrap_and_render};
+use rollscan::config::Config;
+
+/// A member of the family: its `[sim.finger]` shape keys and the print area that suits its size.
+struct Member {
+    name: &'static str,
+    toml: &'static str,
+}
+
+const FAMILY: [Member; 5] = [
+    Member {
+        name: "round",
+        // A circular cylinder with a hemispherical cap.
+        toml: "half_width_mm = 7.5\nhalf_thickness_mm = 7.5\ntip_length_mm = 7.5",
+    },
+    Member {
+        name: "tapered",
+        // Tapered, boxy flat pad, blunt tip.
+        toml: "half_width_mm = 7.5\nhalf_thickness_mm = 6.0\ntip_length_mm = 7.0\ntaper = 0.15\n\
+               section_exponent = 2.3\npad_exponent = 3.2\ntip_exponent = 2.6",
+    },
+    Member {
+        name: "bent",
+        // The same, bent 10° with an off-centre tip.
+        toml: "half_width_mm = 7.5\nhalf_thickness_mm = 6.0\ntip_length_mm = 7.0\ntaper = 0.15\n\
+               section_exponent = 2.3\npad_exponent = 3.2\ntip_exponent = 2.6\nbend_deg = 10.0\n\
+               tip_offset_mm = [0.8, -1.0]",
+    },
+    Member {
+        name: "thumb",
+        toml: "half_width_mm = 10.5\nhalf_thickness_mm = 8.5\ntip_length_mm = 10.0\n\
+               body_length_mm = 35.0\npad_exponent = 2.8\ntip_exponent = 2.4",
+    },
+    Member {
+        name: "child",
+        // A child's little finger.
+        toml: "half_width_mm = 5.0\nhalf_thickness_mm = 4.3\ntip_length_mm = 5.0\n\
+               body_length_mm = 20.0\ntaper = 0.1",
+    },
+];
+
+const POSES: [(&str, &str); 3] = [
+    ("straight", "roll_deg = 0.0"),
+    ("rolled +20°", "roll_deg = 20.0\npitch_deg = 5.0"),
+    ("rolled −20°", "roll_deg = -20.0\nyaw_deg = 8.0"),
+];
+
+/// The config for a member in a pose: the default rig with the member's shape, a print area
+/// scaled to its size (s within ±half of the half perimeter at the cap's base, t from 0.75 to
+/// 0.75 + 2.3 radii… of cap lengths), the cloud merged at stride 2 (the thesis's scan size).
+fn config(m: &Member, pose: &str, dir: &std::path::Path) -> Config {
+    let a: f64 = value(m.toml, "half_width_mm");
+    let b: f64 = value(m.toml, "half_thickness_mm");
+    let c: f64 = value(m.toml, "tip_length_mm");
+    let half_perimeter = std::f64::consts::PI * (0.5 * (a * a + b * b)).sqrt();
+    let text = format!(
+        "[merge]\nstride = 2\n[sim.finger]\n{}\n{pose}\n[sim.print]\ns_half_mm = {:.2}\n\
+         t_min_mm = {:.2}\nt_max_mm = {:.2}\n",
+        m.toml,
+        0.5 * half_perimeter,
+        0.75 * c,
+        0.75 * c + 2.3 * a,
+    );
+    let path = dir.join(format!("{}-{}.toml", m.name, pose.len()));
+    std::fs::write(&path, text).unwrap();
+    Config::load(Some(&path)).unwrap()
+}
+
+fn value(toml: &str, key: &str) -> f64 {
+    toml.lines()
+        .find_map(|l| l.trim().strip_prefix(&format!("{key} = ")))
+        .unwrap_or_else(|| panic!("{key}"))
+        .parse()
+        .unwrap()
+}
+
+const METHODS: [Method; 6] = [
+    Method::Surface,
+    Method::Hull,
+    Method::Cylinder,
+    Method::Equidistant,
+    Method::Sphere,
+    Method::Springs,
+];
+
+/// One member in every pose: the default method (`surface`) must beat every other method on
+/// all-pairs and local error; the cylindrical baseline is reported. The scan's base-mesh
+/// geodesics must agree with the truth (no solver bias), and the truth with the closed form on
+/// a straight body.
+fn member(index: usize) {
+    let m = &FAMILY[index];
+    let dir =
+        std::env::temp_dir().join(format!("rollscan-family-{}-{}", std::process::id(), m.name));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut table = String::new();
+    for (pose_name, pose) in POSES {
+        let cfg = config(m, pose, &dir);
+        assert_eq!(
+            cfg.file.unwrap.method,
+            Method::Surface,
+            "the default method"
+        );
+        let scanner = SimScanner::new(&cfg, None).unwrap();
+        let truth = &scanner.truth;
+        if truth.geodesics.self_check_pairs > 0 {
+            assert!(
+                truth.geodesics.self_check_error < 1e-4,
+                "{}: shot truth off the closed form by {}",
+                m.name,
+                truth.geodesics.self_check_error
+            );
+        }
+        let (_fs, result) = scanner.capture_and_decode(&cfg, 0).unwrap();
+        let cloud = &result.cloud;
+        let mut scores = Vec::new();
+        for method in METHODS {
+            let mut u = cfg.file.unwrap;
+            u.method = method;
+            let out = unwrap_and_render(&cloud.points, &u, &mut Vec::new()).unwrap();
+            let mut rep = UnwrapReport::empty(&out);
+            scanner.measure_unwrap(cloud, &out, &mut rep);
+            let d = rep.distortion.unwrap();
+            // Rolled 20°, the far side of the print area leaves the cameras' view (up to ~12%
+            // of the grid here); every method sees the same cloud.
+            assert!(
+                d.unmapped_points * 6 < truth.grid.len(),
+                "{} {pose_name} {method:?}: {} of {} grid points unmapped",
+                m.name,
+                d.unmapped_points,
+                truth.grid.len()
+            );
+            table += &format!(
+                "| {} | {pose_name} | {} | {:.2}% | {:.2}% | {:.2}% | {:.4} | {} |\n",
+                m.name,
+                serde_json::to_value(method).unwrap().as_str().unwrap(),
+                d.all_pairs * 100.0,
+                d.local_pairs * 100.0,
+                d.euclidean_all_pairs * 100.0,
+                d.scale,
+                d.unmapped_points
+            );
+            if method == Method::Surface {
+                bias(m.name, pose_name, &scanner, &out.unwrapped);
+            }
+            scores.push((method, d));
+        }
+        let surface = scores[0].1.clone();
+        for (method, d) in &scores[1..] {
+            assert!(
+                surface.all_pairs < d.all_pairs && surface.local_pairs < d.local_pairs,
+                "{} {pose_name}: surface {:.3}% / {:.3}% vs {method:?} {:.3}% / {:.3}%\n{table}",
+                m.name,
+                surface.all_pairs * 100.0,
+                surface.local_pairs * 100.0,
+                d.all_pairs * 100.0,
+                d.local_pairs * 100.0
+            );
+        }
+    }
+    eprintln!("{table}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The unwrap's fast marching on the scan's own base mesh against the shot truth: the median
+/// signed relative error over grid pairs ≥ 3 mm apart (grid points snapped to their nearest base
+/// vertex, which adds unsigned noise but no bias) must be within ±0.15%. Pairs whose mesh
+/// geodesic detours around a hole in the scan are counted, not blamed on the solver.
+fn bias(name: &str, pose: &str, scanner: &SimScanner, un: &rollscan::algo::unwrap::Unwrapped) {
+    use rollscan::algo::geodesic::FastMarching;
+    let (g, mesh, truth) = (&un.base.grid, &un.base.mesh, &scanner.truth);
+    let vert: Vec<Option<u32>> = truth
+        .grid
+        .iter()
+        .map(|p| {
+            let c = un.base.frame.to_cyl(&nalgebra::Vector3::from(p.base_mm));
+            let (u, w) = g.cell(c[0], c[1]);
+            if !(u >= 0.0 && w >= 0.0) {
+                return None;
+            }
+            let k = w.round() as usize * g.nu + u.round() as usize;
+            (k < mesh.verts.len() && !mesh.vert_tris[k].is_empty()).then_some(k as u32)
+        })
+        .collect();
+    let mut rel = Vec::new();
+    for (k, &s) in truth.geodesics.sources.iter().enumerate() {
+        let Some(vs) = vert[s] else { continue };
+        let src = nalgebra::Vector3::from(truth.grid[s].base_mm);
+        let d = FastMarching::new(mesh)
+            .distances_from_point(&src, &[vs])
+            .to_vec();
+        for (j, v) in vert.iter().enumerate() {
+            let tg = truth.geodesics.dist[k][j];
+            let Some(v) = v else { continue };
+            if tg >= 3.0 && d[*v as usize].is_finite() {
+                rel.push((d[*v as usize] - tg) / tg);
+            }
+        }
+    }
+    rel.sort_by(f64::total_cmp);
+    let n = rel.len();
+    let (median, detours) = (rel[n / 2], rel.iter().filter(|e| **e > 0.05).count());
+    eprintln!(
+        "{name} {pose}: base-mesh geodesics vs truth over {n} pairs: median {:+.3}%, \
+         {detours} pairs > 5% long (around holes in the scan)",
+        median * 100.0
+    );
+    assert!(
+        n > 10_000 && median.abs() < 0.0015,
+        "{name} {pose}: solver bias {median} over {n} pairs"
+    );
+}
+
+#[test]
+fn round_finger() {
+    member(0);
+}
+
+#[test]
+fn tapered_finger() {
+    member(1);
+}
+
+#[test]
+fn bent_finger() {
+    member(2);
+}
+
+#[test]
+fn thumb() {
+    member(3);
+}
+
+#[test]
+fn child_finger() {
+    member(4);
+}
