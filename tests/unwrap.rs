@@ -28,9 +28,10 @@ fn unwraps_meet_their_targets_and_keep_handedness() {
     let grid = rig.grid();
     assert_eq!(grid.len(), 47 * 47, "the whole grid lies on the finger");
     let truth = rig.geodesic_truth(&grid, 8);
-    // The truth's own error, against closed-form geodesics on the developable body.
+    // The truth's own error, against closed-form geodesics on the developable body (measured
+    // 3.7e-6).
     assert!(
-        truth.self_check_error < 0.005,
+        truth.self_check_error < 1e-4,
         "truth geodesics off by {}",
         truth.self_check_error
     );
@@ -93,10 +94,13 @@ fn unwraps_meet_their_targets_and_keep_handedness() {
         all.push((method, d));
     }
     let (surface, hull, cylinder) = (&all[0].1, &all[1].1, &all[2].1);
+    // Measured 0.55% / 0.87% (1.07% / 1.58% before the point-source fast marching and the rim
+    // handling); the shot truth's own error is ~1e-5.
     assert!(
-        surface.all_pairs <= 0.05 && surface.local_pairs <= 0.02,
+        surface.all_pairs <= 0.008 && surface.local_pairs <= 0.012,
         "surface: {surface:#?}"
     );
+    assert!((surface.scale - 1.0).abs() < 0.01, "surface: {surface:#?}");
     // The thesis's own figure for its hull method is 11.55% (its Euclidean variant).
     assert!(
         hull.all_pairs <= 0.1155 && hull.euclidean_all_pairs <= 0.1155,
@@ -358,4 +362,37 @@ fn developable_patches_unwrap_isometrically() {
             }
         }
     }
+}
+
+/// The tip renders as well as the pad: the print's correlation with the truth ridge signal over
+/// the first millimetres below the apex (past the simulator's 1.5 mm ridge fade) is at least the
+/// pad's minus 0.1.
+#[test]
+fn the_tip_renders_as_well_as_the_pad() {
+    let (cfg, rig, cloud) = scanned_finger();
+    let un = unwrap_cloud(&cloud.points, &UnwrapParams::default()).unwrap();
+    let print = render_print(&cloud.points, &un, 500.0).unwrap();
+    let area = &cfg.file.sim.print;
+    let (mut tip, mut pad) = ((vec![], vec![]), (vec![], vec![]));
+    for (k, o) in cloud.origin.as_ref().unwrap().iter().enumerate() {
+        let st = rig.casts[o.0 as usize].st[o.1 as usize];
+        let (s, t) = (st[0] as f64, st[1] as f64);
+        let got = print.sample(un.point_uw[k][0] as f64, un.point_uw[k][1] as f64);
+        let want = rig.finger.ridges.phase(s, t).0.cos();
+        if (2.0..5.0).contains(&t) && s.abs() <= area.s_half_mm {
+            tip.0.push(got);
+            tip.1.push(want);
+        } else if t >= area.t_min_mm && t <= area.t_max_mm && s.abs() <= area.s_half_mm {
+            pad.0.push(got);
+            pad.1.push(want);
+        }
+    }
+    let (nt, np) = (ncc(&tip.0, &tip.1), ncc(&pad.0, &pad.1));
+    eprintln!(
+        "NCC: tip (t 2–5 mm) {nt:.3} over {} points, pad {np:.3} over {}",
+        tip.0.len(),
+        pad.0.len()
+    );
+    assert!(tip.0.len() > 2000, "{} tip points", tip.0.len());
+    assert!(nt >= np - 0.1, "tip {nt:.3}, pad {np:.3}");
 }
