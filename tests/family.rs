@@ -3,7 +3,7 @@
 //! geodesic solver against that truth on each shape.
 //!
 //! The printed tables are what docs/algorithms.md quotes ("The finger family"):
-//! `cargo test --release --test family -- --nocapture`.
+//! `cargo test --release --test family -- --nocapture` (`FAMILY_POSE=0|1|2` runs one pose).
 
 use rollscan::algo::unwrap::Method;
 use rollscan::app::{SimScanner, UnwrapReport, unwrap_and_render};
@@ -101,7 +101,13 @@ fn member(index: usize) {
         std::env::temp_dir().join(format!("rollscan-family-{}-{}", std::process::id(), m.name));
     std::fs::create_dir_all(&dir).unwrap();
     let mut table = String::new();
-    for (pose_name, pose) in POSES {
+    let only: Option<usize> = std::env::var("FAMILY_POSE")
+        .ok()
+        .and_then(|v| v.parse().ok());
+    for (pi, (pose_name, pose)) in POSES.into_iter().enumerate() {
+        if only.is_some_and(|o| o != pi) {
+            continue;
+        }
         let cfg = config(m, pose, &dir);
         assert_eq!(
             cfg.file.unwrap.method,
@@ -149,6 +155,7 @@ fn member(index: usize) {
             );
             if method == Method::Surface {
                 bias(m.name, pose_name, &scanner, &out.unwrapped);
+                print_is_afis_ready(m.name, pose_name, &out.print);
             }
             scores.push((method, d));
         }
@@ -215,6 +222,78 @@ fn bias(name: &str, pose: &str, scanner: &SimScanner, un: &rollscan::algo::unwra
     assert!(
         n > 10_000 && median.abs() < 0.0015,
         "{name} {pose}: solver bias {median} over {n} pairs"
+    );
+}
+
+/// The print an AFIS takes as it is: no white (unfilled) pixel inside the foreground, background
+/// plain white, and a foreground boundary without notches or spurs: opening and closing the mask
+/// with a disc of radius 0.25 mm (a boundary whose curvature radius is at least that everywhere
+/// is unchanged by both) moves under 2% as many pixels as the boundary has.
+fn print_is_afis_ready(name: &str, pose: &str, p: &rollscan::algo::unwrap::Print) {
+    let (w, h) = (p.width as usize, p.height as usize);
+    let holes = (0..w * h)
+        .filter(|&i| p.mask[i] && p.gray[i] == 255)
+        .count();
+    assert_eq!(
+        holes, 0,
+        "{name} {pose}: {holes} white pixels inside the foreground"
+    );
+    let background = (0..w * h)
+        .filter(|&i| !p.mask[i] && p.gray[i] != 255)
+        .count();
+    assert_eq!(
+        background, 0,
+        "{name} {pose}: {background} background pixels not white"
+    );
+    let r = (0.25 * p.px_per_mm()).round() as isize;
+    let disc: Vec<(isize, isize)> = (-r..=r)
+        .flat_map(|y| (-r..=r).map(move |x| (x, y)))
+        .filter(|(x, y)| x * x + y * y <= r * r)
+        .collect();
+    let morph = |m: &[bool], dilate: bool| -> Vec<bool> {
+        (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as isize, (i / w) as isize);
+                // Beyond the raster the mask continues as at its edge (a foreground cut by the
+                // print's own border is not a notch).
+                let hit = |&(dx, dy): &(isize, isize)| {
+                    let u = (x + dx).clamp(0, w as isize - 1) as usize;
+                    let v = (y + dy).clamp(0, h as isize - 1) as usize;
+                    m[v * w + u]
+                };
+                if dilate {
+                    disc.iter().any(hit)
+                } else {
+                    disc.iter().all(hit)
+                }
+            })
+            .collect()
+    };
+    let opened = morph(&morph(&p.mask, false), true);
+    let closed = morph(&morph(&p.mask, true), false);
+    let moved = (0..w * h)
+        .filter(|&i| opened[i] != p.mask[i] || closed[i] != p.mask[i])
+        .count();
+    let boundary = (0..w * h)
+        .filter(|&i| {
+            let (x, y) = (i % w, i / w);
+            p.mask[i]
+                && (x == 0
+                    || y == 0
+                    || x == w - 1
+                    || y == h - 1
+                    || !p.mask[i - 1]
+                    || !p.mask[i + 1]
+                    || !p.mask[i - w]
+                    || !p.mask[i + w])
+        })
+        .count();
+    eprintln!(
+        "{name} {pose}: print {w}×{h}, boundary {boundary} px, opening/closing at 0.25 mm moves {moved} px"
+    );
+    assert!(
+        moved * 50 <= boundary,
+        "{name} {pose}: ragged boundary: {moved} pixels move under opening/closing, boundary {boundary}"
     );
 }
 

@@ -310,7 +310,9 @@ impl Pairs {
                 for k in s..e {
                     let j = self.other[k] as usize;
                     let (dx, dy) = (uv[i][0] - uv[j][0], uv[i][1] - uv[j][1]);
-                    let r = dx.hypot(dy).max(1e-12);
+                    // sqrt, not hypot: no overflow is possible at these magnitudes, and glibc's
+                    // hypot was a quarter of the whole unwrap's instructions here.
+                    let r = (dx * dx + dy * dy).sqrt().max(1e-12);
                     let w = self.weight[k];
                     x += w * (uv[j][0] + self.dist[k] * dx / r);
                     y += w * (uv[j][1] + self.dist[k] * dy / r);

@@ -4,9 +4,12 @@
 //! The rasterised unwrap covers the print unevenly: cells the scan did not reach leave holes
 //! (1.5–2.2% of the pixels inside a print were plain white), and the border is ragged at cell
 //! scale, which a minutiae detector reads as ridge endings. The foreground is the covered
-//! indicator smoothed by a Gaussian of σ = `smooth_px` and thresholded at ½ (a morphological
-//! open-and-close with a soft disk, which rounds the boundary to curvature ≲ 1/σ), its largest
-//! 4-connected region, with every hole (background not reachable from the image border) filled.
+//! indicator smoothed by a Gaussian of σ = `smooth_px` and thresholded at ½, then closed and
+//! opened with a disc of radius σ (exact Euclidean distance transforms, Felzenszwalb &
+//! Huttenlocher 2012), so no notch or spur sharper than that radius survives (the Gaussian alone
+//! left some where coverage had a wedge missing); its largest 4-connected region, with every
+//! hole (background not reachable from the image border) filled. The raster's own edge is not
+//! background to these operations: a foreground cut by the print's border stays cut straight.
 
 use super::order_growth::neighbours;
 use rayon::prelude::*;
@@ -17,10 +20,74 @@ pub fn print_foreground(covered: &[bool], w: usize, h: usize, smooth_px: f64) ->
     let ones = vec![1.0; covered.len()];
     let c: Vec<f64> = covered.iter().map(|&b| b as u8 as f64).collect();
     let s = super::base::normalised_smooth(&c, &ones, w, h, smooth_px.max(0.5), 0.0);
-    let mut mask: Vec<bool> = s.par_iter().map(|v| *v >= 0.5).collect();
+    let mask: Vec<bool> = s.par_iter().map(|v| *v >= 0.5).collect();
+    let r2 = smooth_px.max(0.5).powi(2);
+    let dilate = |m: &[bool]| -> Vec<bool> { edt_sq(m, w, h).iter().map(|d| *d <= r2).collect() };
+    let erode = |m: &[bool]| -> Vec<bool> {
+        let bg: Vec<bool> = m.iter().map(|v| !v).collect();
+        edt_sq(&bg, w, h).iter().map(|d| *d > r2).collect()
+    };
+    let closed = erode(&dilate(&mask));
+    let mut mask = dilate(&erode(&closed));
     keep_largest_region(&mut mask, w, h);
     fill_holes(&mut mask, w, h);
     mask
+}
+
+/// Squared Euclidean distance (pixels) from every pixel to the nearest `source` pixel of the
+/// raster (1e20 where there is none): the exact separable transform, a lower envelope of
+/// parabolas per row, then per column.
+fn edt_sq(source: &[bool], w: usize, h: usize) -> Vec<f64> {
+    const FAR: f64 = 1e20;
+    let mut g: Vec<f64> = source.iter().map(|&b| if b { 0.0 } else { FAR }).collect();
+    g.par_chunks_mut(w).for_each(|row| {
+        let d = dt1d(row);
+        row.copy_from_slice(&d);
+    });
+    let cols: Vec<Vec<f64>> = (0..w)
+        .into_par_iter()
+        .map(|x| dt1d(&(0..h).map(|y| g[y * w + x]).collect::<Vec<_>>()))
+        .collect();
+    for (x, col) in cols.iter().enumerate() {
+        for (y, v) in col.iter().enumerate() {
+            g[y * w + x] = *v;
+        }
+    }
+    g
+}
+
+/// One dimension of [`edt_sq`]: d(p) = min_q (p − q)² + f(q).
+fn dt1d(f: &[f64]) -> Vec<f64> {
+    let n = f.len();
+    let mut d = vec![0.0; n];
+    let mut v = vec![0usize; n];
+    let mut z = vec![0.0; n + 1];
+    let mut k = 0usize;
+    z[0] = f64::NEG_INFINITY;
+    z[1] = f64::INFINITY;
+    let meet = |q: usize, p: usize| {
+        ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64)) / (2.0 * q as f64 - 2.0 * p as f64)
+    };
+    for q in 1..n {
+        let mut s = meet(q, v[k]);
+        while s <= z[k] {
+            k -= 1;
+            s = meet(q, v[k]);
+        }
+        k += 1;
+        v[k] = q;
+        z[k] = s;
+        z[k + 1] = f64::INFINITY;
+    }
+    k = 0;
+    for (q, dq) in d.iter_mut().enumerate() {
+        while z[k + 1] < q as f64 {
+            k += 1;
+        }
+        let p = v[k];
+        *dq = (q as f64 - p as f64).powi(2) + f[p];
+    }
+    d
 }
 
 /// Keeps the largest 4-connected region of `true` pixels.
@@ -131,6 +198,46 @@ mod tests {
                 assert!(!fg, "island or rim kept at ({x}, {y})");
             }
         }
+    }
+
+    #[test]
+    fn distance_transform_is_exact() {
+        let (w, h) = (37usize, 23usize);
+        let src: Vec<bool> = (0..w * h).map(|i| (i * 2_654_435_761) % 53 == 0).collect();
+        let d = edt_sq(&src, w, h);
+        for i in 0..w * h {
+            let (x, y) = ((i % w) as f64, (i / w) as f64);
+            let want = (0..w * h)
+                .filter(|&j| src[j])
+                .map(|j| ((j % w) as f64 - x).powi(2) + ((j / w) as f64 - y).powi(2))
+                .fold(f64::INFINITY, f64::min);
+            assert_eq!(d[i], want, "pixel {i}");
+        }
+    }
+
+    /// A wedge cut into the disc (narrower than the rounding disc) is closed; a spur sticking
+    /// out of it is cut off; a straight edge along the raster's border stays. The Gaussian
+    /// threshold alone keeps both notch and spur (coverage 0.45 and 0.55 at their middles).
+    #[test]
+    fn notches_and_spurs_are_rounded_away() {
+        let (w, h) = (160usize, 120usize);
+        let covered: Vec<bool> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f64 - 80.0, (i / w) as f64 - 60.0);
+                let r = (x * x + y * y).sqrt();
+                let wedge = x > 0.0 && y.abs() < 0.1 * x; // a notch from the right, 6 px wide at x = 30
+                let spur = x < -40.0 && x > -70.0 && y.abs() < 3.0;
+                (r < 45.0 && !wedge) || spur || (i / w) >= h - 20
+            })
+            .collect();
+        let m = print_foreground(&covered, w, h, 4.0);
+        let at = |x: f64, y: f64| m[((y + 60.0) as usize) * w + (x + 80.0) as usize];
+        assert!(at(30.0, 0.0), "the notch was not closed");
+        assert!(!at(-60.0, 0.0), "the spur survived");
+        assert!(
+            (0..w).all(|x| m[(h - 1) * w + x]),
+            "the border row was eroded"
+        );
     }
 
     #[test]
