@@ -205,13 +205,13 @@ mod tests {
         let (w, h) = (37usize, 23usize);
         let src: Vec<bool> = (0..w * h).map(|i| (i * 2_654_435_761) % 53 == 0).collect();
         let d = edt_sq(&src, w, h);
-        for i in 0..w * h {
+        for (i, got) in d.iter().enumerate() {
             let (x, y) = ((i % w) as f64, (i / w) as f64);
             let want = (0..w * h)
                 .filter(|&j| src[j])
                 .map(|j| ((j % w) as f64 - x).powi(2) + ((j / w) as f64 - y).powi(2))
                 .fold(f64::INFINITY, f64::min);
-            assert_eq!(d[i], want, "pixel {i}");
+            assert_eq!(*got, want, "pixel {i}");
         }
     }
 
