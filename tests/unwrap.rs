@@ -396,3 +396,89 @@ fn the_tip_renders_as_well_as_the_pad() {
     assert!(tip.0.len() > 2000, "{} tip points", tip.0.len());
     assert!(nt >= np - 0.1, "tip {nt:.3}, pad {np:.3}");
 }
+
+/// A spherical cap cannot be flattened without distortion: by Milnor's theorem ("A problem in
+/// cartography", 1969) every map of a cap of angular radius α has a ratio of largest to smallest
+/// distance scale (over all pairs) of at least α / sin α, which the azimuthal equidistant map
+/// attains. The unwrap must respect the bound (a map beating it would mean wrong truth or a
+/// wrong metric). Measured: ratio 1.3955 against the bound 1.1392 (the unwrap minimises mean, not
+/// worst-case, distortion), all pairs 1.77% against the azimuthal equidistant map's 2.21%.
+#[test]
+fn a_sphere_cap_meets_its_distortion_bound() {
+    let (r, alpha) = (8.0f64, 50f64.to_radians());
+    // Fibonacci lattice restricted to the cap about +Z: near-uniform, deterministic.
+    let n_all = 1_200_000usize;
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    let mut points = Vec::new();
+    let mut dirs = Vec::new();
+    for i in 0..n_all {
+        let z = 1.0 - 2.0 * (i as f64 + 0.5) / n_all as f64;
+        if z < alpha.cos() {
+            break;
+        }
+        let rho = (1.0 - z * z).sqrt();
+        let (s, c) = (golden * i as f64).sin_cos();
+        let d = nalgebra::Vector3::new(rho * c, rho * s, z);
+        points.push([(r * d.x) as f32, (r * d.y) as f32, (r * d.z) as f32]);
+        dirs.push(d);
+    }
+    let p = UnwrapParams {
+        print_length_radii: 0.0,
+        ..Default::default()
+    };
+    let un = unwrap_cloud(&points, &p).unwrap();
+    let sample: Vec<usize> = (0..points.len()).step_by(points.len() / 300).collect();
+    let uw: Vec<[f64; 2]> = sample
+        .iter()
+        .map(|&k| un.map_world(&(dirs[k] * r)))
+        .collect();
+    // The optimal map for Milnor's criterion: azimuthal equidistant about the cap's centre.
+    let aeqd: Vec<[f64; 2]> = sample
+        .iter()
+        .map(|&k| {
+            let d = dirs[k];
+            let (pol, az) = (d.z.clamp(-1.0, 1.0).acos(), d.y.atan2(d.x));
+            [r * pol * az.cos(), r * pol * az.sin()]
+        })
+        .collect();
+    let measure = |uw: &[[f64; 2]]| {
+        let (mut lo, mut hi, mut err, mut n) = (f64::INFINITY, 0f64, 0.0, 0usize);
+        for (a, &i) in sample.iter().enumerate() {
+            for (b, &j) in sample.iter().enumerate().skip(a + 1) {
+                let g = r * dirs[i].dot(&dirs[j]).clamp(-1.0, 1.0).acos();
+                if g < 1.0 || !uw[a][0].is_finite() || !uw[b][0].is_finite() {
+                    continue;
+                }
+                let d = (uw[a][0] - uw[b][0]).hypot(uw[a][1] - uw[b][1]);
+                lo = lo.min(d / g);
+                hi = hi.max(d / g);
+                err += (d - g).abs() / g;
+                n += 1;
+            }
+        }
+        (hi / lo, err / n as f64, n)
+    };
+    let bound = alpha / alpha.sin();
+    let (ratio, err, n) = measure(&uw);
+    let (ratio_aeqd, err_aeqd, _) = measure(&aeqd);
+    eprintln!(
+        "sphere cap α = 50° ({} points, {n} pairs): scale ratio {ratio:.4}, all pairs {:.2}%; \
+         azimuthal equidistant {ratio_aeqd:.4}, {:.2}%; Milnor's bound {bound:.4}",
+        points.len(),
+        100.0 * err,
+        100.0 * err_aeqd
+    );
+    assert!(n > 20_000, "{n} pairs");
+    // The bound holds for both (the test's own check: the optimal map attains it).
+    assert!((ratio_aeqd - bound).abs() < 0.01, "{ratio_aeqd} vs {bound}");
+    assert!(
+        ratio >= bound - 1e-3,
+        "beats Milnor's bound: {ratio} < {bound}"
+    );
+    // The unwrap minimises mean (not worst-case) distortion: on that it must beat the map that is
+    // optimal for the worst case.
+    assert!(
+        err < err_aeqd,
+        "all pairs {err} vs azimuthal equidistant {err_aeqd}"
+    );
+}
