@@ -187,6 +187,11 @@ impl<const D: usize> Table<D> {
 
     /// A one-row table's value and derivative (per unit of index) at continuous u.
     fn eval_row(&self, u: f64) -> ([f64; D], [f64; D]) {
+        if !u.is_finite() {
+            return ([f64::NAN; D], [f64::NAN; D]);
+        }
+        // Within a cell of the table's ends (beyond, it extrapolates linearly anyway).
+        let u = u.clamp(-1.0, self.nu as f64);
         let i = u.floor();
         let (w, dw) = cr_weights(u - i);
         let (mut f, mut fu) = ([0.0; D], [0.0; D]);
@@ -211,6 +216,11 @@ impl<const D: usize> Table<D> {
 
     /// Value and its derivatives along u and v (per unit of index) at continuous (u, v).
     fn eval(&self, u: f64, v: f64) -> ([f64; D], [f64; D], [f64; D]) {
+        if !(u.is_finite() && v.is_finite()) {
+            return ([f64::NAN; D], [f64::NAN; D], [f64::NAN; D]);
+        }
+        // Within a cell of the table's ends (beyond, it extrapolates linearly anyway).
+        let (u, v) = (u.clamp(-1.0, self.nu as f64), v.clamp(-1.0, self.nv as f64));
         let (i, j) = (u.floor(), v.floor());
         let (wu, du) = cr_weights(u - i);
         let (wv, dv) = cr_weights(v - j);
@@ -458,10 +468,10 @@ impl Base {
                 Vector3::from(pv) / self.dq,
                 -d,
             ]);
-            let Some(step) = j.lu().solve(&f) else {
+            let Some(step) = j.lu().solve(&f).filter(|s| s.iter().all(|c| c.is_finite())) else {
                 break;
             };
-            theta -= step.x;
+            theta = wrap_angle(theta - step.x);
             q = (q - step.y).clamp(self.q0, self.q_max());
             lambda -= step.z;
         }
@@ -471,12 +481,10 @@ impl Base {
 
 /// θ into [−π, π].
 fn wrap_angle(theta: f64) -> f64 {
-    if theta > PI {
-        theta - 2.0 * PI
-    } else if theta < -PI {
-        theta + 2.0 * PI
-    } else {
+    if (-PI..=PI).contains(&theta) || !theta.is_finite() {
         theta
+    } else {
+        (theta + PI).rem_euclid(2.0 * PI) - PI
     }
 }
 
@@ -815,7 +823,10 @@ impl Finger {
                 sample.d_q + sample.normal * h_q,
                 -d,
             ]);
-            let step = j.lu().solve(&f)?;
+            let step = j
+                .lu()
+                .solve(&f)
+                .filter(|s| s.iter().all(|c| c.is_finite()))?;
             theta = wrap_angle(theta - step.x);
             q = (q - step.y).clamp(-self.base.shape.body_mm, self.base.q_max());
             lambda -= step.z;
