@@ -93,20 +93,7 @@ impl SimRig {
         schedule.validate().map_err(|e| invalid("patterns", e))?;
         let f = &params.finger;
         let seed = params.seed;
-        let base = Base::new(Shape {
-            taper: f.taper,
-            section_exponent: f.section_exponent,
-            pad_exponent: f.pad_exponent,
-            tip_exponent: f.tip_exponent,
-            tip_offset_mm: f.tip_offset_mm,
-            bend_deg: f.bend_deg,
-            ..Shape::elliptic(
-                f.half_width_mm,
-                f.half_thickness_mm,
-                f.tip_length_mm,
-                f.body_length_mm,
-            )
-        });
+        let base = Base::new(family_member(f, seed));
         let pr = &params.print;
         let ridges = RidgeField::new(
             &RidgeParams {
@@ -243,6 +230,33 @@ impl SimRig {
     }
 }
 
+/// The finger's shape: the `[sim.finger]` keys, moved by the seeded `shape_jitter` (each key by
+/// up to jitter × its spread, then clamped to the bounds `validate` enforces).
+pub fn family_member(f: &params::FingerParams, seed: u64) -> Shape {
+    let mut rng = Rng::new(seed, stream::SHAPE);
+    let j = f.shape_jitter;
+    let mut vary = |v: f64, spread: f64, lo: f64, hi: f64| {
+        let d = rng.uniform(-1.0, 1.0) * spread * j;
+        (v + d).clamp(lo, hi)
+    };
+    let a = vary(f.half_width_mm, 0.15 * f.half_width_mm, 3.0, 15.0);
+    let b = vary(f.half_thickness_mm, 0.15 * f.half_thickness_mm, 3.0, 15.0);
+    let c = vary(f.tip_length_mm, 0.15 * f.tip_length_mm, 3.0, 20.0);
+    let off_max = 0.5 * a.min(b);
+    Shape {
+        taper: vary(f.taper, 0.1, 0.0, 0.5),
+        section_exponent: vary(f.section_exponent, 0.5, 2.0, 6.0),
+        pad_exponent: vary(f.pad_exponent, 1.0, 2.0, 6.0),
+        tip_exponent: vary(f.tip_exponent, 0.6, 2.0, 6.0),
+        tip_offset_mm: [
+            vary(f.tip_offset_mm[0], 0.1 * a, -off_max, off_max),
+            vary(f.tip_offset_mm[1], 0.1 * b, -off_max, off_max),
+        ],
+        bend_deg: vary(f.bend_deg, 8.0, -30.0, 30.0),
+        ..Shape::elliptic(a, b, c, f.body_length_mm)
+    }
+}
+
 fn validate(p: &SimParams) -> Result<(), SimError> {
     let f = &p.finger;
     // The family's bounds: a child's little finger to a large thumb, and shapes the tabulated
@@ -257,6 +271,7 @@ fn validate(p: &SimParams) -> Result<(), SimError> {
         ("finger.pad_exponent", f.pad_exponent, 2.0, 6.0),
         ("finger.tip_exponent", f.tip_exponent, 2.0, 6.0),
         ("finger.bend_deg", f.bend_deg, -30.0, 30.0),
+        ("finger.shape_jitter", f.shape_jitter, 0.0, 1.0),
     ];
     for (k, v, lo, hi) in ranges {
         if !(v >= lo && v <= hi) {
@@ -332,4 +347,56 @@ fn validate(p: &SimParams) -> Result<(), SimError> {
         ));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod family_tests {
+    use super::*;
+
+    /// No jitter keeps the keys exactly; full jitter draws a different member per seed, each
+    /// within the keys' bounds and a surface the simulator can build (rays find it).
+    #[test]
+    fn the_seed_draws_family_members_within_bounds() {
+        let f = params::FingerParams::default();
+        let exact = family_member(&f, 7);
+        assert_eq!(
+            exact,
+            Shape::elliptic(
+                f.half_width_mm,
+                f.half_thickness_mm,
+                f.tip_length_mm,
+                f.body_length_mm
+            )
+        );
+        let jittered = params::FingerParams {
+            shape_jitter: 1.0,
+            ..f.clone()
+        };
+        let members: Vec<Shape> = (1..=12).map(|s| family_member(&jittered, s)).collect();
+        for (k, m) in members.iter().enumerate() {
+            assert!(
+                (3.0..=15.0).contains(&m.a) && (3.0..=15.0).contains(&m.b),
+                "{m:?}"
+            );
+            assert!((2.0..=6.0).contains(&m.pad_exponent) && (0.0..=0.5).contains(&m.taper));
+            assert!(
+                m.bend_deg.abs() <= 30.0
+                    && m.tip_offset_mm
+                        .iter()
+                        .all(|v| v.abs() <= 0.5 * m.a.min(m.b))
+            );
+            for other in &members[..k] {
+                assert_ne!(m, other, "two seeds drew the same finger");
+            }
+        }
+        // Every member is a surface rays find where the formula puts it.
+        for m in &members[..3] {
+            let base = finger::Base::new(*m);
+            let s = base.sample(0.2, -5.0);
+            let (_, th, q) = base
+                .intersect(&(s.point + s.normal * 20.0), &-s.normal, 0.0)
+                .expect("a ray down the normal hits");
+            assert!((th - 0.2).abs() < 1e-9 && (q + 5.0).abs() < 1e-9, "{m:?}");
+        }
+    }
 }

@@ -82,6 +82,9 @@ pub struct FingerParams {
     pub tip_offset_mm: [f64; 2],
     /// Bend of the finger's axis toward the pad over its length, degrees.
     pub bend_deg: f64,
+    /// Seeded variation of the shape, 0–1: each shape key above moves by up to this fraction of
+    /// its documented spread (docs/config.md), clamped to its bounds; 0 keeps the keys exact.
+    pub shape_jitter: f64,
     pub ridge_period_mm: f64,
     pub ridge_amplitude_mm: f64,
     pub pattern: PatternClass,
@@ -112,6 +115,7 @@ impl Default for FingerParams {
             tip_exponent: 2.0,
             tip_offset_mm: [0.0, 0.0],
             bend_deg: 0.0,
+            shape_jitter: 0.0,
             ridge_period_mm: 0.47,
             ridge_amplitude_mm: 0.03,
             pattern: PatternClass::Loop,

@@ -62,6 +62,7 @@ pub mod stream {
     pub const POSE: u64 = 3;
     pub const ALBEDO: u64 = 4;
     pub const NOISE: u64 = 5;
+    pub const SHAPE: u64 = 6;
 }
 
 #[cfg(test)]
