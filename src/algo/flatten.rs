@@ -2,15 +2,18 @@
 //! "Texture mapping using surface flattening via multidimensional scaling", IEEE TVCG 8(2), 2002,
 //! as the thesis uses it), made fast with landmarks and refined by stress majorisation.
 //!
-//! 1. Landmarks by farthest-point sampling (Euclidean, cheap), then fast-marching distances from
-//!    each landmark to every vertex, in parallel.
+//! 1. Landmarks by farthest-point sampling (Euclidean, cheap) among the vertices deeper than
+//!    `rim_mm` below the mesh's boundary — farthest points would otherwise all sit on the scan's
+//!    rim, its least reliable part — then fast-marching distances from each landmark to every
+//!    vertex, in parallel.
 //! 2. Landmark MDS (de Silva & Tenenbaum, "Sparse multidimensional scaling using landmark
 //!    points", 2004): classical MDS on the landmarks' squared distances, and every vertex placed
 //!    by distance-based triangulation from its distances to the landmarks.
 //! 3. Stress majorisation (SMACOF, de Leeuw 1977) over a sparse set of pairs — every vertex with
 //!    every landmark (geodesic distance) and with its mesh neighbours (edge length) — weighted
-//!    `w = d⁻²` so short distances, which decide minutiae neighbourhoods, dominate. Each sweep is a
-//!    Guttman update of every vertex against the others' current positions (Jacobi form).
+//!    `w = d⁻²` so short distances, which decide minutiae neighbourhoods, dominate, and scaled
+//!    down linearly within the rim (to 0.05 at the boundary). Each sweep is a Guttman update of
+//!    every vertex against the others' current positions (Jacobi form).
 //!
 //! Scale is kept: millimetres in, millimetres out.
 
