@@ -54,22 +54,24 @@ const POSES: [(&str, &str); 3] = [
 ];
 
 /// The config for a member in a pose: the default rig with the member's shape, a print area
-/// scaled to its size (s within ±half of the half perimeter at the cap's base, t from 0.75 to
-/// 0.75 + 2.3 radii… of cap lengths), the cloud merged at stride 2 (the thesis's scan size).
-fn config(m: &Member, pose: &str, dir: &std::path::Path) -> Config {
+/// scaled to its size (s within ±half of the half perimeter at the cap's base, t from 0.75·c to
+/// 0.75·c + 2.3·a, c the cap length and a the half width), the cloud merged at stride 2 (the
+/// thesis's scan size). `pose` indexes [`POSES`].
+fn config(m: &Member, pose: usize, dir: &std::path::Path) -> Config {
+    let pose_keys = POSES[pose].1;
     let a: f64 = value(m.toml, "half_width_mm");
     let b: f64 = value(m.toml, "half_thickness_mm");
     let c: f64 = value(m.toml, "tip_length_mm");
     let half_perimeter = std::f64::consts::PI * (0.5 * (a * a + b * b)).sqrt();
     let text = format!(
-        "[merge]\nstride = 2\n[sim.finger]\n{}\n{pose}\n[sim.print]\ns_half_mm = {:.2}\n\
+        "[merge]\nstride = 2\n[sim.finger]\n{}\n{pose_keys}\n[sim.print]\ns_half_mm = {:.2}\n\
          t_min_mm = {:.2}\nt_max_mm = {:.2}\n",
         m.toml,
         0.5 * half_perimeter,
         0.75 * c,
         0.75 * c + 2.3 * a,
     );
-    let path = dir.join(format!("{}-{}.toml", m.name, pose.len()));
+    let path = dir.join(format!("{}-{pose}.toml", m.name));
     std::fs::write(&path, text).unwrap();
     Config::load(Some(&path)).unwrap()
 }
@@ -104,11 +106,11 @@ fn member(index: usize) {
     let only: Option<usize> = std::env::var("FAMILY_POSE")
         .ok()
         .and_then(|v| v.parse().ok());
-    for (pi, (pose_name, pose)) in POSES.into_iter().enumerate() {
+    for (pi, (pose_name, _)) in POSES.into_iter().enumerate() {
         if only.is_some_and(|o| o != pi) {
             continue;
         }
-        let cfg = config(m, pose, &dir);
+        let cfg = config(m, pi, &dir);
         assert_eq!(
             cfg.file.unwrap.method,
             Method::Surface,
@@ -124,7 +126,7 @@ fn member(index: usize) {
                 truth.geodesics.self_check_error
             );
         }
-        if pose_name == POSES[0].0 {
+        if pi == 0 {
             analytic_mesh_bias(m.name, &scanner);
         }
         let (_fs, result) = scanner.capture_and_decode(&cfg, 0).unwrap();
