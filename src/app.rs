@@ -64,6 +64,9 @@ pub struct UnwrapReport {
     /// `springs`: sweeps, convergence and spring energy before and after.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub springs: Option<crate::algo::classic::Relaxation>,
+    /// The first-joint crease the print ends at: its distance from the tip along the finger's
+    /// axis, mm; `null` when none was found (the print then ends at `print_length_radii`).
+    pub crease_mm: Option<f64>,
     /// Against ground truth (live simulated scans).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub distortion: Option<DistortionMetrics>,
@@ -304,6 +307,7 @@ fn unwrap_report(out: &UnwrapOut) -> UnwrapReport {
         stress_final: f.map(|f| f.stress_final),
         sphere: out.unwrapped.sphere,
         springs: out.unwrapped.relaxation,
+        crease_mm: out.unwrapped.crease_mm,
         distortion: None,
         print_ncc: None,
         print_ncc_mirrored: None,

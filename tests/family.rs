@@ -161,6 +161,7 @@ fn member(index: usize) {
             if method == Method::Surface {
                 bias(m.name, pose_name, &scanner, &out.unwrapped);
                 print_is_afis_ready(m.name, pose_name, &out.print);
+                tip_renders_as_well_as_the_pad(m.name, pose_name, &cfg, &scanner, cloud, &out);
             }
             scores.push((method, d));
         }
@@ -192,7 +193,7 @@ fn bias(name: &str, pose: &str, scanner: &SimScanner, un: &rollscan::algo::unwra
         .grid
         .iter()
         .map(|p| {
-            let c = un.base.frame.to_cyl(&nalgebra::Vector3::from(p.base_mm));
+            let c = un.base.frame.to_base(&nalgebra::Vector3::from(p.base_mm));
             let (u, w) = g.cell(c[0], c[1]);
             if !(u >= 0.0 && w >= 0.0) {
                 return None;
@@ -301,6 +302,55 @@ fn print_is_afis_ready(name: &str, pose: &str, p: &rollscan::algo::unwrap::Print
     assert!(
         moved * 25 <= boundary,
         "{name} {pose}: ragged boundary: {moved} pixels move under opening/closing, boundary {boundary}"
+    );
+}
+
+/// The tip renders as well as the pad: the print's correlation with the truth ridge signal over
+/// t 2–5 mm below the apex (past the simulator's 1.5 mm ridge fade) is at least the print area's
+/// minus 0.1, on every shape and pose.
+fn tip_renders_as_well_as_the_pad(
+    name: &str,
+    pose: &str,
+    cfg: &Config,
+    scanner: &SimScanner,
+    cloud: &rollscan::types::PointCloud,
+    out: &rollscan::app::UnwrapOut,
+) {
+    use rollscan::algo::metrics::ncc;
+    let area = &cfg.file.sim.print;
+    let rig = &scanner.rig;
+    let (mut tip, mut pad) = ((vec![], vec![]), (vec![], vec![]));
+    for (k, o) in cloud.origin.as_ref().unwrap().iter().enumerate() {
+        let st = rig.casts[o.0 as usize].st[o.1 as usize];
+        let (s, t) = (st[0] as f64, st[1] as f64);
+        if s.abs() > area.s_half_mm {
+            continue;
+        }
+        let uw = out.unwrapped.point_uw[k];
+        let got = out.print.sample(uw[0] as f64, uw[1] as f64);
+        let want = rig.finger.ridges.phase(s, t).0.cos();
+        if (2.0..5.0).contains(&t) {
+            tip.0.push(got);
+            tip.1.push(want);
+        } else if t >= area.t_min_mm && t <= area.t_max_mm {
+            pad.0.push(got);
+            pad.1.push(want);
+        }
+    }
+    let (nt, np) = (ncc(&tip.0, &tip.1), ncc(&pad.0, &pad.1));
+    eprintln!(
+        "{name} {pose}: NCC tip (t 2–5 mm) {nt:.3} over {} points, print area {np:.3} over {}",
+        tip.0.len(),
+        pad.0.len()
+    );
+    assert!(
+        tip.0.len() > 1000,
+        "{name} {pose}: {} tip points",
+        tip.0.len()
+    );
+    assert!(
+        nt >= np - 0.1,
+        "{name} {pose}: tip {nt:.3}, print area {np:.3}"
     );
 }
 

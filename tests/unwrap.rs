@@ -482,3 +482,85 @@ fn a_sphere_cap_meets_its_distortion_bound() {
         "all pairs {err} vs azimuthal equidistant {err_aeqd}"
     );
 }
+
+/// The print ends at the first-joint crease: the simulated finger with a crease (a 0.12 mm
+/// furrow, 1.5 mm wide, without ridges) 3 mm below the print area, on the default shape and on
+/// a thumb-sized one. Of the scan's points across the print area's width, those more than 1.5 mm
+/// above the crease (toward the tip) are in the print and those more than 1.5 mm below it are
+/// not (≥ 99% each); the same finger without a crease has none found and its print ends at
+/// `print_length_radii`, past where the crease would be.
+#[test]
+fn the_print_ends_at_the_first_joint_crease() {
+    let shapes = [
+        ("default", "", 24.0),
+        (
+            "thumb",
+            "half_width_mm = 10.5\nhalf_thickness_mm = 8.5\ntip_length_mm = 10.0\n\
+             body_length_mm = 35.0\npad_exponent = 2.8\ntip_exponent = 2.4\n",
+            31.0,
+        ),
+    ];
+    let dir = std::env::temp_dir().join(format!("rollscan-crease-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for (name, keys, t_max) in shapes {
+        for crease in [true, false] {
+            let tc = t_max + 3.0;
+            let text = format!(
+                "[sim.finger]\n{keys}crease_t_mm = {}\n[sim.print]\nt_max_mm = {t_max}\n\
+                 s_half_mm = 8.0\n",
+                if crease { tc } else { 0.0 }
+            );
+            let path = dir.join(format!("{name}-{crease}.toml"));
+            std::fs::write(&path, text).unwrap();
+            let cfg = Config::load(Some(&path)).unwrap();
+            let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
+            let fs = rig.capture(0);
+            let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
+            let mut params = cfg.process_params();
+            params.merge.stride = 2;
+            let cloud = process(&fs, &prepared, &params).unwrap().cloud;
+            let un = unwrap_cloud(&cloud.points, &UnwrapParams::default()).unwrap();
+            let (mut above, mut below) = ((0usize, 0usize), (0usize, 0usize));
+            for (k, o) in cloud.origin.as_ref().unwrap().iter().enumerate() {
+                let st = rig.casts[o.0 as usize].st[o.1 as usize];
+                let (s, t) = (st[0] as f64, st[1] as f64);
+                if s.abs() > 8.0 || t < 6.0 {
+                    continue;
+                }
+                let mapped = un.point_uw[k][0].is_finite() as usize;
+                if t < tc - 1.5 {
+                    above = (above.0 + 1, above.1 + mapped);
+                } else if t > tc + 1.5 {
+                    below = (below.0 + 1, below.1 + mapped);
+                }
+            }
+            eprintln!(
+                "{name}, crease {crease} (t = {tc} mm): found {:.1?} mm from the tip; in the \
+                 print {} of {} points above it, {} of {} below",
+                un.crease_mm, above.1, above.0, below.1, below.0
+            );
+            assert!(
+                above.0 > 1000 && below.0 > 1000,
+                "{name}: {above:?} {below:?}"
+            );
+            assert!(
+                above.1 * 100 >= above.0 * 99,
+                "{name} {crease}: above {above:?}"
+            );
+            if crease {
+                assert!(un.crease_mm.is_some(), "{name}: no crease found");
+                assert!(
+                    below.1 * 100 <= below.0,
+                    "{name}: below the crease {below:?}"
+                );
+            } else {
+                assert!(
+                    un.crease_mm.is_none(),
+                    "{name}: a crease found where there is none"
+                );
+                assert!(below.1 * 2 > below.0, "{name}: print cut short {below:?}");
+            }
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

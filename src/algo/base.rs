@@ -1,13 +1,24 @@
 //! The finger's cylindrical frame and the `surface` base shape: the scan's own surface smoothed
 //! below the ridge scale, as a regular grid mesh.
 //!
-//! A finger is a height field over a cylinder about its axis (except at the very apex), so the
-//! cloud is binned on a regular (θ, y) grid — y along the axis toward the tip, θ around it, zero
-//! at the middle of the scanned side, increasing toward `axis × pad` (world +X for a finger along
-//! +Y facing +Z) — and the radius is smoothed by normalised Gaussian convolution of σ =
-//! `smooth_mm`, which removes ridges (period ≈ 0.47 mm: attenuation exp(−2π²σ²/P²) ≈ 3e-4 at
-//! σ = 0.3 mm) but keeps the finger's shape (curvature radii ≥ 6 mm). Each point's ridge signal is
-//! its radial height above that base.
+//! A finger is a height field over a *capsule* about its axis: a cylinder along the body, and
+//! over the tip a hemisphere about a centre on the axis one finger radius below the tip. The
+//! cloud is binned on a regular (θ, v) grid — θ around the axis, zero at the middle of the scanned
+//! side, increasing toward `axis × pad` (world +X for a finger along +Y facing +Z); v the axial
+//! position y along the body and, past the cap's centre, `cap_y + R·ψ` with ψ the elevation seen
+//! from the cap's centre (arc length on a sphere of the finger's radius R) — and the height
+//! (distance from the axis on the body, from the cap's centre on the tip) is smoothed by
+//! normalised Gaussian convolution of σ = `smooth_mm`, which removes ridges (period ≈ 0.47 mm:
+//! attenuation exp(−2π²σ²/P²) ≈ 3e-4 at σ = 0.3 mm) but keeps the finger's shape (curvature radii
+//! ≥ 6 mm). Each point's ridge signal is its height above that base.
+//!
+//! A pure cylinder frame degenerates at the tip: the surface there turns perpendicular to the
+//! axis, one 0.25 mm row of the grid spans millimetres of skin and the radial direction runs along
+//! the surface, so the base smears and the print streaked (measured on blunt tips: correlation
+//! with the truth 2–5 mm below the apex 0.77–0.86 against 0.97 on the pad). On the capsule the
+//! height direction stays within a few tens of degrees of the normal up to the apex; toward its
+//! pole a row's θ cells shrink as cos ψ, so the smoothing widens in θ by 1 / cos ψ there
+//! ([`CylFrame::theta_stretch`]) to keep its physical width.
 
 use super::error::AlgoError;
 use super::mesh::TriMesh;
@@ -45,6 +56,10 @@ pub struct CylFrame {
     pub ex: Vector3<f64>,
     /// Mean radius of the cloud, mm.
     pub radius_mm: f64,
+    /// Axial position of the tip cap's centre (the capsule's hemisphere), mm: one `radius_mm`
+    /// below the cloud's tip-most point when the scan reaches over the tip (a point of its
+    /// tip-end tenth lies within `radius_mm` / 2 of the axis); otherwise `+∞`, a pure cylinder.
+    pub cap_y: f64,
 }
 
 impl CylFrame {
@@ -102,8 +117,15 @@ impl CylFrame {
                 .fold((0.0, 0usize), |(s, n), (_, r)| (s + r, n + 1));
             s / n.max(1) as f64
         };
+        let min_r = |keep: &dyn Fn(f64) -> bool| {
+            taus.iter()
+                .filter(|(t, _)| keep(*t))
+                .fold(f64::INFINITY, |m, (_, r)| m.min(*r))
+        };
+        let (mut tip, mut tip_min_r) = (thi, min_r(&|t| t > thi - band));
         if mean_r(&|t| t > thi - band) > mean_r(&|t| t < tlo + band) {
             axis = -axis;
+            (tip, tip_min_r) = (-tlo, min_r(&|t| t < tlo + band));
         }
         let mut ez = Vector3::zeros();
         for q in points {
@@ -130,7 +152,56 @@ impl CylFrame {
             ez,
             ex,
             radius_mm,
+            // A cap only where the scan reaches over the tip toward the axis (an apex): on a
+            // cylinder or cone patch the frame stays a pure cylinder.
+            cap_y: if tip_min_r < 0.5 * radius_mm {
+                tip - radius_mm
+            } else {
+                f64::INFINITY
+            },
         })
+    }
+
+    /// The base grid's (θ, v, height) of a world point: on the body (y ≤ `cap_y`) the cylinder's
+    /// (θ, y, distance from the axis); on the tip (θ, `cap_y` + R·ψ, distance from the cap's
+    /// centre), ψ ∈ [0, π/2] the elevation above the cap's equator.
+    pub fn to_base(&self, p: &Vector3<f64>) -> [f64; 3] {
+        let d = p - self.origin;
+        let y = d.dot(&self.axis);
+        let (x, z) = (d.dot(&self.ex), d.dot(&self.ez));
+        let (theta, r) = (x.atan2(z), x.hypot(z));
+        if y <= self.cap_y {
+            return [theta, y, r];
+        }
+        let h = y - self.cap_y;
+        [theta, self.cap_y + self.radius_mm * h.atan2(r), r.hypot(h)]
+    }
+
+    /// The world point of base coordinates (θ, v, height): the inverse of [`CylFrame::to_base`].
+    pub fn base_to_world(&self, theta: f64, v: f64, height: f64) -> Vector3<f64> {
+        if v <= self.cap_y {
+            return self.to_world(theta, v, height);
+        }
+        let psi = ((v - self.cap_y) / self.radius_mm).min(std::f64::consts::FRAC_PI_2);
+        let (sp, cp) = psi.sin_cos();
+        self.origin
+            + self.axis * (self.cap_y + height * sp)
+            + (self.ez * theta.cos() + self.ex * theta.sin()) * (height * cp)
+    }
+
+    /// The centre of base coordinate v's height rays (on the axis at y = v along the body, the
+    /// cap's centre on the tip) and the ray's direction at θ.
+    pub fn base_ray(&self, theta: f64, v: f64) -> (Vector3<f64>, Vector3<f64>) {
+        let o = self.origin + self.axis * v.min(self.cap_y);
+        (o, (self.base_to_world(theta, v, 1.0) - o).normalize())
+    }
+
+    /// How much wider than elsewhere a smoothing in θ must be at base coordinate v to have the
+    /// same width on the skin: 1 / cos ψ on the tip (a row's θ cells shrink toward the pole),
+    /// at most 20; 1 on the body.
+    pub fn theta_stretch(&self, v: f64) -> f64 {
+        let psi = ((v - self.cap_y) / self.radius_mm).clamp(0.0, std::f64::consts::FRAC_PI_2);
+        1.0 / psi.cos().max(0.05)
     }
 
     /// (θ, y, r) of a world point.
@@ -224,13 +295,40 @@ pub fn normalised_smooth(
     sigma_cells: f64,
     min_weight: f64,
 ) -> Vec<f64> {
-    let r = (3.0 * sigma_cells).ceil().max(1.0) as isize;
-    let k: Vec<f64> = (-r..=r)
-        .map(|x| (-(x * x) as f64 / (2.0 * sigma_cells * sigma_cells)).exp())
-        .collect();
+    normalised_smooth_rows(sum, weight, nu, nv, sigma_cells, min_weight, |_| 1.0)
+}
+
+/// [`normalised_smooth`] with the horizontal σ of row j widened by `stretch(j)` ≥ 1 (rows whose
+/// cells are narrower on the surface than the grid's nominal spacing). The weight threshold
+/// stays the unstretched kernel's: a stretched row's cells hold proportionally fewer points.
+pub fn normalised_smooth_rows(
+    sum: &[f64],
+    weight: &[f64],
+    nu: usize,
+    nv: usize,
+    sigma_cells: f64,
+    min_weight: f64,
+    stretch: impl Fn(usize) -> f64 + Sync,
+) -> Vec<f64> {
+    let kernel = |sigma: f64| -> (isize, Vec<f64>) {
+        let r = (3.0 * sigma).ceil().max(1.0) as isize;
+        let k = (-r..=r)
+            .map(|x| (-(x * x) as f64 / (2.0 * sigma * sigma)).exp())
+            .collect();
+        (r, k)
+    };
+    let (r, k) = kernel(sigma_cells);
     let pass = |src: &[f64], horizontal: bool| -> Vec<f64> {
         let mut out = vec![0.0; src.len()];
         out.par_chunks_mut(nu).enumerate().for_each(|(j, row)| {
+            let widened;
+            let (r, k) = match horizontal.then(|| stretch(j)).filter(|s| *s > 1.0) {
+                Some(s) => {
+                    widened = kernel(sigma_cells * s);
+                    (widened.0, &widened.1)
+                }
+                None => (r, &k),
+            };
             for (i, o) in row.iter_mut().enumerate() {
                 let mut acc = 0.0;
                 for (t, kv) in k.iter().enumerate() {
@@ -264,12 +362,27 @@ pub fn normalised_smooth(
         .collect()
 }
 
+/// The base grid's coordinates: the capsule (the `surface` method's) or the pure cylinder the
+/// baseline methods were defined and measured with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FrameShape {
+    Capsule,
+    Cylinder,
+}
+
 /// Builds the smoothed base surface of a cloud.
-pub fn surface_base(points: &[[f32; 3]], p: &BaseParams) -> Result<BaseSurface, AlgoError> {
-    let frame = CylFrame::fit(points)?;
+pub fn surface_base(
+    points: &[[f32; 3]],
+    p: &BaseParams,
+    shape: FrameShape,
+) -> Result<BaseSurface, AlgoError> {
+    let mut frame = CylFrame::fit(points)?;
+    if shape == FrameShape::Cylinder {
+        frame.cap_y = f64::INFINITY;
+    }
     let cyl: Vec<[f64; 3]> = points
         .par_iter()
-        .map(|q| frame.to_cyl(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)))
+        .map(|q| frame.to_base(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)))
         .collect();
     let (mut tmin, mut tmax, mut ymin, mut ymax) = (
         f64::INFINITY,
@@ -307,7 +420,15 @@ pub fn surface_base(points: &[[f32; 3]], p: &BaseParams) -> Result<BaseSurface, 
         cnt[k] += 1.0;
     }
     // A grid vertex is on the scan if enough data lies within ~σ of it.
-    let radius = normalised_smooth(&sum, &cnt, grid.nu, grid.nv, p.smooth_mm / p.cell_mm, 0.25);
+    let radius = normalised_smooth_rows(
+        &sum,
+        &cnt,
+        grid.nu,
+        grid.nv,
+        p.smooth_mm / p.cell_mm,
+        0.25,
+        |j| frame.theta_stretch(grid.y0 + j as f64 * grid.dy),
+    );
     let verts: Vec<[f64; 3]> = (0..n)
         .map(|k| {
             let r = radius[k];
@@ -316,7 +437,7 @@ pub fn surface_base(points: &[[f32; 3]], p: &BaseParams) -> Result<BaseSurface, 
             }
             let (i, j) = (k % grid.nu, k / grid.nu);
             frame
-                .to_world(
+                .base_to_world(
                     grid.theta0 + i as f64 * grid.dtheta,
                     grid.y0 + j as f64 * grid.dy,
                     r,

@@ -411,7 +411,12 @@ mod tests {
     #[test]
     fn springs_undo_a_stretched_start() {
         let (pts, _) = cylinder_patch();
-        let base = crate::algo::base::surface_base(&pts, &Default::default()).unwrap();
+        let base = crate::algo::base::surface_base(
+            &pts,
+            &Default::default(),
+            crate::algo::base::FrameShape::Cylinder,
+        )
+        .unwrap();
         let mut init = equidistant(&base);
         for v in init.iter_mut() {
             v[0] *= 1.1;

@@ -8,8 +8,9 @@
 //! for its 9,848 candidates. Faces whose centre lies farther than `max_gap_mm` from the scanned
 //! surface are the ones that close the scan (across its open back, over its cut end) and are
 //! dropped. The hull is then "refined" by resampling it on the base grid: each grid vertex's
-//! radial ray from the axis meets the (convex, axis-enclosing) hull once. Points project onto it
-//! radially, as they do onto the smoothed base.
+//! height ray (from the axis on the body, from the cap's centre on the tip: `CylFrame::base_ray`)
+//! meets the (convex, axis-enclosing) hull once. Points project onto it along the same rays, as
+//! they do onto the smoothed base.
 
 use super::base::BaseSurface;
 use super::error::AlgoError;
@@ -19,14 +20,14 @@ use nalgebra::Vector3;
 /// Largest distance from a hull face's centre to the scan for the face to be kept, mm.
 const MAX_GAP_MM: f64 = 0.5;
 
-/// Radius of the hull along each base-grid vertex's radial ray (NaN where no kept face is hit).
+/// Radius of the hull along each base-grid vertex's height ray (NaN where no kept face is hit).
 pub fn hull_radius(points: &[[f32; 3]], base: &BaseSurface) -> Result<Vec<f64>, AlgoError> {
     let g = &base.grid;
     let frame = &base.frame;
     // Candidates: the outermost point of each base cell.
     let mut best: Vec<Option<(f64, usize)>> = vec![None; g.nu * g.nv];
     for (i, p) in points.iter().enumerate() {
-        let c = frame.to_cyl(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+        let c = frame.to_base(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64));
         let (u, w) = g.cell(c[0], c[1]);
         if !(u >= -0.5 && w >= -0.5) {
             continue;
@@ -79,8 +80,8 @@ pub fn hull_radius(points: &[[f32; 3]], base: &BaseSurface) -> Result<Vec<f64>, 
         if gap as f64 > MAX_GAP_MM {
             continue;
         }
-        // Grid vertices whose (θ, y) fall within the face's cylindrical bounding box.
-        let cyl = [a, b, c].map(|p| frame.to_cyl(&p));
+        // Grid vertices whose (θ, v) fall within the face's bounding box in base coordinates.
+        let cyl = [a, b, c].map(|p| frame.to_base(&p));
         let (t0, t1) = (
             cyl.iter().map(|c| c[0]).fold(f64::INFINITY, f64::min),
             cyl.iter().map(|c| c[0]).fold(f64::NEG_INFINITY, f64::max),
@@ -108,9 +109,8 @@ pub fn hull_radius(points: &[[f32; 3]], base: &BaseSurface) -> Result<Vec<f64>, 
                 if !base.radius[k].is_finite() {
                     continue;
                 }
-                let (th, y) = (g.theta0 + i as f64 * g.dtheta, g.y0 + j as f64 * g.dy);
-                let o = frame.origin + frame.axis * y;
-                let d = frame.ez * th.cos() + frame.ex * th.sin();
+                let (th, v) = (g.theta0 + i as f64 * g.dtheta, g.y0 + j as f64 * g.dy);
+                let (o, d) = frame.base_ray(th, v);
                 if let Some(t) = ray_triangle(&o, &d, &a, &b, &c) {
                     radius[k] = t;
                 }
@@ -168,7 +168,12 @@ mod tests {
                 pts.push([(rr * th.sin()) as f32, y as f32, (rr * th.cos()) as f32]);
             }
         }
-        let base = surface_base(&pts, &BaseParams::default()).unwrap();
+        let base = surface_base(
+            &pts,
+            &BaseParams::default(),
+            crate::algo::base::FrameShape::Cylinder,
+        )
+        .unwrap();
         let hr = hull_radius(&pts, &base).unwrap();
         let inner: Vec<f64> = (0..hr.len())
             .filter(|&k| {

@@ -16,7 +16,8 @@
 //! left. Coordinates `(u, w)` are mm, u to the right, w downward.
 
 use super::base::{
-    BaseParams, BaseSurface, bilinear, bilinear_by, normalised_smooth, surface_base,
+    BaseParams, BaseSurface, FrameShape, bilinear, bilinear_by, normalised_smooth,
+    normalised_smooth_rows, surface_base,
 };
 use super::error::AlgoError;
 use super::flatten::{FlattenParams, Flattening, flatten_mesh};
@@ -69,8 +70,11 @@ pub struct UnwrapParams {
     /// The print ends this many finger radii from the tip along the axis: the distal segment a
     /// rolled print covers, tip to the first-joint crease, is about 3 radii long on every finger
     /// (an 8 mm index finger's 24 mm, an 11 mm thumb's 33 mm); 3.5 leaves a margin. 0 keeps
-    /// everything the scan saw.
+    /// everything the scan saw. The fallback when no crease is found (`crease`).
     pub print_length_radii: f64,
+    /// Look for the first-joint crease (a band across the pad, 2.5–5 finger radii from the tip,
+    /// where the ridges vanish) and end the print there.
+    pub crease: bool,
 }
 
 /// The per-point ridge signal drawn into the print (both are positive on ridge crests).
@@ -94,6 +98,7 @@ impl Default for UnwrapParams {
             springs: super::classic::SpringParams::default(),
             ppi: 500.0,
             print_length_radii: 3.5,
+            crease: true,
         }
     }
 }
@@ -114,19 +119,22 @@ pub struct Unwrapped {
     pub sphere: Option<super::classic::SphereFit>,
     /// `springs`: how the relaxation went.
     pub relaxation: Option<super::classic::Relaxation>,
+    /// The first-joint crease found, as its distance from the tip along the axis, mm (the
+    /// print's lower end); `None` when the print ends at `print_length_radii`.
+    pub crease_mm: Option<f64>,
 }
 
 impl Unwrapped {
     /// Print-frame (u, w) of a world point on or near the surface (NaN off the scan).
     pub fn map_world(&self, p: &Vector3<f64>) -> [f64; 2] {
-        let c = self.base.frame.to_cyl(p);
-        self.map_cyl(c[0], c[1])
+        let c = self.base.frame.to_base(p);
+        self.map_base(c[0], c[1])
     }
 
-    /// Print-frame (u, w) of cylindrical (θ, y).
-    pub fn map_cyl(&self, theta: f64, y: f64) -> [f64; 2] {
+    /// Print-frame (u, w) of base coordinates (θ, v) ([`super::base::CylFrame::to_base`]).
+    pub fn map_base(&self, theta: f64, v: f64) -> [f64; 2] {
         let g = &self.base.grid;
-        let cell = g.cell(theta, y);
+        let cell = g.cell(theta, v);
         [0, 1].map(|c| bilinear_by(g.nu, g.nv, cell, |k| self.vertex_uw[k][c]))
     }
 }
@@ -134,7 +142,13 @@ impl Unwrapped {
 /// Unwraps a cloud with the chosen method.
 pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, AlgoError> {
     super::error::check_cloud(points, 6)?;
-    let mut base = surface_base(points, &p.base)?;
+    // The capsule frame for `surface`; the baselines keep the cylinder they were measured with.
+    let frame = if p.method == Method::Surface {
+        FrameShape::Capsule
+    } else {
+        FrameShape::Cylinder
+    };
+    let mut base = surface_base(points, &p.base, frame)?;
     base.mesh = base.mesh.largest_component();
     let g = base.grid.clone();
     let on_mesh: Vec<bool> = base.mesh.vert_tris.iter().map(|t| !t.is_empty()).collect();
@@ -155,7 +169,7 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
                         g.y0 + (k / g.nu) as f64 * g.dy,
                     );
                     if hr[k].is_finite() {
-                        base.frame.to_world(th, y, hr[k]).into()
+                        base.frame.base_to_world(th, y, hr[k]).into()
                     } else {
                         [f64::NAN; 3]
                     }
@@ -167,13 +181,16 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
             (f.uv.clone(), Some(f))
         }
         Method::Cylinder => {
+            // The thesis's projection onto the fitted cylinder: (R·θ, y) of each base vertex in
+            // the true cylindrical frame (not the base grid's capsule coordinates).
             let r = base.frame.radius_mm;
-            let uv = (0..g.nu * g.nv)
-                .map(|k| {
-                    [
-                        r * (g.theta0 + (k % g.nu) as f64 * g.dtheta),
-                        g.y0 + (k / g.nu) as f64 * g.dy,
-                    ]
+            let uv = base
+                .mesh
+                .verts
+                .iter()
+                .map(|v| {
+                    let c = base.frame.to_cyl(&Vector3::from(*v));
+                    [r * c[0], c[1]]
                 })
                 .collect();
             (uv, None)
@@ -202,17 +219,33 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         .filter(|&k| on_mesh[k] && raw[k][0].is_finite())
         .collect();
     let (q, shift) = procrustes(&used, |k| Vector2::new(raw[k][0], raw[k][1]), reference);
-    // The print's lower end: `print_length_radii` finger radii below the highest (tip-most) grid
-    // row with data.
+    // The print's lower end: the first-joint crease if one is found, else `print_length_radii`
+    // finger radii below the tip-most base vertex along the axis (the cut lies on the body,
+    // where a grid row's v is its axial position).
     let row_y = |k: usize| g.y0 + (k / g.nu) as f64 * g.dy;
     let y_tip = (0..raw.len())
         .filter(|&k| on_mesh[k] && raw[k][0].is_finite())
-        .map(row_y)
+        .map(|k| base.frame.to_cyl(&Vector3::from(base.mesh.verts[k]))[1])
         .fold(f64::NEG_INFINITY, f64::max);
-    let y_end = if p.print_length_radii > 0.0 {
-        y_tip - p.print_length_radii * base.frame.radius_mm
+    // Every point's base coordinates and its height above the base: its ridge signal.
+    let based: Vec<[f64; 3]> = points
+        .par_iter()
+        .map(|q| {
+            let c = base
+                .frame
+                .to_base(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
+            [c[0], c[1], c[2] - base.radius_at(c[0], c[1])]
+        })
+        .collect();
+    let crease = if p.crease {
+        find_crease(&base, &based, y_tip)
     } else {
-        f64::NEG_INFINITY
+        None
+    };
+    let y_end = match crease {
+        Some(v) => v,
+        None if p.print_length_radii > 0.0 => y_tip - p.print_length_radii * base.frame.radius_mm,
+        None => f64::NEG_INFINITY,
     };
     let vertex_uw: Vec<[f64; 2]> = (0..raw.len())
         .map(|k| {
@@ -232,21 +265,94 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         flattening,
         sphere,
         relaxation,
+        crease_mm: crease.map(|v| y_tip - v),
     };
-    let mapped: Vec<([f32; 2], f32)> = points
+    let mapped: Vec<([f32; 2], f32)> = based
         .par_iter()
-        .map(|q| {
-            let c = out
-                .base
-                .frame
-                .to_cyl(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
-            let uw = out.map_cyl(c[0], c[1]);
-            let h = c[2] - out.base.radius_at(c[0], c[1]);
-            ([uw[0] as f32, uw[1] as f32], h as f32)
+        .map(|c| {
+            let uw = out.map_base(c[0], c[1]);
+            ([uw[0] as f32, uw[1] as f32], c[2] as f32)
         })
         .collect();
     (out.point_uw, out.ridge_mm) = mapped.into_iter().unzip();
     Ok(out)
+}
+
+/// The first-joint crease: the base coordinate v of a band across the pad where the ridges
+/// vanish, between 2.5 and 5 finger radii below the tip (`y_tip`, axial), or `None`.
+///
+/// Per base row on the body, the variance of the points' heights within ±0.6 rad of the scanned
+/// side's middle (the ridges' energy; a row's mean — the furrow itself, the base's residual — does
+/// not count), smoothed along the axis at σ = 0.5 mm. The crease is the window's deepest row if
+/// its energy is below a fifth of the pad's (the median over 1–2.5 radii from the tip) *and* the
+/// energy recovers past it (above half the pad's within 4 mm farther): a scan whose ridges merely
+/// fade toward its end (defocus, grazing view) is not a crease.
+fn find_crease(base: &BaseSurface, based: &[[f64; 3]], y_tip: f64) -> Option<f64> {
+    let (g, r) = (&base.grid, base.frame.radius_mm);
+    let mut acc = vec![(0.0f64, 0.0f64, 0usize); g.nv];
+    for c in based {
+        if c[2].is_finite() && c[0].abs() <= 0.6 && c[1] <= base.frame.cap_y.min(y_tip) {
+            let j = ((c[1] - g.y0) / g.dy).round();
+            if j >= 0.0 && (j as usize) < g.nv {
+                let a = &mut acc[j as usize];
+                a.0 += c[2];
+                a.1 += c[2] * c[2];
+                a.2 += 1;
+            }
+        }
+    }
+    let energy: Vec<(f64, f64)> = acc
+        .iter()
+        .map(|&(s, s2, n)| {
+            if n >= 20 {
+                let m = s / n as f64;
+                ((s2 / n as f64 - m * m).max(0.0), 1.0)
+            } else {
+                (0.0, 0.0)
+            }
+        })
+        .collect();
+    let sigma = 0.5 / g.dy;
+    let reach = (3.0 * sigma).ceil() as isize;
+    let smooth: Vec<f64> = (0..g.nv as isize)
+        .map(|j| {
+            let (mut s, mut w) = (0.0, 0.0);
+            for d in -reach..=reach {
+                let k = j + d;
+                if k >= 0 && (k as usize) < g.nv {
+                    let e = energy[k as usize];
+                    let gw = (-0.5 * (d as f64 / sigma).powi(2)).exp() * e.1;
+                    s += gw * e.0;
+                    w += gw;
+                }
+            }
+            // A row counts only where it and its neighbourhood hold data.
+            if energy[j as usize].1 > 0.0 && w > 0.5 {
+                s / w
+            } else {
+                f64::NAN
+            }
+        })
+        .collect();
+    let depth = |j: usize| y_tip - (g.y0 + j as f64 * g.dy);
+    let mut pad: Vec<f64> = (0..g.nv)
+        .filter(|&j| (r..=2.5 * r).contains(&depth(j)) && smooth[j].is_finite())
+        .map(|j| smooth[j])
+        .collect();
+    if pad.len() < 8 {
+        return None;
+    }
+    pad.sort_by(f64::total_cmp);
+    let reference = pad[pad.len() / 2];
+    let (jc, ec) = (0..g.nv)
+        .filter(|&j| (2.5 * r..=5.0 * r).contains(&depth(j)) && smooth[j].is_finite())
+        .map(|j| (j, smooth[j]))
+        .min_by(|a, b| a.1.total_cmp(&b.1))?;
+    let recovers = (0..jc)
+        .rev()
+        .take_while(|&j| depth(j) <= depth(jc) + 4.0)
+        .any(|j| smooth[j] > 0.5 * reference);
+    (ec < 0.2 * reference && recovers).then_some(g.y0 + jc as f64 * g.dy)
 }
 
 /// Orthogonal Q (rotation or reflection) and shift minimising Σ‖Q·a + s − b‖² (Kabsch in 2D,
@@ -325,7 +431,7 @@ pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Pri
         if !h.is_finite() {
             continue;
         }
-        let c = frame.to_cyl(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
+        let c = frame.to_base(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
         let (i, j) = (
             ((c[0] - g.theta0) / fdt).round(),
             ((c[1] - g.y0) / cell).round(),
@@ -336,7 +442,9 @@ pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Pri
             cnt[k] += 1.0;
         }
     }
-    let hmap = normalised_smooth(&sum, &cnt, fnu, fnv, 0.7, 0.05);
+    let hmap = normalised_smooth_rows(&sum, &cnt, fnu, fnv, 0.7, 0.05, |j| {
+        frame.theta_stretch(g.y0 + j as f64 * cell)
+    });
     // Print raster over the unwrapped extent.
     let (mut u0, mut u1, mut w0, mut w1) = (
         f64::INFINITY,

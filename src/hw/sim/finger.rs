@@ -25,8 +25,10 @@
 //! The rolled domain: `t` is arc length along the pad's centre meridian (θ = 0) from the apex;
 //! `s` is arc length around the cross-section (constant q) from that meridian, positive toward
 //! +X; both are tabulated and interpolated the same way. The ridged surface is
-//! `B + w(t)·A·cos φ(s, t)·N`, where `w` fades the ridges out within `TIP_FADE_MM` of the apex
-//! (the rolled domain collapses there, so φ has no limit at the apex).
+//! `B + h(s, t)·N` with `h = (1 − g)·w(t)·A·cos φ(s, t) − D·g`, where `w` fades the ridges out
+//! within `TIP_FADE_MM` of the apex (the rolled domain collapses there, so φ has no limit at the
+//! apex) and `g(t) = exp(−(t − t_c)² / 2σ²)` is the first-joint crease ([`Crease`]): a furrow of
+//! depth D across the finger at arc length t_c from the apex in which the ridges vanish.
 
 use super::ridges::RidgeField;
 use nalgebra::{Matrix3, Rotation3, Vector3};
@@ -719,12 +721,46 @@ pub struct SurfaceHit {
     pub height: f64,
 }
 
+/// The first-joint (distal interphalangeal) flexion crease: a furrow across the finger, constant
+/// in t, where the ridges vanish — the lower end of a rolled print.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Crease {
+    /// Arc length of its centre from the apex along t, mm; 0: no crease.
+    pub t_mm: f64,
+    pub depth_mm: f64,
+    /// Full width at half depth, mm.
+    pub width_mm: f64,
+}
+
+impl Crease {
+    pub const NONE: Crease = Crease {
+        t_mm: 0.0,
+        depth_mm: 0.0,
+        width_mm: 1.0,
+    };
+
+    /// g(t) and dg/dt.
+    fn profile(&self, t: f64) -> (f64, f64) {
+        if self.t_mm <= 0.0 {
+            return (0.0, 0.0);
+        }
+        let sigma = self.width_mm / (8.0 * std::f64::consts::LN_2).sqrt();
+        let x = (t - self.t_mm) / sigma;
+        if x.abs() > 8.0 {
+            return (0.0, 0.0);
+        }
+        let g = (-0.5 * x * x).exp();
+        (g, -x / sigma * g)
+    }
+}
+
 /// The finger: base, ridges and pose in the world.
 #[derive(Clone, Debug)]
 pub struct Finger {
     pub base: Base,
     pub ridges: RidgeField,
     pub amplitude_mm: f64,
+    pub crease: Crease,
     /// Local → world rotation and translation.
     pub rotation: Matrix3<f64>,
     pub translation_mm: Vector3<f64>,
@@ -742,6 +778,7 @@ impl Finger {
             base,
             ridges,
             amplitude_mm,
+            crease: Crease::NONE,
             rotation: *pose.matrix(),
             translation_mm: t,
         }
@@ -759,6 +796,13 @@ impl Finger {
         self.rotation.transpose() * (p - self.translation_mm)
     }
 
+    /// Depth of the crease's furrow below the base at rolled t, mm (0 away from it): the
+    /// ray tests' tolerances grow by it only there, so grazing hits elsewhere are judged as
+    /// without a crease.
+    fn furrow_mm(&self, t: f64) -> f64 {
+        self.crease.depth_mm * self.crease.profile(t).0
+    }
+
     /// Ridge fade factor w(t) (smoothstep over the apex zone).
     fn fade(t: f64) -> f64 {
         let x = (t / TIP_FADE_MM).clamp(0.0, 1.0);
@@ -767,6 +811,18 @@ impl Finger {
 
     /// Ridge height h(s, t) and its partial derivatives.
     pub fn height(&self, s: f64, t: f64) -> (f64, f64, f64) {
+        let (g, gt) = self.crease.profile(t);
+        let (h, hs, ht) = self.ridge_height(s, t);
+        let d = self.crease.depth_mm;
+        (
+            (1.0 - g) * h - d * g,
+            (1.0 - g) * hs,
+            (1.0 - g) * ht - gt * h - d * gt,
+        )
+    }
+
+    /// The ridges' part of [`Finger::height`] (no crease).
+    fn ridge_height(&self, s: f64, t: f64) -> (f64, f64, f64) {
         let w = Self::fade(t);
         if w == 0.0 {
             return (0.0, 0.0, 0.0);
@@ -835,7 +891,10 @@ impl Finger {
                 break;
             }
         }
-        if !converged || (lambda - lambda0).abs() > 10.0 * self.amplitude_mm + 0.05 {
+        if !converged
+            || (lambda - lambda0).abs()
+                > 10.0 * self.amplitude_mm + 3.0 * self.furrow_mm(sample.t) + 0.05
+        {
             return None;
         }
         let (h0, hs, ht) = h;
@@ -858,17 +917,25 @@ impl Finger {
         })
     }
 
-    /// Whether the segment from a surface point toward `light` leaves the finger unobstructed.
-    pub fn unshadowed(&self, from_world: &Vector3<f64>, light_world: &Vector3<f64>) -> bool {
+    /// Whether the segment from a surface point (at rolled t) toward `light` leaves the finger
+    /// unobstructed.
+    pub fn unshadowed(
+        &self,
+        from_world: &Vector3<f64>,
+        t: f64,
+        light_world: &Vector3<f64>,
+    ) -> bool {
         let o = self.to_local(from_world);
         let to = self.to_local(light_world);
         let dist = (to - o).norm();
         let d = (to - o) / dist;
-        // Start past the ridge relief so the point does not shadow itself.
-        match self
-            .base
-            .intersect_seed(&o, &d, 4.0 * self.amplitude_mm + 0.01)
-        {
+        // Start past the ridge relief and the crease's furrow so the point does not shadow
+        // itself.
+        match self.base.intersect_seed(
+            &o,
+            &d,
+            4.0 * self.amplitude_mm + 2.0 * self.furrow_mm(t) + 0.01,
+        ) {
             Some((l, _, _)) => l > dist,
             None => true,
         }

@@ -123,7 +123,12 @@ impl SimRig {
             *j = rng.uniform(-1.0, 1.0) * f.pose_jitter_mm;
         }
         let translation = vec3(f.offset_mm) + vec3(jitter) - rotation * axis_mid;
-        let finger = Finger::new(base, ridges, f.ridge_amplitude_mm, rotation, translation);
+        let mut finger = Finger::new(base, ridges, f.ridge_amplitude_mm, rotation, translation);
+        finger.crease = finger::Crease {
+            t_mm: f.crease_t_mm,
+            depth_mm: f.crease_depth_mm,
+            width_mm: f.crease_width_mm,
+        };
         let albedo = Albedo::new(f.albedo_min, f.albedo_max, seed);
 
         let p = &params.projector;
@@ -296,6 +301,32 @@ fn validate(p: &SimParams) -> Result<(), SimError> {
         if !(v.is_finite() && v > 0.0) {
             return Err(invalid(k, format!("must be a positive number, not {v}")));
         }
+    }
+    if !(f.crease_t_mm == 0.0 || (5.0..=100.0).contains(&f.crease_t_mm)) {
+        return Err(invalid(
+            "finger.crease_t_mm",
+            format!(
+                "must be 0 (no crease) or in [5, 100], not {}",
+                f.crease_t_mm
+            ),
+        ));
+    }
+    for (key, v, lo, hi) in [
+        ("finger.crease_depth_mm", f.crease_depth_mm, 0.0, 0.5),
+        ("finger.crease_width_mm", f.crease_width_mm, 0.3, 5.0),
+    ] {
+        if !(v.is_finite() && (lo..=hi).contains(&v)) {
+            return Err(invalid(key, format!("must be in [{lo}, {hi}], not {v}")));
+        }
+    }
+    if f.crease_t_mm > 0.0 && f.crease_t_mm < p.print.t_max_mm + f.crease_width_mm {
+        return Err(invalid(
+            "finger.crease_t_mm",
+            format!(
+                "the crease ({} mm) must lie below the print area (t_max_mm {} + its width {})",
+                f.crease_t_mm, p.print.t_max_mm, f.crease_width_mm
+            ),
+        ));
     }
     if !(f.ridge_amplitude_mm >= 0.0 && f.ridge_amplitude_mm < 0.2) {
         return Err(invalid(

@@ -87,6 +87,11 @@ pub struct FingerParams {
     pub shape_jitter: f64,
     pub ridge_period_mm: f64,
     pub ridge_amplitude_mm: f64,
+    /// The first-joint crease (src/hw/sim/finger.rs, `Crease`): its centre's arc length from the
+    /// apex along t (0: none), its depth and its full width at half depth, mm.
+    pub crease_t_mm: f64,
+    pub crease_depth_mm: f64,
+    pub crease_width_mm: f64,
     pub pattern: PatternClass,
     pub minutiae: usize,
     /// Nominal pose: rotations about the finger axis (roll), X (pitch) and Z (yaw).
@@ -118,6 +123,9 @@ impl Default for FingerParams {
             shape_jitter: 0.0,
             ridge_period_mm: 0.47,
             ridge_amplitude_mm: 0.03,
+            crease_t_mm: 0.0,
+            crease_depth_mm: 0.12,
+            crease_width_mm: 1.5,
             pattern: PatternClass::Loop,
             minutiae: 30,
             roll_deg: 0.0,

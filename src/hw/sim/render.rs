@@ -186,7 +186,7 @@ fn cast_pixel(
     let l = to_light / dist;
     // The projector sees the point when the ridged surface itself faces it (a ridge flank turned
     // away is dark even where the base faces the light) and nothing casts a shadow on it.
-    if hit.normal.dot(&l) <= 0.0 || !finger.unshadowed(&hit.point, light) {
+    if hit.normal.dot(&l) <= 0.0 || !finger.unshadowed(&hit.point, hit.t, light) {
         return px;
     }
     let Some([u, v]) = projector.project(&hit.point) else {
