@@ -217,7 +217,7 @@ impl CylFrame {
     }
 }
 
-/// A regular (θ, y) grid over the scanned surface.
+/// A regular (θ, v) grid over the scanned surface (v: `CylFrame::to_base`).
 #[derive(Clone, Debug)]
 pub struct CylGrid {
     pub theta0: f64,

@@ -111,7 +111,7 @@ pub struct Unwrapped {
     pub vertex_uw: Vec<[f64; 2]>,
     /// Print-frame position of every cloud point, mm.
     pub point_uw: Vec<[f32; 2]>,
-    /// Ridge signal of every point: radial height above the base (mm), or H (1/mm) once
+    /// Ridge signal of every point: height above the base along its rays (mm; `CylFrame::to_base`), or H (1/mm) once
     /// [`curvature_signal`] has replaced it.
     pub ridge_mm: Vec<f32>,
     pub flattening: Option<Flattening>,
@@ -411,7 +411,7 @@ impl Print {
 pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Print, AlgoError> {
     let g = &un.base.grid;
     let frame = &un.base.frame;
-    // Ridge-height map on a fine (θ, y) grid.
+    // Ridge-height map on a fine (θ, v) grid.
     let n_pts = points.len() as f64;
     let covered = un.base.radius.iter().filter(|r| r.is_finite()).count() as f64 * g.dy * g.dy;
     let spacing = (covered / n_pts).sqrt().max(1e-3);
