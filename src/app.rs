@@ -797,7 +797,8 @@ pub fn unwrap_ply(
     spool: &Path,
 ) -> Result<Written> {
     let t0 = Instant::now();
-    let bytes = std::fs::read(ply).with_context(|| format!("{}: cannot read", ply.display()))?;
+    let bytes = crate::limits::read_bounded(ply, crate::limits::MAX_PLY_BYTES)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", ply.display()))?;
     let cloud =
         crate::ply::read_ply(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", ply.display()))?;
     let mut stages = vec![StageTime {

@@ -189,9 +189,14 @@ impl Config {
         match path {
             None => Config::parse(BUILTIN_SIM, "built-in config/sim.toml"),
             Some(p) => {
-                let text = std::fs::read_to_string(p).map_err(|source| ConfigError::Read {
-                    path: p.to_path_buf(),
-                    source,
+                let bytes = crate::limits::read_bounded(p, crate::limits::MAX_TEXT_FILE_BYTES)
+                    .map_err(|why| ConfigError::Parse {
+                        source_name: p.display().to_string(),
+                        message: why,
+                    })?;
+                let text = String::from_utf8(bytes).map_err(|_| ConfigError::Parse {
+                    source_name: p.display().to_string(),
+                    message: "not UTF-8 text".into(),
                 })?;
                 Config::parse(&text, &p.display().to_string())
             }
@@ -220,7 +225,26 @@ impl Config {
         }
     }
 
+    /// Every numeric value against its documented range ([`RANGES`]), naming the key (with
+    /// its array index) at fault.
+    fn check_ranges(&self) -> Result<(), ConfigError> {
+        let v = toml::Value::try_from(&self.file)
+            .map_err(|e| self.invalid("", format!("cannot check the values: {e}")))?;
+        let mut leaves = Vec::new();
+        numeric_leaves(&v, String::new(), String::new(), &mut leaves);
+        for (path, pattern, x) in leaves {
+            let Some(&(_, lo, hi)) = RANGES.iter().find(|r| r.0 == pattern) else {
+                return Err(self.invalid(&path, "has no documented range (a rollscan bug)"));
+            };
+            if !(x >= lo && x <= hi) {
+                return Err(self.invalid(&path, format!("must be in [{lo}, {hi}], not {x}")));
+            }
+        }
+        Ok(())
+    }
+
     fn validate(&self) -> Result<(), ConfigError> {
+        self.check_ranges()?;
         let f = &self.file;
         f.patterns
             .validate()
@@ -343,6 +367,167 @@ impl Config {
     }
 }
 
+/// The numeric leaves of a config value: (key path with indices, path with `[]`, value).
+fn numeric_leaves(
+    v: &toml::Value,
+    path: String,
+    pattern: String,
+    out: &mut Vec<(String, String, f64)>,
+) {
+    match v {
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let join = |p: &str| {
+                    if p.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{p}.{k}")
+                    }
+                };
+                numeric_leaves(v, join(&path), join(&pattern), out);
+            }
+        }
+        toml::Value::Array(a) => {
+            for (i, v) in a.iter().enumerate() {
+                numeric_leaves(v, format!("{path}[{i}]"), format!("{pattern}[]"), out);
+            }
+        }
+        toml::Value::Integer(i) => out.push((path, pattern, *i as f64)),
+        toml::Value::Float(x) => out.push((path, pattern, *x)),
+        _ => {}
+    }
+}
+
+/// The range (closed) of every numeric config key, by its path with array indices written `[]`:
+/// checked at load and at `ctl reload` before anything else, so no value can ask a stage for
+/// unbounded work (print pixels ∝ ppi², base cells ∝ 1/cell_mm², landmarks × vertices, sweeps).
+/// docs/config.md lists them ("Ranges"; test-enforced).
+pub const RANGES: &[(&str, f64, f64)] = &[
+    ("acquire.exposure_us", 1.0, 1e6),
+    ("acquire.period_us", 1.0, 1e6),
+    ("acquire.led_current_ma", 0.0, 5000.0),
+    ("acquire.settle_us", 0.0, 1e6),
+    ("acquire.switch_timeout_ms", 1.0, 60_000.0),
+    ("acquire.frame_timeout_ms", 1.0, 60_000.0),
+    ("acquire.retries", 0.0, 10.0),
+    ("projector.baud", 1200.0, 4e6),
+    ("projector.reply_timeout_ms", 1.0, 60_000.0),
+    ("projector.retries", 0.0, 10.0),
+    ("daemon.queue", 1.0, 64.0),
+    ("daemon.finger_holdoff_ms", 0.0, 600_000.0),
+    ("daemon.health_interval_ms", 0.0, 3_600_000.0),
+    ("cameras[].fps", 1.0, 1000.0),
+    ("cameras[].exposure_us", 1.0, 1e6),
+    ("cameras[].gain", 0.0, 1e6),
+    ("patterns.shift_sign", -1.0, 1.0),
+    ("patterns.levels[].periods", 1e-3, 1e4),
+    ("patterns.levels[].steps", 3.0, 64.0),
+    ("decode.min_modulation", 0.0, 1.0),
+    ("decode.min_snr", 0.0, 1000.0),
+    ("decode.noise_dn", 0.0, 255.0),
+    ("decode.order_sigma", 1.0, 20.0),
+    ("decode.order_slack_rad", 0.0, std::f64::consts::PI),
+    ("decode.min_fringe_contrast", 0.0, 1.0),
+    ("decode.grow_step_rad", 0.0, std::f64::consts::PI),
+    ("decode.edge_margin_px", 0.0, 10_000.0),
+    ("merge.overlap_tolerance_mm", 1e-3, 10.0),
+    ("merge.normal_span_px", 1.0, 100.0),
+    ("merge.stride", 1.0, 64.0),
+    ("checks.volume_radius_mm", 0.0, 10_000.0),
+    ("checks.volume_centre_mm[]", -10_000.0, 10_000.0),
+    ("checks.min_inside_fraction", 0.0, 1.0),
+    ("finger.min_points", 0.0, 20_000_000.0),
+    ("finger.max_extent_mm", 1.0, 1000.0),
+    ("finger.min_radius_mm", 0.0, 100.0),
+    ("finger.max_radius_mm", 0.1, 100.0),
+    ("finger.max_residual_ratio", 0.0, 1.0),
+    ("finger.min_coverage_deg", 0.0, 360.0),
+    ("unwrap.ppi", 100.0, 2000.0),
+    ("unwrap.print_length_radii", 0.0, 20.0),
+    ("unwrap.knn.k", 3.0, 64.0),
+    ("unwrap.base.cell_mm", 0.05, 2.0),
+    ("unwrap.base.smooth_mm", 0.05, 5.0),
+    ("unwrap.flatten.landmarks", 3.0, 200.0),
+    ("unwrap.flatten.smacof_sweeps", 0.0, 1000.0),
+    ("unwrap.flatten.rim_radii", 0.0, 3.0),
+    ("unwrap.springs.max_iterations", 1.0, 100_000.0),
+    ("unwrap.springs.tolerance", 1e-9, 1.0),
+    ("unwrap.springs.step", 1e-3, 1.0),
+    ("unwrap.springs.damping", 0.0, 1.0),
+    ("sim.seed", 0.0, 9.007_199_254_740_992e15),
+    ("sim.finger.half_width_mm", 3.0, 15.0),
+    ("sim.finger.half_thickness_mm", 3.0, 15.0),
+    ("sim.finger.tip_length_mm", 3.0, 20.0),
+    ("sim.finger.body_length_mm", 5.0, 80.0),
+    ("sim.finger.taper", 0.0, 0.5),
+    ("sim.finger.section_exponent", 2.0, 6.0),
+    ("sim.finger.pad_exponent", 2.0, 6.0),
+    ("sim.finger.tip_exponent", 2.0, 6.0),
+    ("sim.finger.tip_offset_mm[]", -7.5, 7.5),
+    ("sim.finger.bend_deg", -30.0, 30.0),
+    ("sim.finger.shape_jitter", 0.0, 1.0),
+    ("sim.finger.ridge_period_mm", 0.2, 1.0),
+    ("sim.finger.ridge_amplitude_mm", 0.0, 0.2),
+    ("sim.finger.crease_t_mm", 0.0, 100.0),
+    ("sim.finger.crease_depth_mm", 0.0, 0.5),
+    ("sim.finger.crease_width_mm", 0.3, 5.0),
+    ("sim.finger.minutiae", 0.0, 200.0),
+    ("sim.finger.roll_deg", -90.0, 90.0),
+    ("sim.finger.pitch_deg", -90.0, 90.0),
+    ("sim.finger.yaw_deg", -90.0, 90.0),
+    ("sim.finger.offset_mm[]", -500.0, 500.0),
+    ("sim.finger.pose_jitter_deg", 0.0, 30.0),
+    ("sim.finger.pose_jitter_mm", 0.0, 50.0),
+    ("sim.finger.albedo_min", 0.0, 1.0),
+    ("sim.finger.albedo_max", 0.0, 1.0),
+    ("sim.print.ppi", 100.0, 2000.0),
+    ("sim.print.s_half_mm", 0.5, 50.0),
+    ("sim.print.t_min_mm", 0.0, 150.0),
+    ("sim.print.t_max_mm", 0.0, 150.0),
+    ("sim.print.grid_points", 2.0, 200.0),
+    ("sim.render.peak_dn", 1.0, 65_535.0),
+    ("sim.render.ambient_dn", 0.0, 65_535.0),
+    ("sim.render.noise_dn", 0.0, 1000.0),
+    ("sim.render.blur_px", 0.0, 20.0),
+    ("sim.render.bit_depth", 8.0, 16.0),
+    ("sim.render.exposure_us", 1.0, 1e6),
+    ("sim.render.frame_period_us", 1.0, 1e6),
+    ("sim.projector.width", 16.0, 16_384.0),
+    ("sim.projector.height", 16.0, 16_384.0),
+    ("sim.projector.fx", 1.0, 1e6),
+    ("sim.projector.fy", 1.0, 1e6),
+    ("sim.projector.cx", -1e5, 1e5),
+    ("sim.projector.cy", -1e5, 1e5),
+    ("sim.projector.distortion.k1", -10.0, 10.0),
+    ("sim.projector.distortion.k2", -10.0, 10.0),
+    ("sim.projector.distortion.p1", -10.0, 10.0),
+    ("sim.projector.distortion.p2", -10.0, 10.0),
+    ("sim.projector.distortion.k3", -10.0, 10.0),
+    ("sim.projector.position_mm[]", -10_000.0, 10_000.0),
+    ("sim.projector.look_at_mm[]", -10_000.0, 10_000.0),
+    ("sim.projector.up[]", -1e3, 1e3),
+    ("sim.projector.gamma", 0.1, 10.0),
+    ("sim.projector.gamma_correction", 0.1, 10.0),
+    ("sim.projector.pattern_bits", 1.0, 16.0),
+    ("sim.projector.defocus_px", 0.0, 50.0),
+    ("sim.cameras[].width", 16.0, 16_384.0),
+    ("sim.cameras[].height", 16.0, 16_384.0),
+    ("sim.cameras[].fx", 1.0, 1e6),
+    ("sim.cameras[].fy", 1.0, 1e6),
+    ("sim.cameras[].cx", -1e5, 1e5),
+    ("sim.cameras[].cy", -1e5, 1e5),
+    ("sim.cameras[].distortion.k1", -10.0, 10.0),
+    ("sim.cameras[].distortion.k2", -10.0, 10.0),
+    ("sim.cameras[].distortion.p1", -10.0, 10.0),
+    ("sim.cameras[].distortion.p2", -10.0, 10.0),
+    ("sim.cameras[].distortion.k3", -10.0, 10.0),
+    ("sim.cameras[].position_mm[]", -10_000.0, 10_000.0),
+    ("sim.cameras[].look_at_mm[]", -10_000.0, 10_000.0),
+    ("sim.cameras[].up[]", -1e3, 1e3),
+    ("sim.devices.trigger_latency_us", 0.0, 1e6),
+    ("sim.devices.pattern_switch_us", 0.0, 1e6),
+];
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -374,6 +559,58 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("levels[0].periods"), "{e}");
+    }
+
+    /// Every numeric key of the built-in config and of config/scanner.toml has a range, and a
+    /// value just outside each range is refused naming the key.
+    #[test]
+    fn every_numeric_key_has_a_range_that_is_enforced() {
+        for (text, name) in [
+            (BUILTIN_SIM, "sim.toml"),
+            (include_str!("../config/scanner.toml"), "scanner.toml"),
+        ] {
+            let cfg = Config::parse(text, name).unwrap();
+            let v = toml::Value::try_from(&cfg.file).unwrap();
+            let mut leaves = Vec::new();
+            numeric_leaves(&v, String::new(), String::new(), &mut leaves);
+            let missing: Vec<_> = leaves
+                .iter()
+                .filter(|l| !RANGES.iter().any(|r| r.0 == l.1))
+                .map(|l| l.1.clone())
+                .collect();
+            assert!(missing.is_empty(), "{name}: no range for {missing:?}");
+        }
+        let e = Config::parse("[unwrap]\nppi = 1e9\n", "a.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("a.toml: unwrap.ppi: must be in [100, 2000]"),
+            "{e}"
+        );
+        let e = Config::parse("[unwrap.knn]\nk = 0\n", "b.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unwrap.knn.k"), "{e}");
+        let e = Config::parse("[[sim.cameras]]\nwidth = 1000000000\n", "c.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("sim.cameras[0].width"), "{e}");
+    }
+
+    /// docs/config.md's "Ranges" table is [`RANGES`], line for line.
+    #[test]
+    fn the_ranges_are_documented() {
+        let doc = include_str!("../docs/config.md");
+        let missing: Vec<String> = RANGES
+            .iter()
+            .map(|(k, lo, hi)| format!("| `{k}` | {lo} | {hi} |"))
+            .filter(|l| !doc.contains(l.as_str()))
+            .collect();
+        assert!(
+            missing.is_empty(),
+            "docs/config.md lacks:\n{}",
+            missing.join("\n")
+        );
     }
 
     /// Every key of the file format appears in docs/config.md (as `key`), so the page stays

@@ -15,6 +15,7 @@ pub mod config;
 pub mod daemon;
 pub mod hw;
 pub mod import;
+pub mod limits;
 pub mod notify;
 pub mod output;
 pub mod pipeline;

@@ -234,12 +234,29 @@ pub struct GrayPng {
 
 /// Decodes an 8- or 16-bit grayscale PNG; anything else is an error that says what it is.
 pub fn read_gray_png(bytes: &[u8]) -> Result<GrayPng, String> {
-    let dec = png::Decoder::new(io::Cursor::new(bytes));
+    read_gray_png_as(bytes, None)
+}
+
+/// [`read_gray_png`] of an image that must be `expect` = (width, height): a header that says
+/// otherwise, or a size over the limits (`crate::limits`), is refused before any pixel buffer is
+/// allocated or any pixel decoded.
+pub fn read_gray_png_as(bytes: &[u8], expect: Option<(u32, u32)>) -> Result<GrayPng, String> {
+    let mut dec = png::Decoder::new(io::Cursor::new(bytes));
+    // The decoder's own allocation cap, in case its header checks and ours ever disagree.
+    dec.set_limits(png::Limits {
+        bytes: (2 * crate::limits::MAX_IMAGE_PIXELS) as usize,
+    });
     let mut reader = dec
         .read_info()
         .map_err(|e| format!("not a readable PNG: {e}"))?;
     let info = reader.info();
     let (width, height) = (info.width, info.height);
+    if let Some((w, h)) = expect
+        && (w, h) != (width, height)
+    {
+        return Err(format!("{width}×{height} pixels, expected {w}×{h}"));
+    }
+    crate::limits::check_image_size(width as u64, height as u64)?;
     let pixels_per_metre = info
         .pixel_dims
         .filter(|d| d.unit == png::Unit::Meter)

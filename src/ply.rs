@@ -136,8 +136,14 @@ enum Format {
 
 /// Parses PLY bytes into a cloud; the error says what is wrong (the caller adds the file name).
 pub fn read_ply(bytes: &[u8]) -> Result<PointCloud, String> {
-    let end =
-        find(bytes, b"end_header").ok_or("no end_header: not a PLY file or a truncated header")?;
+    use crate::limits::{MAX_PLY_HEADER_BYTES, MAX_PLY_VERTICES};
+    let head = &bytes[..bytes.len().min(MAX_PLY_HEADER_BYTES)];
+    let end = find(head, b"end_header").ok_or_else(|| {
+        format!(
+            "no end_header in the first {MAX_PLY_HEADER_BYTES} bytes: not a PLY file or a \
+             truncated header"
+        )
+    })?;
     let mut body = end + b"end_header".len();
     // The header line ends with \n or \r\n.
     if bytes.get(body) == Some(&b'\r') {
@@ -219,6 +225,26 @@ pub fn read_ply(bytes: &[u8]) -> Result<PointCloud, String> {
         (Some(a), Some(b), Some(c)) => Some([a, b, c]),
         _ => None,
     };
+    // The count is checked against the limit and against the file's real size before anything
+    // is allocated for it: a binary vertex takes `stride` bytes, an ASCII one at least one
+    // character and one separator per property.
+    let data = &bytes[body..];
+    let stride: usize = props.iter().map(|(_, t)| t.size()).sum();
+    if n > MAX_PLY_VERTICES {
+        return Err(format!(
+            "{n} vertices, more than the limit of {MAX_PLY_VERTICES}"
+        ));
+    }
+    let need = match format {
+        Format::Binary { .. } => n * stride,
+        Format::Ascii => n * 2 * props.len(),
+    };
+    if data.len() < need {
+        return Err(format!(
+            "truncated: {n} vertices need at least {need} bytes, the file has {} after its header",
+            data.len()
+        ));
+    }
     let mut row = vec![0f64; props.len()];
     let mut cloud = PointCloud {
         points: Vec::with_capacity(n),
@@ -226,7 +252,6 @@ pub fn read_ply(bytes: &[u8]) -> Result<PointCloud, String> {
         colors: color_cols.map(|_| Vec::with_capacity(n)),
         origin: None,
     };
-    let data = &bytes[body..];
     let mut text = match format {
         Format::Ascii => Some(
             std::str::from_utf8(data)
@@ -235,16 +260,6 @@ pub fn read_ply(bytes: &[u8]) -> Result<PointCloud, String> {
         ),
         Format::Binary { .. } => None,
     };
-    let stride: usize = props.iter().map(|(_, t)| t.size()).sum();
-    if let Format::Binary { .. } = format
-        && data.len() < n * stride
-    {
-        return Err(format!(
-            "truncated: {n} vertices of {stride} bytes need {} bytes, the file has {}",
-            n * stride,
-            data.len()
-        ));
-    }
     for v in 0..n {
         match (&mut text, format) {
             (Some(lines), _) => {

@@ -216,7 +216,7 @@ fn replay_fails(set: &Path, tag: &str, edit: impl FnOnce(&Path), expect: &[&str]
     copy_tree(set, &copy);
     edit(&copy);
     let spool = t.path().join("spool");
-    let o = rollscan(&[
+    let (o, peak_kib) = rollscan_measured(&[
         "--config",
         &small(),
         "replay",
@@ -226,6 +226,10 @@ fn replay_fails(set: &Path, tag: &str, edit: impl FnOnce(&Path), expect: &[&str]
     ]);
     let err = stderr(&o);
     assert!(!o.status.success(), "{tag}: replay succeeded");
+    // A refused set is refused before its frames are decoded: far less memory than the set's
+    // 36 frames (a failure after decoding some frames stays well under it too, on this rig).
+    assert!(peak_kib < 100 * 1024, "{tag}: peak RSS {peak_kib} KiB");
+    assert_eq!(o.status.code(), Some(1), "{tag}: {:?}\n{err}", o.status);
     for e in expect {
         assert!(err.contains(e), "{tag}: expected {e:?} in:\n{err}");
     }
@@ -234,6 +238,41 @@ fn replay_fails(set: &Path, tag: &str, edit: impl FnOnce(&Path), expect: &[&str]
         "{tag}: left {:?}",
         entries(&spool)
     );
+}
+
+/// A PNG with a valid header claiming `w` × `h` 8-bit grey pixels and a few bytes of data.
+fn huge_png_header(w: u32, h: u32) -> Vec<u8> {
+    fn chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {
+        out.extend((data.len() as u32).to_be_bytes());
+        let start = out.len();
+        out.extend(kind);
+        out.extend(data);
+        // CRC-32 (ISO-HDLC) over type and data.
+        let mut crc = 0xffff_ffffu32;
+        for &b in &out[start..] {
+            crc ^= b as u32;
+            for _ in 0..8 {
+                crc = if crc & 1 != 0 {
+                    (crc >> 1) ^ 0xedb8_8320
+                } else {
+                    crc >> 1
+                };
+            }
+        }
+        out.extend((!crc).to_be_bytes());
+    }
+    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+    let mut ihdr = Vec::new();
+    ihdr.extend(w.to_be_bytes());
+    ihdr.extend(h.to_be_bytes());
+    ihdr.extend([8, 0, 0, 0, 0]);
+    chunk(&mut out, b"IHDR", &ihdr);
+    // A stored (uncompressed) zlib block of 16 zero bytes: a valid start of the image data.
+    let mut idat = vec![0x78, 0x01, 0x01, 16, 0, !16u8, 0xff];
+    idat.extend([0u8; 16]);
+    chunk(&mut out, b"IDAT", &idat);
+    chunk(&mut out, b"IEND", &[]);
+    out
 }
 
 fn edit_manifest(dir: &Path, f: impl FnOnce(String) -> String) {
@@ -295,6 +334,28 @@ fn bad_frame_sets_fail_clearly_and_write_nothing() {
             .unwrap()
         },
         &["cam-centre/000.png", "10×10", "320×256"],
+    );
+    // A 84-byte PNG whose header claims 100000 × 100000 pixels: refused from its header, before
+    // any pixel is decoded (it took 29 s and 9.5 GB before).
+    replay_fails(
+        &set,
+        "huge-header",
+        |d| {
+            std::fs::write(
+                d.join("cam-left/003.png"),
+                huge_png_header(100_000, 100_000),
+            )
+            .unwrap()
+        },
+        &["cam-left/003.png", "100000×100000", "320×256"],
+    );
+    // A manifest claiming 10⁹ phase steps: refused by its bound before anything is allocated
+    // (21.9 GB and the kernel's OOM killer before).
+    replay_fails(
+        &set,
+        "steps",
+        |d| edit_manifest(d, |t| t.replacen("steps = 4", "steps = 1000000000", 1)),
+        &[manifest, "steps", "[3, 64]"],
     );
     replay_fails(
         &set,
@@ -535,17 +596,70 @@ fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
             b"ply\nformat ascii 1.0\nelement vertex two\nend_header\n".to_vec(),
             "bad element count",
         ),
+        // A 1 m cube and coordinates ×1e30: clouds no finger's size, refused by the finger check
+        // in milliseconds (28.8 s and 5.4 GB, and "too small for its base grid", before).
+        (
+            "cube",
+            {
+                let pts = (0..5000u32)
+                    .map(|i| {
+                        let h =
+                            |k: u32| (i.wrapping_mul(2_654_435_761).rotate_left(k) % 1000) as f32;
+                        [h(0), h(11), h(22)]
+                    })
+                    .collect();
+                binary_ply(pts)
+            },
+            "",
+        ),
+        (
+            "scaled",
+            {
+                let pts = (0..5000)
+                    .map(|i| {
+                        let a = i as f32 * 0.01;
+                        [8e30 * a.cos(), i as f32 * 1e28, 8e30 * a.sin()]
+                    })
+                    .collect();
+                binary_ply(pts)
+            },
+            "",
+        ),
+        // Counts are checked against the limit and the file's size before any allocation (a
+        // claimed 4·10⁹ vertices aborted on a 48 GB allocation before, 2⁶⁴ − 1 panicked).
+        (
+            "huge-count",
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 4000000000\nproperty float x\n\
+              property float y\nproperty float z\nend_header\n"
+                .to_vec(),
+            "more than the limit",
+        ),
+        (
+            "max-count",
+            b"ply\nformat ascii 1.0\nelement vertex 18446744073709551615\nproperty float x\n\
+              property float y\nproperty float z\nend_header\n1 2 3\n"
+                .to_vec(),
+            "more than the limit",
+        ),
+        (
+            "count-vs-size",
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 10000000\nproperty float x\n\
+              property float y\nproperty float z\nend_header\n0123456789ab"
+                .to_vec(),
+            "truncated",
+        ),
     ];
     for (tag, bytes, expect) in cases {
         std::fs::write(&bad, bytes).unwrap();
-        let o = rollscan(&[
+        let (o, peak_kib) = rollscan_measured(&[
             "unwrap",
             bad.to_str().unwrap(),
             "--out",
             failed.to_str().unwrap(),
         ]);
         let e = stderr(&o);
-        if ["empty", "few", "plane", "line"].contains(&tag) {
+        assert!(peak_kib < 100 * 1024, "{tag}: peak RSS {peak_kib} KiB");
+        if ["empty", "few", "plane", "line", "cube", "scaled"].contains(&tag) {
             // Clouds that parse but are no finger are refused by the finger check before any
             // unwrap: exit status 3, the file named, a report saying why (issue 9).
             assert_eq!(o.status.code(), Some(3), "{tag}: {e}");

@@ -123,9 +123,8 @@ impl Pinhole {
     /// Checks what a decoder relies on: positive size, finite invertible intrinsics, and a proper
     /// rotation. Names the offending field.
     pub fn validate(&self) -> Result<(), CalibrationError> {
-        if self.width == 0 || self.height == 0 {
-            return Err(invalid("width/height", "must be positive"));
-        }
+        crate::limits::check_image_size(self.width as u64, self.height as u64)
+            .map_err(|why| invalid("width/height", why))?;
         for (name, v) in [("fx", self.fx), ("fy", self.fy)] {
             if !v.is_finite() || v.abs() < 1e-9 {
                 let why = format!("{v} makes the camera matrix non-invertible");

@@ -75,8 +75,12 @@ impl Pattern {
 impl PatternSchedule {
     /// Checks the schedule can be decoded; the message names the offending field.
     pub fn validate(&self) -> Result<(), String> {
-        if self.levels.is_empty() {
-            return Err("levels: at least one level is needed".into());
+        use crate::limits::{MAX_LEVELS, MAX_STEPS};
+        if self.levels.is_empty() || self.levels.len() > MAX_LEVELS {
+            return Err(format!(
+                "levels: 1 to {MAX_LEVELS} levels, not {}",
+                self.levels.len()
+            ));
         }
         if self.shift_sign != 1 && self.shift_sign != -1 {
             return Err(format!(
@@ -92,8 +96,11 @@ impl PatternSchedule {
             ));
         }
         for (i, l) in self.levels.iter().enumerate() {
-            if l.steps < 3 {
-                return Err(format!("levels[{i}].steps: at least 3, not {}", l.steps));
+            if !(3..=MAX_STEPS).contains(&l.steps) {
+                return Err(format!(
+                    "levels[{i}].steps: must be in [3, {MAX_STEPS}], not {}",
+                    l.steps
+                ));
             }
             if i > 0 && !(l.periods.is_finite() && l.periods > self.levels[i - 1].periods) {
                 return Err(format!(

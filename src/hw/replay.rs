@@ -380,10 +380,11 @@ fn inside(dir: &Path, rel: &str, field: &str) -> Result<PathBuf, FrameSetError> 
     Ok(full)
 }
 
-fn read_file(path: &Path) -> Result<Vec<u8>, FrameSetError> {
-    std::fs::read(path).map_err(|e| FrameSetError::File {
+/// Reads a file of at most `max` bytes (`crate::limits`).
+fn read_file(path: &Path, max: u64) -> Result<Vec<u8>, FrameSetError> {
+    crate::limits::read_bounded(path, max).map_err(|why| FrameSetError::File {
         path: path.to_path_buf(),
-        why: format!("cannot read: {e}"),
+        why,
     })
 }
 
@@ -395,10 +396,12 @@ pub fn read_frameset(dir: &Path) -> Result<LoadedFrameSet, FrameSetError> {
         field: f.to_string(),
         why,
     };
-    let text = String::from_utf8(read_file(&mpath)?).map_err(|_| FrameSetError::File {
-        path: mpath.clone(),
-        why: "not UTF-8 text".into(),
-    })?;
+    let text = String::from_utf8(read_file(&mpath, crate::limits::MAX_TEXT_FILE_BYTES)?).map_err(
+        |_| FrameSetError::File {
+            path: mpath.clone(),
+            why: "not UTF-8 text".into(),
+        },
+    )?;
     // Format and version first, so a newer manifest gets a clear message, not a schema error.
     let table: toml::Table = text
         .parse()
@@ -526,13 +529,18 @@ fn read_frame(
         path: path.clone(),
         why,
     };
-    let img = output::read_gray_png(&read_file(&path)?).map_err(&bad)?;
-    if (img.width, img.height) != (cam.width, cam.height) {
-        return Err(bad(format!(
-            "frame is {}×{}, camera {:?} is calibrated at {}×{}",
-            img.width, img.height, cam.id, cam.width, cam.height
-        )));
-    }
+    // The header's size is compared with the calibration before any pixel is decoded.
+    let bytes = read_file(&path, crate::limits::MAX_PNG_BYTES)?;
+    let img = output::read_gray_png_as(&bytes, Some((cam.width, cam.height))).map_err(|why| {
+        bad(if why.contains("expected") {
+            format!(
+                "frame is {why}, the size camera {:?} is calibrated at",
+                cam.id
+            )
+        } else {
+            why
+        })
+    })?;
     if img.bit_depth != bit_depth {
         return Err(bad(format!(
             "frame is {}-bit, the manifest says bit_depth = {bit_depth}",
@@ -559,7 +567,10 @@ fn read_array<T: NpyElement>(
     shape: &[usize],
 ) -> Result<Vec<T>, FrameSetError> {
     let path = inside(dir, rel, field)?;
-    read_npy(&read_file(&path)?, shape).map_err(|why| FrameSetError::File { path, why })
+    // The expected shape (a calibrated camera's, so within the limits) bounds the file: its
+    // data plus a header.
+    let max = shape.iter().product::<usize>() as u64 * T::SIZE as u64 + 64 * 1024;
+    read_npy(&read_file(&path, max)?, shape).map_err(|why| FrameSetError::File { path, why })
 }
 
 /// Reads the per-camera truth arrays of a simulated set (in calibration camera order).
@@ -612,12 +623,13 @@ pub fn read_unwrap_truth(
         return Ok(None);
     };
     let path = inside(&set.dir, &t.unwrap, "truth.unwrap")?;
-    let truth = serde_json::from_slice(&read_file(&path)?).map_err(|e| FrameSetError::File {
-        path: path.clone(),
-        why: format!("not valid unwrap truth: {e}"),
-    })?;
+    let truth = serde_json::from_slice(&read_file(&path, crate::limits::MAX_TEXT_FILE_BYTES)?)
+        .map_err(|e| FrameSetError::File {
+            path: path.clone(),
+            why: format!("not valid unwrap truth: {e}"),
+        })?;
     let ppath = inside(&set.dir, &t.print, "truth.print")?;
-    let print = output::read_gray_png(&read_file(&ppath)?)
+    let print = output::read_gray_png(&read_file(&ppath, crate::limits::MAX_PNG_BYTES)?)
         .map_err(|why| FrameSetError::File { path: ppath, why })?;
     Ok(Some((truth, print)))
 }

@@ -32,8 +32,10 @@ struct CalibrationFile {
 
 /// Reads and validates a calibration file, naming the file and device at fault.
 pub fn read_calibration(path: &Path) -> Result<RigCalibration> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("calibration {}: cannot read", path.display()))?;
+    let bytes = crate::limits::read_bounded(path, crate::limits::MAX_TEXT_FILE_BYTES)
+        .map_err(|e| anyhow::anyhow!("calibration {}: {e}", path.display()))?;
+    let text = String::from_utf8(bytes)
+        .map_err(|_| anyhow::anyhow!("calibration {}: not UTF-8 text", path.display()))?;
     let f: CalibrationFile = toml::from_str(&text).map_err(|e| {
         anyhow::anyhow!(
             "calibration {}: {}",

@@ -67,6 +67,42 @@ pub fn rollscan(args: &[&str]) -> Output {
         .expect("run rollscan")
 }
 
+/// Runs the binary and measures it: its output, and its own peak resident set in KiB (from
+/// `wait4`'s resource usage of that one child, so other tests' children do not count).
+// Waited for by wait4 (which reports its resource usage), not by `Child::wait`.
+#[allow(dead_code, clippy::zombie_processes)]
+pub fn rollscan_measured(args: &[&str]) -> (Output, u64) {
+    use std::io::Read;
+    use std::os::unix::process::ExitStatusExt;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rollscan"))
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run rollscan");
+    let (mut out, mut err) = (Vec::new(), Vec::new());
+    let mut so = child.stdout.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        let mut v = Vec::new();
+        so.read_to_end(&mut v).ok();
+        v
+    });
+    child.stderr.take().unwrap().read_to_end(&mut err).ok();
+    out.extend(reader.join().unwrap());
+    let mut status = 0;
+    // SAFETY: `rusage` is plain data that wait4 fills; the pid is our own unwaited child.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    let pid = child.id() as libc::pid_t;
+    let r = unsafe { libc::wait4(pid, &mut status, 0, &mut ru) };
+    assert_eq!(r, pid, "wait4");
+    let output = Output {
+        status: std::process::ExitStatus::from_raw(status),
+        stdout: out,
+        stderr: err,
+    };
+    (output, ru.ru_maxrss as u64)
+}
+
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
