@@ -204,8 +204,20 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
     let cfg = Arc::new(cfg);
     let socket = socket.unwrap_or_else(|| cfg.file.daemon.socket.clone());
     let spool = &cfg.file.output.spool_dir;
-    std::fs::create_dir_all(spool)
+    crate::output::create_private_dir(spool)
         .with_context(|| format!("output.spool_dir {}: cannot create", spool.display()))?;
+    // What a killed daemon was staging (partial biometric data) goes at start.
+    match crate::output::remove_stale_staging(spool) {
+        Ok(0) => {}
+        Ok(n) => tracing::warn!(
+            "output.spool_dir {}: removed {n} staging folder(s) a killed rollscan left",
+            spool.display()
+        ),
+        Err(e) => bail!(
+            "output.spool_dir {}: cannot clean stale staging: {e}",
+            spool.display()
+        ),
+    }
     let notifier = Notifier::from_env();
     let (processor, sim_rig) = match cfg.file.rig {
         RigKind::Sim => {
@@ -328,7 +340,7 @@ fn bind_socket(path: &Path) -> Result<UnixListener> {
         && !dir.as_os_str().is_empty()
         && !dir.exists()
     {
-        std::fs::create_dir_all(dir).with_context(|| {
+        crate::output::create_private_dir(dir).with_context(|| {
             format!("daemon.socket {}: cannot create its folder", path.display())
         })?;
     }
@@ -602,18 +614,44 @@ fn process_loop(
     }
 }
 
+/// Most control connections served at once (each one thread); more are answered "busy" and
+/// closed by the accepting thread.
+pub const MAX_CTL_CLIENTS: usize = 16;
+/// Longest command line, bytes; a longer one is answered with an error (not echoed) and its
+/// connection closed after at most this much was read.
+pub const MAX_CTL_LINE: usize = 4096;
+/// How long a connection may take to send its line.
+const CTL_LINE_TIMEOUT: Duration = Duration::from_secs(2);
+
 fn control_loop(listener: UnixListener, sh: &Arc<Shared>, tx: &Sender<ScanRequest>) {
+    let active = Arc::new(std::sync::atomic::AtomicUsize::new(0));
     while !sh.shutdown.load(Ordering::SeqCst) {
         match listener.accept() {
-            Ok((stream, _)) => {
-                let (sh, tx) = (sh.clone(), tx.clone());
-                let _ = std::thread::Builder::new()
+            Ok((mut stream, _)) => {
+                if active.load(Ordering::SeqCst) >= MAX_CTL_CLIENTS {
+                    // Answered without a thread; a client that does not read is not waited for.
+                    let _ = stream.set_nonblocking(true);
+                    let _ = reply_json(
+                        &mut stream,
+                        &err_json(format!(
+                            "busy: {MAX_CTL_CLIENTS} control connections are open, try again"
+                        )),
+                    );
+                    continue;
+                }
+                active.fetch_add(1, Ordering::SeqCst);
+                let (sh, tx, act) = (sh.clone(), tx.clone(), active.clone());
+                let spawned = std::thread::Builder::new()
                     .name("control-conn".into())
                     .spawn(move || {
                         if let Err(e) = serve(stream, &sh, &tx) {
                             tracing::debug!("control connection: {e}");
                         }
+                        act.fetch_sub(1, Ordering::SeqCst);
                     });
+                if spawned.is_err() {
+                    active.fetch_sub(1, Ordering::SeqCst);
+                }
             }
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
                 std::thread::sleep(Duration::from_millis(20));
@@ -639,9 +677,31 @@ fn err_json(e: impl std::fmt::Display) -> serde_json::Value {
 /// One control connection: one command line in, one JSON line out.
 fn serve(mut stream: UnixStream, sh: &Shared, tx: &Sender<ScanRequest>) -> std::io::Result<()> {
     stream.set_nonblocking(false)?;
-    stream.set_read_timeout(Some(Duration::from_secs(5)))?;
-    let mut line = String::new();
-    BufReader::new(&stream).read_line(&mut line)?;
+    stream.set_read_timeout(Some(CTL_LINE_TIMEOUT))?;
+    stream.set_write_timeout(Some(CTL_LINE_TIMEOUT))?;
+    let mut raw = Vec::new();
+    let read = BufReader::new(std::io::Read::take(&stream, MAX_CTL_LINE as u64 + 1))
+        .read_until(b'\n', &mut raw);
+    if let Err(e) = read {
+        let why = if matches!(
+            e.kind(),
+            std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+        ) {
+            format!("no command line within {} s", CTL_LINE_TIMEOUT.as_secs())
+        } else {
+            format!("cannot read the command: {e}")
+        };
+        return reply_json(&mut stream, &err_json(why));
+    }
+    if raw.len() > MAX_CTL_LINE {
+        return reply_json(
+            &mut stream,
+            &err_json(format!("command line longer than {MAX_CTL_LINE} bytes")),
+        );
+    }
+    let Ok(line) = String::from_utf8(raw) else {
+        return reply_json(&mut stream, &err_json("the command line is not UTF-8 text"));
+    };
     let words: Vec<&str> = line.split_whitespace().collect();
     let v = match words.as_slice() {
         ["status"] => {
@@ -680,9 +740,16 @@ fn serve(mut stream: UnixStream, sh: &Shared, tx: &Sender<ScanRequest>) -> std::
             Ok(_) => serde_json::json!({ "ok": true }),
             Err(e) => err_json(e),
         },
+        // The input is not echoed: it is the client's, of any content.
         _ => err_json(format!(
-            "unknown command {:?} (status, scan, trigger, reload, inject FAULT…, clear)",
-            line.trim()
+            "unknown command{} (status, scan, trigger, reload, inject FAULT…, clear)",
+            match words.first() {
+                Some(w)
+                    if w.len() <= 32
+                        && w.chars().all(|c| c.is_ascii_alphanumeric() || c == '-') =>
+                    format!(" {w:?}"),
+                _ => String::new(),
+            }
         )),
     };
     reply_json(&mut stream, &v)

@@ -46,6 +46,86 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
     result
 }
 
+/// Creates `dir` and its missing parents with mode 0750 (never wider, whatever the umask).
+pub fn create_private_dir(dir: &Path) -> io::Result<()> {
+    fs::DirBuilder::new()
+        .recursive(true)
+        .mode(DIR_MODE)
+        .create(dir)
+}
+
+/// Removes what a killed rollscan left in `dir`: hidden staging folders
+/// (`.NAME.partial-PID`) and temporary files (`.NAME.tmp-PID`) whose process is gone (or is
+/// not rollscan: its pid was reused). A crash must not leave partial biometric data behind.
+/// Returns how many it removed.
+pub fn remove_stale_staging(dir: &Path) -> io::Result<usize> {
+    let mut removed = 0;
+    let rd = match fs::read_dir(dir) {
+        Ok(rd) => rd,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(e),
+    };
+    for entry in rd {
+        let entry = entry?;
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        let Some(pid) = stale_pid(name) else { continue };
+        if pid == std::process::id() || process_is_rollscan(pid) {
+            continue;
+        }
+        let path = entry.path();
+        let r = if entry.file_type()?.is_dir() {
+            fs::remove_dir_all(&path)
+        } else {
+            fs::remove_file(&path)
+        };
+        match r {
+            Ok(()) => removed += 1,
+            Err(e) if e.kind() == io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(removed)
+}
+
+/// The pid in a staging or temporary name `.NAME.partial-PID` / `.NAME.tmp-PID`.
+fn stale_pid(name: &str) -> Option<u32> {
+    if !name.starts_with('.') {
+        return None;
+    }
+    let (_, pid) = name
+        .rsplit_once(".partial-")
+        .or_else(|| name.rsplit_once(".tmp-"))?;
+    pid.parse().ok()
+}
+
+fn process_is_rollscan(pid: u32) -> bool {
+    fs::read_to_string(format!("/proc/{pid}/comm")).is_ok_and(|c| c.trim_end() == "rollscan")
+}
+
+/// Removes stale staging in `dir` once per process (the first time a folder is staged there).
+fn clean_once(dir: &Path) {
+    use std::collections::HashSet;
+    use std::sync::{Mutex, OnceLock};
+    static CLEANED: OnceLock<Mutex<HashSet<PathBuf>>> = OnceLock::new();
+    let key = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+    let first = CLEANED
+        .get_or_init(Default::default)
+        .lock()
+        .map(|mut s| s.insert(key))
+        .unwrap_or(false);
+    if first {
+        match remove_stale_staging(dir) {
+            Ok(0) => {}
+            Ok(n) => tracing::warn!(
+                "{}: removed {n} staging folder(s) or temporary file(s) a killed rollscan left",
+                dir.display()
+            ),
+            Err(e) => tracing::warn!("{}: cannot clean stale staging: {e}", dir.display()),
+        }
+    }
+}
+
 /// A folder filled under a hidden name and renamed to its final name by [`StagingDir::commit`];
 /// dropped uncommitted, it is removed with everything in it.
 pub struct StagingDir {
@@ -61,10 +141,8 @@ impl StagingDir {
             .parent()
             .filter(|p| !p.as_os_str().is_empty())
             .unwrap_or(Path::new("."));
-        fs::DirBuilder::new()
-            .recursive(true)
-            .mode(DIR_MODE)
-            .create(parent)?;
+        create_private_dir(parent)?;
+        clean_once(parent);
         if target.exists() {
             return Err(io::Error::new(
                 io::ErrorKind::AlreadyExists,

@@ -594,6 +594,18 @@ fn reload_refuses_a_bad_config_and_keeps_running() {
         ("[unwrap]\nmethd = \"hull\"\n", "methd"),
         ("[acquire]\nexposure_us = 20000\n", "acquire.exposure_us"),
         ("[sim]\nseed = 7\n", "sim changed"),
+        // Values that parse but would ask a stage for unbounded work (each aborted or wedged
+        // the running daemon on its next scan before): refused by their ranges, key named.
+        (
+            "[unwrap]\nppi = 1e9\n",
+            "unwrap.ppi: must be in [100, 2000]",
+        ),
+        ("[unwrap.knn]\nk = 0\n", "unwrap.knn.k"),
+        ("[unwrap.base]\ncell_mm = 1e-6\n", "unwrap.base.cell_mm"),
+        (
+            "[unwrap.flatten]\nsmacof_sweeps = 1000000000\n",
+            "unwrap.flatten.smacof_sweeps",
+        ),
     ] {
         std::fs::write(&d.cfg, format!("{edit}{good}")).unwrap();
         let (ok, v) = d.ctl(&["reload"]);
@@ -617,6 +629,135 @@ fn reload_refuses_a_bad_config_and_keeps_running() {
     .unwrap();
     assert_eq!(r["unwrap"]["method"], "hull");
     assert_eq!(d.terminate().0, Some(0));
+}
+
+/// The control socket is bounded: a 100 MiB line is answered with an error after at most
+/// 4 KiB was read (not echoed; the daemon's memory does not grow), a non-UTF-8 line gets a
+/// reply, 1000 connections opened at once cost at most 16 threads and each gets a reply (served,
+/// or "busy"), and afterwards other clients are served and a scan still matches the truth.
+#[test]
+fn the_control_socket_is_bounded() {
+    use std::io::{BufRead, Read, Write};
+    use std::os::unix::net::UnixStream;
+    let mut d = Daemon::start("socket-limits", "", "");
+    let pid = d.child.id();
+    let threads = || -> usize {
+        let st = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+        st.lines()
+            .find_map(|l| l.strip_prefix("Threads:"))
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap()
+    };
+    let reply_of = |s: &UnixStream| -> Value {
+        let mut line = String::new();
+        std::io::BufReader::new(s).read_line(&mut line).unwrap();
+        serde_json::from_str(&line).unwrap_or_else(|_| panic!("not JSON: {line:?}"))
+    };
+    let rss0 = d.status()["rss_kib"].as_u64().unwrap();
+    // 100 MiB without a newline, written while the daemon may already have answered.
+    let s = UnixStream::connect(&d.socket).unwrap();
+    let mut w = s.try_clone().unwrap();
+    let writer = std::thread::spawn(move || {
+        let chunk = vec![b'x'; 1 << 20];
+        for _ in 0..100 {
+            if w.write_all(&chunk).is_err() {
+                break; // the daemon closed the connection: expected
+            }
+        }
+    });
+    let v = reply_of(&s);
+    drop(s);
+    writer.join().unwrap();
+    let e = v["error"].as_str().unwrap();
+    assert!(
+        e.contains("longer than 4096 bytes") && !e.contains("xxx"),
+        "{v}"
+    );
+    let rss1 = d.status()["rss_kib"].as_u64().unwrap();
+    assert!(rss1 < rss0 + 20 * 1024, "RSS {rss0} → {rss1} KiB");
+    // Not UTF-8.
+    let mut s = UnixStream::connect(&d.socket).unwrap();
+    s.write_all(b"sta\xfftus\n").unwrap();
+    let v = reply_of(&s);
+    assert!(v["error"].as_str().unwrap().contains("not UTF-8"), "{v}");
+    // 1000 idle connections at once.
+    let base = threads();
+    let conns: Vec<UnixStream> = (0..1000)
+        .map(|_| UnixStream::connect(&d.socket).unwrap())
+        .collect();
+    std::thread::sleep(Duration::from_millis(500));
+    let peak = threads();
+    assert!(peak <= base + 16, "threads {base} → {peak}");
+    let (mut busy, mut timed_out) = (0, 0);
+    for mut c in conns {
+        c.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+        let mut buf = String::new();
+        c.read_to_string(&mut buf).unwrap();
+        let v: Value = serde_json::from_str(buf.trim()).unwrap_or_else(|_| panic!("{buf:?}"));
+        let e = v["error"].as_str().unwrap_or_default();
+        if e.contains("busy") {
+            busy += 1;
+        } else if e.contains("no command line") {
+            timed_out += 1;
+        }
+    }
+    eprintln!("threads {base} → {peak}; {busy} busy, {timed_out} timed out");
+    assert_eq!(busy + timed_out, 1000, "a reply each");
+    assert!(d.ctl(&["status"]).0);
+    let v = d.scan_ok();
+    check_against_truth(Path::new(v["folder"].as_str().unwrap()));
+    assert_eq!(d.terminate().0, Some(0));
+}
+
+/// A staging folder left by a daemon killed with SIGKILL mid-write (a partial cloud.ply:
+/// biometric data) is gone once the daemon starts again; committed scans stay.
+#[test]
+fn a_staged_folder_left_by_kill_9_is_removed_at_the_next_start() {
+    let mut d = Daemon::start("stale-staging", "", "");
+    let v = d.scan_ok();
+    let kept = std::path::PathBuf::from(v["folder"].as_str().unwrap());
+    // What `kill -9` during StagingDir's life leaves: a hidden folder named for a dead pid.
+    let dead = {
+        let mut c = Command::new("true").spawn().unwrap();
+        let pid = c.id();
+        c.wait().unwrap();
+        pid
+    };
+    let stale = d.spool.join(format!(".scan-x.partial-{dead}"));
+    std::fs::create_dir_all(&stale).unwrap();
+    std::fs::write(stale.join("cloud.ply"), b"ply\nformat ascii 1.0\n").unwrap();
+    let tmp = d.spool.join(format!(".report.json.tmp-{dead}"));
+    std::fs::write(&tmp, b"{").unwrap();
+    let (cfg, dir) = (d.cfg.clone(), d.dir.path().to_path_buf());
+    d.child.kill().unwrap(); // SIGKILL
+    d.child.wait().unwrap();
+    assert!(stale.exists());
+    let log = dir.join("daemon2.log");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rollscan"))
+        .args(["--config", cfg.to_str().unwrap(), "daemon"])
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while stale.exists() || tmp.exists() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "still there:\n{}",
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(
+        kept.join("print.png").exists(),
+        "a committed scan was removed"
+    );
+    let _ = child.kill();
+    let _ = child.wait();
+    let l = std::fs::read_to_string(&log).unwrap();
+    assert!(l.contains("removed 2 staging"), "{l}");
 }
 
 /// While idle the daemon asks the projector for its status: a projector that falls silent shows
