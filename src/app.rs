@@ -146,6 +146,7 @@ pub fn unwrap_and_render(
     p: &UnwrapParams,
     stages: &mut Vec<StageTime>,
 ) -> Result<UnwrapOut> {
+    crate::progress::enter("unwrap");
     let t0 = Instant::now();
     let mut unwrapped = unwrap_cloud(points, p).context("unwrapping the cloud")?;
     let t1 = Instant::now();
@@ -159,6 +160,7 @@ pub fn unwrap_and_render(
             });
         }
     }
+    crate::progress::enter("render");
     let t1r = Instant::now();
     let print = render_print(points, &unwrapped, p.ppi).context("rendering the print")?;
     stages.push(StageTime {
@@ -679,15 +681,19 @@ impl SimScanner {
     ) -> Result<(ScanResult, PrintStage, Report)> {
         // The decode metrics need only the decode: measure them while the cloud is unwrapped.
         let mut stages = std::mem::take(&mut result.stages);
+        // The unwrap may run on a pool thread: it reports its stages to this scan's slot.
+        let slot = crate::progress::current();
         let (out, (decode, decode_ms)) = rayon::join(
             || {
-                print_stage(
-                    &result.cloud.points,
-                    cfg,
-                    &cfg.file.unwrap,
-                    cfg.file.output.print,
-                    &mut stages,
-                )
+                crate::progress::within(slot, || {
+                    print_stage(
+                        &result.cloud.points,
+                        cfg,
+                        &cfg.file.unwrap,
+                        cfg.file.output.print,
+                        &mut stages,
+                    )
+                })
             },
             || {
                 let t0 = Instant::now();
@@ -699,6 +705,7 @@ impl SimScanner {
         tracing::debug!("decode metrics against truth: {decode_ms:.0} ms (beside the unwrap)");
         let ps = out?;
         let mut unwrap = ps.report();
+        crate::progress::enter("truth metrics");
         let t0 = Instant::now();
         if let (Some(out), Some(u)) = (&ps.out, unwrap.as_mut()) {
             self.measure_unwrap(&result.cloud, out, u);
@@ -1008,6 +1015,7 @@ pub fn process_capture(
         Processor::Sim(s) => &s.prepared,
         Processor::Hardware(p) => p,
     };
+    crate::progress::enter("decode");
     let mut result =
         pipeline::process(fs, prepared, &cfg.process_params()).context("decoding failed")?;
     result.stages.insert(0, capture);
@@ -1046,6 +1054,11 @@ pub fn process_capture(
         }
     };
     log_decode(&report);
+    if !crate::progress::begin_commit() {
+        anyhow::bail!(
+            "the processing budget ran out before the scan folder was written; nothing written"
+        );
+    }
     let t0 = Instant::now();
     let dir = write_scan(
         spool,

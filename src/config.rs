@@ -94,6 +94,10 @@ pub struct DaemonParams {
     pub record_frames: bool,
     /// Ask the projector for its status this often while idle, ms (0: never).
     pub health_interval_ms: u64,
+    /// A scan's processing (decode to folder written) must end within this, ms: past it the
+    /// scan fails naming the stage it was in, the daemon goes on, and the systemd watchdog is
+    /// not pinged while that processing still runs.
+    pub processing_budget_ms: u64,
 }
 
 impl Default for DaemonParams {
@@ -105,6 +109,7 @@ impl Default for DaemonParams {
             finger_holdoff_ms: 2000,
             record_frames: false,
             health_interval_ms: 5000,
+            processing_budget_ms: 30_000,
         }
     }
 }
@@ -416,6 +421,7 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("daemon.queue", 1.0, 64.0),
     ("daemon.finger_holdoff_ms", 0.0, 600_000.0),
     ("daemon.health_interval_ms", 0.0, 3_600_000.0),
+    ("daemon.processing_budget_ms", 100.0, 3_600_000.0),
     ("cameras[].fps", 1.0, 1000.0),
     ("cameras[].exposure_us", 1.0, 1e6),
     ("cameras[].gain", 0.0, 1e6),

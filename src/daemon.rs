@@ -112,6 +112,8 @@ struct Shared {
     next_number: AtomicU64,
     /// The capture thread's last sign of life, ms since `started` (for the watchdog).
     heartbeat_ms: AtomicU64,
+    /// Scans whose processing outlived its budget and still runs (the watchdog waits for 0).
+    overdue: AtomicU64,
     /// The simulated devices, for fault injection.
     sim: Mutex<Option<(Arc<SimShared>, Arc<SimRig>)>>,
     notifier: Notifier,
@@ -252,6 +254,7 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
         started: Instant::now(),
         next_number: AtomicU64::new(1),
         heartbeat_ms: AtomicU64::new(0),
+        overdue: AtomicU64::new(0),
         sim: Mutex::new(rig.sim.as_ref().map(|s| (s.shared(), s.rig.clone()))),
         notifier,
         queue: cfg.file.daemon.queue,
@@ -280,7 +283,7 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
         let sh = shared.clone();
         std::thread::Builder::new()
             .name("processing".into())
-            .spawn(move || process_loop(&processor, &sh, proc_rx))?
+            .spawn(move || process_loop(processor, &sh, proc_rx))?
     };
     let control = {
         let sh = shared.clone();
@@ -308,10 +311,11 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
         if let Some(w) = watchdog
             && last_ping.elapsed() >= w / 2
         {
-            // Ping only while the capture thread is alive (not stuck in a device call).
+            // Ping only while the capture thread is alive (not stuck in a device call) and no
+            // scan's processing has outlived its budget (a wedged stage gets us restarted).
             let age = (shared.started.elapsed().as_millis() as u64)
                 .saturating_sub(shared.heartbeat_ms.load(Ordering::Relaxed));
-            if Duration::from_millis(age) < w {
+            if Duration::from_millis(age) < w && shared.overdue.load(Ordering::SeqCst) == 0 {
                 shared.notifier.notify("WATCHDOG=1");
                 last_ping = Instant::now();
             }
@@ -564,21 +568,79 @@ fn capture_one(
     }
 }
 
+/// Processes captures one at a time, each on its own worker thread watched against
+/// `daemon.processing_budget_ms`: a worker past it fails its scan naming the stage it is in, is
+/// cancelled (it writes nothing when it gets to the folder) and left to end on its own, and the
+/// loop goes on with the next capture.
 fn process_loop(
-    processor: &Processor,
-    sh: &Shared,
+    processor: Processor,
+    sh: &Arc<Shared>,
     rx: Receiver<(ScanRequest, Capture, Arc<Config>)>,
 ) {
+    let processor = Arc::new(processor);
     for (req, cap, cfg) in rx {
         sh.set(|s| s.processing = true);
-        let r = process_capture(
-            &cfg,
-            processor,
-            &cap.frames,
-            cap.wall_ms,
-            &cfg.file.output.spool_dir,
-            cfg.file.daemon.record_frames,
-        );
+        let budget = Duration::from_millis(cfg.file.daemon.processing_budget_ms);
+        let slot = crate::progress::StageSlot::default();
+        let (rtx, rrx) = bounded(1);
+        let frames = Arc::new(cap.frames);
+        let worker = {
+            let (processor, cfg, slot, frames, sh) = (
+                processor.clone(),
+                cfg.clone(),
+                slot.clone(),
+                frames.clone(),
+                sh.clone(),
+            );
+            let wall_ms = cap.wall_ms;
+            std::thread::Builder::new()
+                .name(format!("scan-{}", req.number))
+                .spawn(move || {
+                    crate::progress::track(slot.clone());
+                    let r = process_capture(
+                        &cfg,
+                        &processor,
+                        &frames,
+                        wall_ms,
+                        &cfg.file.output.spool_dir,
+                        cfg.file.daemon.record_frames,
+                    );
+                    if crate::progress::lock(&slot).cancelled {
+                        sh.overdue.fetch_sub(1, Ordering::SeqCst);
+                        tracing::warn!(
+                            "an overdue scan's processing ended ({})",
+                            match &r {
+                                Ok(_) => "it had committed".to_string(),
+                                Err(e) => format!("{e:#}"),
+                            }
+                        );
+                    }
+                    let _ = rtx.send(r);
+                })
+        };
+        let r = match worker {
+            Err(e) => Err(anyhow::anyhow!("cannot start the processing thread: {e}")),
+            Ok(_) => match rrx.recv_timeout(budget) {
+                Ok(r) => r,
+                Err(_) => {
+                    let mut st = crate::progress::lock(&slot);
+                    if st.committing {
+                        // Writing the folder already: wait for it (bounded by the disk).
+                        drop(st);
+                        rrx.recv()
+                            .unwrap_or_else(|_| Err(anyhow::anyhow!("the processing thread died")))
+                    } else {
+                        st.cancelled = true;
+                        sh.overdue.fetch_add(1, Ordering::SeqCst);
+                        Err(anyhow::anyhow!(
+                            "processing exceeded daemon.processing_budget_ms = {} ms in stage {}",
+                            budget.as_millis(),
+                            if st.name.is_empty() { "start" } else { st.name }
+                        ))
+                    }
+                }
+            },
+        };
         sh.set(|s| s.processing = false);
         match r {
             Ok(folder) => {
@@ -809,7 +871,17 @@ fn inject(sh: &Shared, words: &[&str]) -> Result<String, String> {
     };
     let mut f = dev.faults();
     match words {
-        ["clear"] => *f = Faults::default(),
+        ["clear"] => {
+            *f = Faults::default();
+            crate::progress::set_stall(None);
+        }
+        ["stall", stage, ms] => {
+            let stage = ["decode", "unwrap", "render", "truth metrics", "write"]
+                .into_iter()
+                .find(|s| s == stage)
+                .ok_or_else(|| format!("no processing stage {stage:?}"))?;
+            crate::progress::set_stall(Some((stage.into(), Duration::from_millis(num(Some(ms))?))))
+        }
         ["garbage", n] => f.garbage_before_replies += num(Some(n))? as u32,
         ["drop-reply", n] => f.drop_replies += num(Some(n))? as u32,
         ["silent"] => f.silent = true,

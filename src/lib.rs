@@ -20,4 +20,5 @@ pub mod notify;
 pub mod output;
 pub mod pipeline;
 pub mod ply;
+pub mod progress;
 pub mod types;

@@ -711,6 +711,42 @@ fn the_control_socket_is_bounded() {
     assert_eq!(d.terminate().0, Some(0));
 }
 
+/// A stage that runs past `daemon.processing_budget_ms` fails that scan naming the stage, writes
+/// nothing, and the daemon goes on (the next scan matches the truth); SIGTERM while a stage is
+/// stalled for two minutes exits 0 well before the stall ends.
+#[test]
+fn a_stage_past_its_budget_fails_the_scan_and_sigterm_is_not_held_up() {
+    let mut d = Daemon::start("budget", "processing_budget_ms = 1500", "");
+    d.inject(&["stall", "unwrap", "120000"]);
+    let v = d.scan();
+    let e = v["error"].as_str().unwrap_or_default();
+    assert!(
+        v["ok"] == false && e.contains("processing_budget_ms = 1500 ms in stage unwrap"),
+        "{v}"
+    );
+    assert!(d.running());
+    assert!(
+        whole_scan_folders(&d.spool).is_empty(),
+        "a folder for a failed scan"
+    );
+    d.inject(&["clear"]);
+    let v = d.scan_ok();
+    check_against_truth(Path::new(v["folder"].as_str().unwrap()));
+    // The overdue scan's worker is still asleep: it must never write a folder.
+    assert_eq!(whole_scan_folders(&d.spool).len(), 1);
+    d.inject(&["stall", "render", "120000"]);
+    let (ok, _) = d.ctl(&["trigger"]);
+    assert!(ok);
+    wait_for("processing", &d, |s| s["processing"] == true);
+    let t0 = Instant::now();
+    let (code, log) = d.terminate();
+    let took = t0.elapsed();
+    assert_eq!(code, Some(0), "{log}");
+    // Bounded by the budget (1.5 s) plus the capture in flight, not by the 120 s stall.
+    assert!(took < Duration::from_secs(30), "SIGTERM took {took:?}");
+    assert!(log.contains("in stage render"), "{log}");
+}
+
 /// A staging folder left by a daemon killed with SIGKILL mid-write (a partial cloud.ply:
 /// biometric data) is gone once the daemon starts again; committed scans stay.
 #[test]
