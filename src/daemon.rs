@@ -622,7 +622,11 @@ fn process_loop(
             Err(e) => Err(anyhow::anyhow!("cannot start the processing thread: {e}")),
             Ok(_) => match rrx.recv_timeout(budget) {
                 Ok(r) => r,
-                Err(_) => {
+                Err(crossbeam_channel::RecvTimeoutError::Disconnected) => Err(anyhow::anyhow!(
+                    "the processing thread panicked (in stage {})",
+                    crate::progress::lock(&slot).name
+                )),
+                Err(crossbeam_channel::RecvTimeoutError::Timeout) => {
                     let mut st = crate::progress::lock(&slot);
                     if st.committing {
                         // Writing the folder already: wait for it (bounded by the disk).
