@@ -605,7 +605,14 @@ fn process_loop(
                         &cfg.file.output.spool_dir,
                         cfg.file.daemon.record_frames,
                     );
-                    if crate::progress::lock(&slot).cancelled {
+                    // Done and cancelled are decided under the slot's lock: either the daemon
+                    // cancelled first (and counted it overdue) or it sees `done` and waits.
+                    let cancelled = {
+                        let mut st = crate::progress::lock(&slot);
+                        st.done = true;
+                        st.cancelled
+                    };
+                    if cancelled {
                         sh.overdue.fetch_sub(1, Ordering::SeqCst);
                         tracing::warn!(
                             "an overdue scan's processing ended ({})",
@@ -628,8 +635,9 @@ fn process_loop(
                 )),
                 Err(crossbeam_channel::RecvTimeoutError::Timeout) => {
                     let mut st = crate::progress::lock(&slot);
-                    if st.committing {
-                        // Writing the folder already: wait for it (bounded by the disk).
+                    if st.committing || st.done {
+                        // Writing the folder already, or finished just now: wait for it (bounded
+                        // by the disk).
                         drop(st);
                         rrx.recv()
                             .unwrap_or_else(|_| Err(anyhow::anyhow!("the processing thread died")))

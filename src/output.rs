@@ -55,8 +55,10 @@ pub fn create_private_dir(dir: &Path) -> io::Result<()> {
 }
 
 /// Removes what a killed rollscan left in `dir`: hidden staging folders
-/// (`.NAME.partial-PID`) and temporary files (`.NAME.tmp-PID`) whose process is gone (or is
-/// not rollscan: its pid was reused). A crash must not leave partial biometric data behind.
+/// (`.NAME.partial-PID`) and temporary files (`.NAME.tmp-PID`) whose process is gone. A crash
+/// must not leave partial biometric data behind. (A live pid is left alone even if it is not
+/// rollscan's any more: deleting another process's work is worse than keeping a stale folder
+/// until that pid ends.)
 /// Returns how many it removed.
 pub fn remove_stale_staging(dir: &Path) -> io::Result<usize> {
     let mut removed = 0;
@@ -70,7 +72,7 @@ pub fn remove_stale_staging(dir: &Path) -> io::Result<usize> {
         let name = entry.file_name();
         let Some(name) = name.to_str() else { continue };
         let Some(pid) = stale_pid(name) else { continue };
-        if pid == std::process::id() || process_is_rollscan(pid) {
+        if pid == std::process::id() || process_alive(pid) {
             continue;
         }
         let path = entry.path();
@@ -99,8 +101,8 @@ fn stale_pid(name: &str) -> Option<u32> {
     pid.parse().ok()
 }
 
-fn process_is_rollscan(pid: u32) -> bool {
-    fs::read_to_string(format!("/proc/{pid}/comm")).is_ok_and(|c| c.trim_end() == "rollscan")
+fn process_alive(pid: u32) -> bool {
+    Path::new(&format!("/proc/{pid}")).exists()
 }
 
 /// Removes stale staging in `dir` once per process (the first time a folder is staged there).

@@ -19,6 +19,9 @@ pub struct Stage {
     pub cancelled: bool,
     /// Set by the worker as it starts writing the scan folder (then it is not cancelled).
     pub committing: bool,
+    /// Set by the worker when its processing has returned (then it is not cancelled either:
+    /// its result is on its way).
+    pub done: bool,
 }
 
 pub type StageSlot = Arc<Mutex<Stage>>;
