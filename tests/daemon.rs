@@ -639,6 +639,22 @@ fn reload_refuses_a_bad_config_and_keeps_running() {
 fn the_control_socket_is_bounded() {
     use std::io::{BufRead, Read, Write};
     use std::os::unix::net::UnixStream;
+    // 1000 client sockets need more descriptors than a default soft limit of 1024 leaves beside
+    // the other tests' (raised toward the hard limit; fewer connections if that is low).
+    let n_conns = {
+        // SAFETY: plain getrlimit/setrlimit on this process's own descriptor limit.
+        let mut lim: libc::rlimit = unsafe { std::mem::zeroed() };
+        unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) };
+        if lim.rlim_cur < 4096 {
+            lim.rlim_cur = lim.rlim_max.min(4096);
+            unsafe { libc::setrlimit(libc::RLIMIT_NOFILE, &lim) };
+        }
+        (lim.rlim_cur.saturating_sub(200) as usize).min(1000)
+    };
+    assert!(
+        n_conns > 100,
+        "descriptor limit too low for this test: {n_conns}"
+    );
     let mut d = Daemon::start("socket-limits", "", "");
     let pid = d.child.id();
     let threads = || -> usize {
@@ -684,7 +700,7 @@ fn the_control_socket_is_bounded() {
     assert!(v["error"].as_str().unwrap().contains("not UTF-8"), "{v}");
     // 1000 idle connections at once.
     let base = threads();
-    let conns: Vec<UnixStream> = (0..1000)
+    let conns: Vec<UnixStream> = (0..n_conns)
         .map(|_| UnixStream::connect(&d.socket).unwrap())
         .collect();
     std::thread::sleep(Duration::from_millis(500));
@@ -704,7 +720,7 @@ fn the_control_socket_is_bounded() {
         }
     }
     eprintln!("threads {base} → {peak}; {busy} busy, {timed_out} timed out");
-    assert_eq!(busy + timed_out, 1000, "a reply each");
+    assert_eq!(busy + timed_out, n_conns, "a reply each");
     assert!(d.ctl(&["status"]).0);
     let v = d.scan_ok();
     check_against_truth(Path::new(v["folder"].as_str().unwrap()));
