@@ -12,7 +12,11 @@ use rollscan::pipeline::{Prepared, process};
 
 /// The default rig, its finger and its scan merged at stride 2 (~180,000 points).
 fn scanned_finger() -> (Config, SimRig, rollscan::types::PointCloud) {
-    let cfg = Config::load(None).unwrap();
+    scanned(Config::load(None).unwrap())
+}
+
+/// One capture of the rig `cfg` describes, decoded and merged at stride 2.
+fn scanned(cfg: Config) -> (Config, SimRig, rollscan::types::PointCloud) {
     let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
     let fs = rig.capture(0);
     let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
@@ -512,13 +516,7 @@ fn the_print_ends_at_the_first_joint_crease() {
             );
             let path = dir.join(format!("{name}-{crease}.toml"));
             std::fs::write(&path, text).unwrap();
-            let cfg = Config::load(Some(&path)).unwrap();
-            let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
-            let fs = rig.capture(0);
-            let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
-            let mut params = cfg.process_params();
-            params.merge.stride = 2;
-            let cloud = process(&fs, &prepared, &params).unwrap().cloud;
+            let (_, rig, cloud) = scanned(Config::load(Some(&path)).unwrap());
             let un = unwrap_cloud(&cloud.points, &UnwrapParams::default()).unwrap();
             let (mut above, mut below) = ((0usize, 0usize), (0usize, 0usize));
             for (k, o) in cloud.origin.as_ref().unwrap().iter().enumerate() {
