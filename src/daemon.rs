@@ -20,6 +20,7 @@
 use crate::acquire::Capture;
 use crate::app::{Processor, SimScanner, process_capture};
 use crate::config::{Config, RigKind};
+use crate::ctl::{Command, Fault};
 use crate::hw::projector::Event;
 use crate::hw::protocol::Op;
 use crate::hw::rig::Rig;
@@ -693,7 +694,7 @@ fn process_loop(
 pub const MAX_CTL_CLIENTS: usize = 16;
 /// Longest command line, bytes; a longer one is answered with an error (not echoed) and its
 /// connection closed after at most this much was read.
-pub const MAX_CTL_LINE: usize = 4096;
+pub const MAX_CTL_LINE: usize = crate::ctl::MAX_LINE;
 /// How long a connection may take to send its line.
 const CTL_LINE_TIMEOUT: Duration = Duration::from_secs(2);
 
@@ -767,25 +768,19 @@ fn serve(mut stream: UnixStream, sh: &Shared, tx: &Sender<ScanRequest>) -> std::
         };
         return reply_json(&mut stream, &err_json(why));
     }
-    if raw.len() > MAX_CTL_LINE {
-        return reply_json(
-            &mut stream,
-            &err_json(format!("command line longer than {MAX_CTL_LINE} bytes")),
-        );
-    }
-    let Ok(line) = String::from_utf8(raw) else {
-        return reply_json(&mut stream, &err_json("the command line is not UTF-8 text"));
+    let cmd = match crate::ctl::parse(&raw) {
+        Ok(cmd) => cmd,
+        Err(e) => return reply_json(&mut stream, &err_json(e)),
     };
-    let words: Vec<&str> = line.split_whitespace().collect();
-    let v = match words.as_slice() {
-        ["status"] => {
+    let v = match cmd {
+        Command::Status => {
             let mut s = sh.status().clone();
             s.uptime_s = sh.started.elapsed().as_secs_f64();
             s.rss_kib = rss_kib();
             s.heap_kib = (crate::bench::heap_live() / 1024) as u64;
             serde_json::json!({ "ok": true, "status": s })
         }
-        ["scan"] => {
+        Command::Scan => {
             let (rtx, rrx) = bounded(1);
             match sh.enqueue(tx, Trigger::Control, Some(rtx)) {
                 Ok(_) => match rrx.recv() {
@@ -795,36 +790,25 @@ fn serve(mut stream: UnixStream, sh: &Shared, tx: &Sender<ScanRequest>) -> std::
                 Err(e) => err_json(e),
             }
         }
-        ["trigger"] => match sh.enqueue(tx, Trigger::Control, None) {
+        Command::Trigger => match sh.enqueue(tx, Trigger::Control, None) {
             Ok(n) => serde_json::json!({ "ok": true, "scan": n, "queued": true }),
             Err(e) => err_json(e),
         },
-        ["inject", rest @ ..] => match inject(sh, rest) {
+        Command::Inject(fault) => match inject(sh, &fault) {
             Ok(what) => serde_json::json!({ "ok": true, "injected": what }),
             Err(e) => err_json(e),
         },
-        ["reload"] => match reload(sh) {
+        Command::Reload => match reload(sh) {
             Ok(()) => serde_json::json!({ "ok": true, "reloaded": sh.config().source }),
             Err(e) => {
                 tracing::error!("reload refused, keeping the running config: {e}");
                 err_json(e)
             }
         },
-        ["clear"] => match inject(sh, &["clear"]) {
+        Command::Clear => match inject(sh, &Fault::Clear) {
             Ok(_) => serde_json::json!({ "ok": true }),
             Err(e) => err_json(e),
         },
-        // The input is not echoed: it is the client's, of any content.
-        _ => err_json(format!(
-            "unknown command{} (status, scan, trigger, reload, inject FAULT…, clear)",
-            match words.first() {
-                Some(w)
-                    if w.len() <= 32
-                        && w.chars().all(|c| c.is_ascii_alphanumeric() || c == '-') =>
-                    format!(" {w:?}"),
-                _ => String::new(),
-            }
-        )),
     };
     reply_json(&mut stream, &v)
 }
@@ -857,47 +841,33 @@ fn reload(sh: &Shared) -> Result<(), String> {
     Ok(())
 }
 
-/// The faults `rollscan ctl inject` knows (simulated rig only); docs/testing.md lists them.
-pub const FAULTS: &str = "garbage N | drop-reply N | silent | error OP | late-switch MS | \
-                          finger | drop-frame CAMERA N | lossy CAMERA K | \
-                          camera-timeout CAMERA | \
-                          camera-gone CAMERA | clear";
-
-fn inject(sh: &Shared, words: &[&str]) -> Result<String, String> {
+/// Applies a parsed fault to the simulated rig (its camera ids resolved here).
+fn inject(sh: &Shared, fault: &Fault) -> Result<String, String> {
     let guard = sh.sim.lock().unwrap_or_else(|e| e.into_inner());
     let Some((dev, rig)) = guard.as_ref() else {
         return Err("fault injection needs the simulated rig (rig = \"sim\")".into());
     };
-    let num = |w: Option<&&str>| -> Result<u64, String> {
-        w.ok_or("a number is missing")?
-            .parse()
-            .map_err(|_| format!("not a number: {:?}", w.unwrap_or(&"")))
-    };
-    let camera = |w: Option<&&str>| -> Result<usize, String> {
-        let id = w.ok_or("a camera id is missing")?;
+    let camera = |id: &str| -> Result<usize, String> {
         rig.calibration
             .cameras
             .iter()
-            .position(|c| c.id == *id)
+            .position(|c| c.id == id)
             .ok_or_else(|| format!("no camera {id:?} on the simulated rig"))
     };
     let mut f = dev.faults();
-    match words {
-        ["clear"] => {
+    // Counts are bounded by `ctl::MAX_FAULT_COUNT`, so the sums cannot overflow.
+    match fault {
+        Fault::Clear => {
             *f = Faults::default();
             crate::progress::set_stall(None);
         }
-        ["stall", stage, ms] => {
-            let stage = ["decode", "unwrap", "render", "truth metrics", "write"]
-                .into_iter()
-                .find(|s| s == stage)
-                .ok_or_else(|| format!("no processing stage {stage:?}"))?;
-            crate::progress::set_stall(Some((stage.into(), Duration::from_millis(num(Some(ms))?))))
+        Fault::Stall(stage, ms) => {
+            crate::progress::set_stall(Some(((*stage).into(), Duration::from_millis(*ms))))
         }
-        ["garbage", n] => f.garbage_before_replies += num(Some(n))? as u32,
-        ["drop-reply", n] => f.drop_replies += num(Some(n))? as u32,
-        ["silent"] => f.silent = true,
-        ["error", op] => {
+        Fault::Garbage(n) => f.garbage_before_replies = f.garbage_before_replies.saturating_add(*n),
+        Fault::DropReply(n) => f.drop_replies = f.drop_replies.saturating_add(*n),
+        Fault::Silent => f.silent = true,
+        Fault::Error(op) => {
             f.error_on = Some(
                 (0u8..=0xFF)
                     .filter_map(Op::from_u8)
@@ -905,25 +875,19 @@ fn inject(sh: &Shared, words: &[&str]) -> Result<String, String> {
                     .ok_or_else(|| format!("no projector command {op:?}"))?,
             )
         }
-        ["late-switch", ms] => f.late_switch_us = num(Some(ms))? * 1000,
-        ["finger"] => f.finger_events += 1,
-        ["drop-frame", cam, n] => {
-            f.cameras.entry(camera(Some(cam))?).or_default().drop_frames += num(Some(n))? as u32
+        Fault::LateSwitchMs(ms) => f.late_switch_us = ms * 1000,
+        Fault::Finger => f.finger_events = f.finger_events.saturating_add(1),
+        Fault::DropFrame(cam, n) => {
+            let c = f.cameras.entry(camera(cam)?).or_default();
+            c.drop_frames = c.drop_frames.saturating_add(*n)
         }
-        ["lossy", cam, k] => {
-            f.cameras.entry(camera(Some(cam))?).or_default().drop_every = num(Some(k))? as u32
-        }
-        ["camera-timeout", cam] => f.cameras.entry(camera(Some(cam))?).or_default().timeout = true,
-        ["camera-gone", cam] => f.cameras.entry(camera(Some(cam))?).or_default().gone = true,
-        _ => {
-            return Err(format!(
-                "unknown fault {:?}; faults: {FAULTS}",
-                words.join(" ")
-            ));
-        }
+        Fault::Lossy(cam, k) => f.cameras.entry(camera(cam)?).or_default().drop_every = *k,
+        Fault::CameraTimeout(cam) => f.cameras.entry(camera(cam)?).or_default().timeout = true,
+        Fault::CameraGone(cam) => f.cameras.entry(camera(cam)?).or_default().gone = true,
     }
-    tracing::warn!("fault injected: {}", words.join(" "));
-    Ok(words.join(" "))
+    let what = format!("{fault:?}");
+    tracing::warn!("fault injected: {what}");
+    Ok(what)
 }
 
 /// `rollscan ctl`: sends one command to a running daemon and prints its JSON reply; Ok(false)

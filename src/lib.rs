@@ -12,6 +12,7 @@ pub mod algo;
 pub mod app;
 pub mod bench;
 pub mod config;
+pub mod ctl;
 pub mod daemon;
 pub mod hw;
 pub mod import;

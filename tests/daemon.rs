@@ -522,6 +522,27 @@ fn the_systemd_unit_verifies() {
         .filter(|l| !l.contains("/usr/bin/rollscan") && !l.trim().is_empty())
         .collect();
     assert!(real.is_empty(), "systemd-analyze verify: {err}");
+    // Its exposure score (systemd 252+ can score a unit file offline): 1.3 before the
+    // bounded-inputs work added the syscall deny list, RestrictRealtime, ProcSubset and the rest.
+    let Ok(o) = Command::new("systemd-analyze")
+        .args(["security", "--offline=true", "--no-pager"])
+        .arg(&unit)
+        .output()
+    else {
+        return;
+    };
+    let out = String::from_utf8_lossy(&o.stdout);
+    if let Some(line) = out.lines().find(|l| l.contains("Overall exposure level")) {
+        let score: f64 = line
+            .split(':')
+            .nth(1)
+            .and_then(|r| r.split_whitespace().next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("cannot read the score in {line:?}"));
+        assert!(score <= 0.7, "systemd-analyze security: {line}\n{out}");
+    } else {
+        eprintln!("this systemd-analyze cannot score a unit offline: {out}");
+    }
 }
 
 /// The shipped hardware config parses, and on a machine without the devices the daemon stops
@@ -761,6 +782,64 @@ fn a_stage_past_its_budget_fails_the_scan_and_sigterm_is_not_held_up() {
     // Bounded by the budget (1.5 s) plus the capture in flight, not by the 120 s stall.
     assert!(took < Duration::from_secs(30), "SIGTERM took {took:?}");
     assert!(log.contains("in stage render"), "{log}");
+}
+
+/// While a scan's processing is past its budget and still running (wedged), the daemon stops
+/// pinging the watchdog, so systemd restarts it; once nothing is overdue the pings resume.
+#[test]
+fn the_watchdog_is_not_pinged_for_a_wedged_stage() {
+    let t = TempDir::new("wedged");
+    let path = t.path().join("notify.sock");
+    let rx = std::os::unix::net::UnixDatagram::bind(&path).unwrap();
+    let mut d = Daemon::start_env(
+        "wedged",
+        "processing_budget_ms = 1000",
+        "",
+        &[
+            ("NOTIFY_SOCKET", path.to_str().unwrap()),
+            ("WATCHDOG_USEC", "1000000"),
+        ],
+    );
+    // WATCHDOG=1 datagrams within a window (pinged every 500 ms while healthy).
+    let count_watchdog = |window: Duration| -> usize {
+        rx.set_read_timeout(Some(Duration::from_millis(50)))
+            .unwrap();
+        let (t0, mut n) = (Instant::now(), 0);
+        let mut b = [0u8; 512];
+        while t0.elapsed() < window {
+            if let Ok(k) = rx.recv(&mut b)
+                && String::from_utf8_lossy(&b[..k]).contains("WATCHDOG=1")
+            {
+                n += 1;
+            }
+        }
+        n
+    };
+    assert!(
+        count_watchdog(Duration::from_millis(2500)) >= 2,
+        "no pings at first"
+    );
+    // 8 s: the worker sleeps on after its scan has failed at 1 s.
+    d.inject(&["stall", "unwrap", "8000"]);
+    let v = d.scan();
+    assert!(v["ok"] == false, "{v}");
+    // What was sent before the failure (counted overdue before the reply) is in the buffer.
+    rx.set_nonblocking(true).unwrap();
+    while rx.recv(&mut [0u8; 512]).is_ok() {}
+    rx.set_nonblocking(false).unwrap();
+    let silent = count_watchdog(Duration::from_millis(2500));
+    assert_eq!(silent, 0, "pinged {silent} times with a wedged stage");
+    // The stall ends (8 s after it began); the worker returns and the pings come back.
+    d.inject(&["clear"]);
+    let t0 = Instant::now();
+    let mut back = 0;
+    while back == 0 && t0.elapsed() < Duration::from_secs(20) {
+        back = count_watchdog(Duration::from_millis(500));
+    }
+    assert!(back > 0, "no pings after the worker returned:\n{}", d.log());
+    d.scan_ok();
+    let (code, log) = d.terminate();
+    assert_eq!(code, Some(0), "{log}");
 }
 
 /// A staging folder left by a daemon killed with SIGKILL mid-write (a partial cloud.ply:

@@ -388,20 +388,58 @@ fn read_file(path: &Path, max: u64) -> Result<Vec<u8>, FrameSetError> {
     })
 }
 
+/// A manifest that passed every check that needs no frame file: its devices, its schedule and
+/// which frame entry fills each (camera, pattern) slot.
+pub struct CheckedManifest {
+    pub manifest: Manifest,
+    pub calibration: RigCalibration,
+    /// `slots[camera][pattern]`: the index into `manifest.frames`.
+    pub slots: Vec<Vec<usize>>,
+}
+
 /// Reads and validates a frame set folder.
 pub fn read_frameset(dir: &Path) -> Result<LoadedFrameSet, FrameSetError> {
     let mpath = dir.join(MANIFEST);
-    let field = |f: &str, why: String| FrameSetError::Field {
-        path: mpath.clone(),
-        field: f.to_string(),
-        why,
-    };
     let text = String::from_utf8(read_file(&mpath, crate::limits::MAX_TEXT_FILE_BYTES)?).map_err(
         |_| FrameSetError::File {
             path: mpath.clone(),
             why: "not UTF-8 text".into(),
         },
     )?;
+    let CheckedManifest {
+        manifest: m,
+        calibration,
+        slots,
+    } = check_manifest(&text, &mpath)?;
+    let mut frames = Vec::with_capacity(m.cameras.len());
+    for (ci, cam) in m.cameras.iter().enumerate() {
+        let mut cam_frames = Vec::with_capacity(slots[ci].len());
+        for &k in &slots[ci] {
+            cam_frames.push(read_frame(dir, &m.frames[k], cam, m.bit_depth)?);
+        }
+        frames.push(cam_frames);
+    }
+    Ok(LoadedFrameSet {
+        dir: dir.to_path_buf(),
+        frames: FrameSet {
+            calibration,
+            schedule: m.patterns.clone(),
+            frames,
+        },
+        manifest: m,
+    })
+}
+
+/// Checks a manifest's text (`mpath` names it in errors): format and version, devices, schedule
+/// (bounded by `crate::limits`), and exactly one frame entry per camera and pattern. Reads no
+/// file: `fuzz/fuzz_targets/frameset.rs` feeds it any text.
+pub fn check_manifest(text: &str, mpath: &Path) -> Result<CheckedManifest, FrameSetError> {
+    let mpath = mpath.to_path_buf();
+    let field = |f: &str, why: String| FrameSetError::Field {
+        path: mpath.clone(),
+        field: f.to_string(),
+        why,
+    };
     // Format and version first, so a newer manifest gets a clear message, not a schema error.
     let table: toml::Table = text
         .parse()
@@ -428,7 +466,7 @@ pub fn read_frameset(dir: &Path) -> Result<LoadedFrameSet, FrameSetError> {
         }
         None => return Err(field("version", "missing".into())),
     }
-    let m: Manifest = toml::from_str(&text).map_err(|e| FrameSetError::File {
+    let m: Manifest = toml::from_str(text).map_err(|e| FrameSetError::File {
         path: mpath.clone(),
         why: e.to_string().trim_end().to_string(),
     })?;
@@ -464,7 +502,7 @@ pub fn read_frameset(dir: &Path) -> Result<LoadedFrameSet, FrameSetError> {
         return Err(field("cameras", "camera ids are not unique".into()));
     }
     let n_pat = m.patterns.frame_count();
-    let mut slots: Vec<Vec<Option<&FrameEntry>>> = vec![vec![None; n_pat]; m.cameras.len()];
+    let mut slots: Vec<Vec<Option<usize>>> = vec![vec![None; n_pat]; m.cameras.len()];
     for (k, f) in m.frames.iter().enumerate() {
         let fname = format!("frames[{k}]");
         let ci = *index.get(f.camera.as_str()).ok_or_else(|| {
@@ -491,30 +529,25 @@ pub fn read_frameset(dir: &Path) -> Result<LoadedFrameSet, FrameSetError> {
                 ),
             ));
         }
-        slots[ci][f.pattern] = Some(f);
+        slots[ci][f.pattern] = Some(k);
     }
-    let mut frames = Vec::with_capacity(m.cameras.len());
+    let mut filled = Vec::with_capacity(m.cameras.len());
     for (ci, cam) in m.cameras.iter().enumerate() {
-        let mut cam_frames = Vec::with_capacity(n_pat);
+        let mut row = Vec::with_capacity(n_pat);
         for (k, slot) in slots[ci].iter().enumerate() {
-            let f = slot.ok_or_else(|| {
+            row.push(slot.ok_or_else(|| {
                 field(
                     "frames",
                     format!("missing frame: camera {:?} pattern {k}", cam.id),
                 )
-            })?;
-            cam_frames.push(read_frame(dir, f, cam, m.bit_depth)?);
+            })?);
         }
-        frames.push(cam_frames);
+        filled.push(row);
     }
-    Ok(LoadedFrameSet {
-        dir: dir.to_path_buf(),
-        frames: FrameSet {
-            calibration,
-            schedule: m.patterns.clone(),
-            frames,
-        },
+    Ok(CheckedManifest {
         manifest: m,
+        calibration,
+        slots: filled,
     })
 }
 

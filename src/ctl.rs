@@ -1,0 +1,207 @@
+//! The control socket's command language: one line of UTF-8 words in, one [`Command`] out.
+//!
+//! Parsing is pure (no daemon state), so every line a client can send is checked here, with its
+//! numbers bounded, before the daemon acts on it; `fuzz/fuzz_targets/ctl.rs` feeds it any bytes.
+//! The daemon resolves camera ids against its rig afterwards.
+
+/// Longest command line the daemon reads (bytes, newline included); a longer one is refused
+/// without being read further.
+pub const MAX_LINE: usize = 4096;
+
+/// Largest count a fault takes (`garbage N`, `drop-reply N`, `drop-frame CAMERA N`,
+/// `lossy CAMERA K`): more than any test needs, small enough that counts never overflow.
+pub const MAX_FAULT_COUNT: u64 = 1_000_000;
+/// Longest delay a fault takes, ms (`late-switch MS`, `stall STAGE MS`): one hour.
+pub const MAX_FAULT_MS: u64 = 3_600_000;
+
+/// The processing stages a `stall` can hold up (`crate::progress` names).
+pub const STALL_STAGES: [&str; 5] = ["decode", "unwrap", "render", "truth metrics", "write"];
+
+/// The faults `rollscan ctl inject` knows (simulated rig only); docs/testing.md lists them.
+pub const FAULTS: &str = "garbage N | drop-reply N | silent | error OP | late-switch MS | \
+                          finger | drop-frame CAMERA N | lossy CAMERA K | \
+                          camera-timeout CAMERA | camera-gone CAMERA | \
+                          stall STAGE MS | clear";
+
+/// A control command.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Command {
+    Status,
+    /// Scan now and reply when the scan is done.
+    Scan,
+    /// Queue a scan and reply at once.
+    Trigger,
+    Reload,
+    /// Clear every injected fault.
+    Clear,
+    Inject(Fault),
+}
+
+/// A fault to inject into the simulated rig. Camera ids are as the client wrote them (at most
+/// 64 bytes); the daemon looks them up.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Fault {
+    Clear,
+    /// Hold the named stage (one of [`STALL_STAGES`]) for this long, ms.
+    Stall(&'static str, u64),
+    Garbage(u32),
+    DropReply(u32),
+    Silent,
+    /// The projector command (its name, case-insensitive, as `hw::protocol::Op`'s Debug).
+    Error(String),
+    LateSwitchMs(u64),
+    Finger,
+    DropFrame(String, u32),
+    Lossy(String, u32),
+    CameraTimeout(String),
+    CameraGone(String),
+}
+
+/// Parses one command line (the bytes as read, newline included or not). The error never
+/// repeats the input beyond a short, plain first word.
+pub fn parse(raw: &[u8]) -> Result<Command, String> {
+    if raw.len() > MAX_LINE {
+        return Err(format!("command line longer than {MAX_LINE} bytes"));
+    }
+    let line = std::str::from_utf8(raw).map_err(|_| "the command line is not UTF-8 text")?;
+    let words: Vec<&str> = line.split_whitespace().collect();
+    Ok(match words.as_slice() {
+        ["status"] => Command::Status,
+        ["scan"] => Command::Scan,
+        ["trigger"] => Command::Trigger,
+        ["reload"] => Command::Reload,
+        ["clear"] => Command::Clear,
+        ["inject", rest @ ..] => Command::Inject(parse_fault(rest)?),
+        _ => {
+            return Err(format!(
+                "unknown command{} (status, scan, trigger, reload, inject FAULT…, clear)",
+                match words.first() {
+                    Some(w) if plain(w) => format!(" {w:?}"),
+                    _ => String::new(),
+                }
+            ));
+        }
+    })
+}
+
+/// A word short and plain enough to be quoted back in an error.
+fn plain(w: &str) -> bool {
+    w.len() <= 32 && w.chars().all(|c| c.is_ascii_alphanumeric() || c == '-')
+}
+
+fn number(w: &str, max: u64) -> Result<u64, String> {
+    let n: u64 = w.parse().map_err(|_| {
+        if plain(w) {
+            format!("not a number: {w:?}")
+        } else {
+            "not a number".to_string()
+        }
+    })?;
+    if n > max {
+        return Err(format!("{n} is above the limit of {max}"));
+    }
+    Ok(n)
+}
+
+fn count(w: &str) -> Result<u32, String> {
+    number(w, MAX_FAULT_COUNT).map(|n| n as u32)
+}
+
+fn camera(w: &str) -> Result<String, String> {
+    if w.len() > 64 {
+        return Err("a camera id longer than 64 bytes".into());
+    }
+    Ok(w.to_string())
+}
+
+fn parse_fault(words: &[&str]) -> Result<Fault, String> {
+    Ok(match words {
+        ["clear"] => Fault::Clear,
+        ["stall", stage, ms] => Fault::Stall(
+            STALL_STAGES
+                .into_iter()
+                .find(|s| s == stage)
+                .ok_or_else(|| {
+                    format!(
+                        "no processing stage{} (stages: {})",
+                        if plain(stage) {
+                            format!(" {stage:?}")
+                        } else {
+                            String::new()
+                        },
+                        STALL_STAGES.join(", ")
+                    )
+                })?,
+            number(ms, MAX_FAULT_MS)?,
+        ),
+        // `stall "truth metrics" MS` cannot be written as one word: accept it as two.
+        ["stall", "truth", "metrics", ms] => {
+            Fault::Stall("truth metrics", number(ms, MAX_FAULT_MS)?)
+        }
+        ["garbage", n] => Fault::Garbage(count(n)?),
+        ["drop-reply", n] => Fault::DropReply(count(n)?),
+        ["silent"] => Fault::Silent,
+        ["error", op] if op.len() <= 32 => Fault::Error(op.to_string()),
+        ["late-switch", ms] => Fault::LateSwitchMs(number(ms, MAX_FAULT_MS)?),
+        ["finger"] => Fault::Finger,
+        ["drop-frame", cam, n] => Fault::DropFrame(camera(cam)?, count(n)?),
+        ["lossy", cam, k] => Fault::Lossy(camera(cam)?, count(k)?),
+        ["camera-timeout", cam] => Fault::CameraTimeout(camera(cam)?),
+        ["camera-gone", cam] => Fault::CameraGone(camera(cam)?),
+        _ => {
+            return Err(format!(
+                "unknown fault{}; faults: {FAULTS}",
+                match words.first() {
+                    Some(w) if plain(w) => format!(" {w:?}"),
+                    _ => String::new(),
+                }
+            ));
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn commands_parse_and_numbers_are_bounded() {
+        assert_eq!(parse(b"status\n"), Ok(Command::Status));
+        assert_eq!(parse(b"  scan  "), Ok(Command::Scan));
+        assert_eq!(
+            parse(b"inject drop-frame cam1 3\n"),
+            Ok(Command::Inject(Fault::DropFrame("cam1".into(), 3)))
+        );
+        assert_eq!(
+            parse(b"inject stall unwrap 2000"),
+            Ok(Command::Inject(Fault::Stall("unwrap", 2000)))
+        );
+        assert_eq!(
+            parse(b"inject stall truth metrics 5"),
+            Ok(Command::Inject(Fault::Stall("truth metrics", 5)))
+        );
+        // Counts that would overflow the fault counters, or a delay ×1000 past u64.
+        let e = parse(b"inject garbage 4294967296").unwrap_err();
+        assert!(e.contains("above the limit of 1000000"), "{e}");
+        let e = parse(b"inject late-switch 18446744073709551615").unwrap_err();
+        assert!(e.contains("above the limit"), "{e}");
+        assert!(
+            parse(b"inject garbage -1")
+                .unwrap_err()
+                .contains("not a number")
+        );
+        // Not echoed: a long or odd first word is left out of the error.
+        let long = "x".repeat(100);
+        assert!(!parse(long.as_bytes()).unwrap_err().contains("xxx"));
+        assert_eq!(
+            parse(b"fly\n").unwrap_err(),
+            "unknown command \"fly\" (status, scan, trigger, reload, inject FAULT…, clear)"
+        );
+        assert!(parse(&[0xff, 0xfe]).unwrap_err().contains("not UTF-8"));
+        assert!(
+            parse(&vec![b'a'; MAX_LINE + 1])
+                .unwrap_err()
+                .contains("longer than")
+        );
+    }
+}
