@@ -22,6 +22,12 @@ pub const MAX_PNG_BYTES: u64 = 2 * MAX_IMAGE_PIXELS + 16 * 1024 * 1024;
 pub const MAX_PLY_VERTICES: usize = 20_000_000;
 pub const MAX_PLY_BYTES: u64 = 2 * 1024 * 1024 * 1024;
 /// Longest PLY header, bytes.
+/// Most vertices of the unwrap's base grid (cells of `unwrap.base.cell_mm` over the finger's
+/// surface): 4 Mi, 100× a large thumb at the default 0.25 mm.
+pub const MAX_BASE_CELLS: u64 = 4 * 1024 * 1024;
+/// Most landmark-to-vertex geodesic distances the flattening holds (`unwrap.flatten.landmarks`
+/// × base vertices): 64 Mi (512 MB of f64).
+pub const MAX_LANDMARK_DISTANCES: u64 = 64 * 1024 * 1024;
 pub const MAX_PLY_HEADER_BYTES: usize = 64 * 1024;
 
 /// Reads a whole file if it is at most `max` bytes (checked on its metadata first, and again

@@ -690,6 +690,71 @@ fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
 
 /// `scan --count 3` runs three captures through the two-stage pipeline: three complete scan
 /// folders, each a different capture (fresh sensor noise), all measured against truth.
+/// Work derived from the cloud and the config (base cells ∝ area / cell², landmarks × vertices;
+/// print pixels ∝ ppi² in tests/unwrap.rs) is bounded before a stage allocates: a config that lets a forearm-sized
+/// half-cylinder past the finger check, with the finest base cell, is refused in well under a
+/// second and 100 MB, naming the key to change, and nothing is written.
+#[test]
+fn derived_work_is_bounded_before_a_stage_starts() {
+    let t = TempDir::new("derived");
+    let ply = t.path().join("arm.ply");
+    // R = 60 mm, 180° of it, 600 mm long: finger-shaped to a check that allows 1000 mm × 100 mm.
+    let pts = (0..20_000u32)
+        .map(|i| {
+            let a = std::f32::consts::PI * (i % 100) as f32 / 99.0;
+            let y = 600.0 * (i / 100) as f32 / 199.0;
+            [60.0 * a.cos(), y, 60.0 * a.sin()]
+        })
+        .collect();
+    std::fs::write(&ply, binary_ply(pts)).unwrap();
+    let cfg = t.path().join("big.toml");
+    let out = t.path().join("out");
+    for (tag, extra, expect) in [
+        (
+            "cells",
+            "[unwrap.base]\ncell_mm = 0.05\n",
+            "unwrap.base.cell_mm",
+        ),
+        (
+            "landmarks",
+            "[unwrap.base]\ncell_mm = 0.5\n[unwrap.flatten]\nlandmarks = 200\n",
+            "unwrap.flatten.landmarks",
+        ),
+    ] {
+        std::fs::write(
+            &cfg,
+            format!(
+                "[finger]\nmax_extent_mm = 1000.0\nmax_radius_mm = 100.0\n\
+                 [unwrap]\nmethod = \"surface\"\n{extra}"
+            ),
+        )
+        .unwrap();
+        let t0 = std::time::Instant::now();
+        let (o, peak_kib) = rollscan_measured(&[
+            "--config",
+            cfg.to_str().unwrap(),
+            "unwrap",
+            ply.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let took = t0.elapsed();
+        let e = stderr(&o);
+        assert!(!o.status.success(), "{tag}: succeeded\n{e}");
+        assert!(
+            e.contains("too much work") && e.contains(expect),
+            "{tag}: {e}"
+        );
+        assert!(peak_kib < 100 * 1024, "{tag}: peak RSS {peak_kib} KiB");
+        eprintln!("{tag}: refused in {took:?}, peak {peak_kib} KiB");
+        assert!(
+            entries(&out).iter().all(|d| !d.starts_with("scan")) || entries(&out).is_empty(),
+            "{tag}: {:?}",
+            entries(&out)
+        );
+    }
+}
+
 #[test]
 fn several_scans_run_through_the_pipeline() {
     let t = TempDir::new("many");

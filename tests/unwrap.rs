@@ -127,6 +127,22 @@ fn print_ridge_period_matches_the_truth_print() {
     let (_, rig, cloud) = scanned_finger();
     let un = unwrap_cloud(&cloud.points, &UnwrapParams::default()).unwrap();
     let print = render_print(&cloud.points, &un, 500.0).unwrap();
+    // A resolution whose raster could not be held (10¹² pixels for this finger) is refused
+    // before anything is sized by it (the config's range stops at 2000 ppi; this is the guard).
+    let t0 = std::time::Instant::now();
+    let e = match render_print(&cloud.points, &un, 1e6) {
+        Ok(p) => panic!("rendered {} × {}", p.width, p.height),
+        Err(e) => e.to_string(),
+    };
+    assert!(
+        e.contains("too much work") && e.contains("unwrap.ppi"),
+        "{e}"
+    );
+    assert!(
+        t0.elapsed() < std::time::Duration::from_secs(5),
+        "took {:?}",
+        t0.elapsed()
+    );
     let tp = rig.truth_print();
     let truth = rollscan::algo::unwrap::Print {
         width: tp.width,

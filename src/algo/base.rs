@@ -397,6 +397,19 @@ pub fn surface_base(
         ymax = ymax.max(c[1]);
     }
     let dtheta = p.cell_mm / frame.radius_mm;
+    // Bounded before anything is sized by it (the finger check bounds the extent, the config
+    // the cell; together they could still ask for 10⁸ cells).
+    let cells = ((tmax - tmin) / dtheta + 1.0) * ((ymax - ymin) / p.cell_mm + 1.0);
+    if cells.is_nan() || cells > crate::limits::MAX_BASE_CELLS as f64 {
+        return Err(AlgoError::TooMuchWork(format!(
+            "the base grid would have {cells:.3e} cells over {:.0} × {:.0} mm, more than the \
+             limit of {} (raise unwrap.base.cell_mm, now {} mm, or lower finger.max_extent_mm)",
+            (tmax - tmin) * frame.radius_mm,
+            ymax - ymin,
+            crate::limits::MAX_BASE_CELLS,
+            p.cell_mm
+        )));
+    }
     let grid = CylGrid {
         theta0: tmin,
         dtheta,

@@ -14,6 +14,10 @@ pub enum AlgoError {
     NonFinite { index: usize, value: [f32; 3] },
     #[error("the points are degenerate: {0}")]
     Degenerate(String),
+    /// A stage's work, derived from the cloud and the config, is past a `crate::limits` bound;
+    /// checked before the stage allocates anything.
+    #[error("too much work: {0}")]
+    TooMuchWork(String),
 }
 
 /// Checks a cloud is usable by the neighbourhood stages: finite, at least `k + 1` points,

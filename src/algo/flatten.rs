@@ -64,6 +64,17 @@ pub struct Flattening {
 
 /// Vertices reachable from the first vertex of the first triangle (the component flattened).
 fn check(mesh: &TriMesh, p: &FlattenParams) -> Result<(), AlgoError> {
+    // Every landmark's distances cover the whole grid, used or not.
+    let distances = p.landmarks as u64 * mesh.verts.len() as u64;
+    if distances > crate::limits::MAX_LANDMARK_DISTANCES {
+        return Err(AlgoError::TooMuchWork(format!(
+            "unwrap.flatten.landmarks = {} over {} vertices is {distances} geodesic distances, \
+             more than the limit of {} (fewer landmarks, or a coarser unwrap.base.cell_mm)",
+            p.landmarks,
+            mesh.verts.len(),
+            crate::limits::MAX_LANDMARK_DISTANCES
+        )));
+    }
     if mesh.tris.is_empty() {
         return Err(AlgoError::Degenerate("the mesh has no triangles".into()));
     }

@@ -411,6 +411,33 @@ impl Print {
 pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Print, AlgoError> {
     let g = &un.base.grid;
     let frame = &un.base.frame;
+    // Print raster over the unwrapped extent.
+    let (mut u0, mut u1, mut w0, mut w1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for v in un.vertex_uw.iter().filter(|v| v[0].is_finite()) {
+        u0 = u0.min(v[0]);
+        u1 = u1.max(v[0]);
+        w0 = w0.min(v[1]);
+        w1 = w1.max(v[1]);
+    }
+    if u0 > u1 || w0 > w1 {
+        return Err(AlgoError::Degenerate("no base vertex was unwrapped".into()));
+    }
+    let k = ppi / 25.4;
+    let pixels = ((u1 - u0) * k + 1.0) * ((w1 - w0) * k + 1.0);
+    if pixels.is_nan() || pixels > crate::limits::MAX_IMAGE_PIXELS as f64 {
+        return Err(AlgoError::TooMuchWork(format!(
+            "the print would be {:.0} × {:.0} mm at unwrap.ppi = {ppi}: {pixels:.3e} pixels, more \
+             than the limit of {}",
+            u1 - u0,
+            w1 - w0,
+            crate::limits::MAX_IMAGE_PIXELS
+        )));
+    }
     // Ridge-height map on a fine (θ, v) grid.
     let n_pts = points.len() as f64;
     let covered = un.base.radius.iter().filter(|r| r.is_finite()).count() as f64 * g.dy * g.dy;
@@ -445,20 +472,6 @@ pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Pri
     let hmap = normalised_smooth_rows(&sum, &cnt, fnu, fnv, 0.7, 0.05, |j| {
         frame.theta_stretch(g.y0 + j as f64 * cell)
     });
-    // Print raster over the unwrapped extent.
-    let (mut u0, mut u1, mut w0, mut w1) = (
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-    );
-    for v in un.vertex_uw.iter().filter(|v| v[0].is_finite()) {
-        u0 = u0.min(v[0]);
-        u1 = u1.max(v[0]);
-        w0 = w0.min(v[1]);
-        w1 = w1.max(v[1]);
-    }
-    let k = ppi / 25.4;
     let (width, height) = (
         ((u1 - u0) * k).ceil() as usize + 1,
         ((w1 - w0) * k).ceil() as usize + 1,
