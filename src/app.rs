@@ -871,6 +871,7 @@ pub fn simulate(cfg: &Config, seed: Option<u64>, out: &Path) -> Result<PathBuf> 
         minutiae_json: serde_json::to_vec_pretty(&rig.minutiae())?,
         grid_json: serde_json::to_vec_pretty(&rig.grid())?,
         unwrap_json: serde_json::to_vec(&rig.unwrap_truth())?,
+        motion_json: serde_json::to_vec_pretty(&rig.motion_truth())?,
         cameras: sim_truth(&rig),
     };
     Ok(replay::write_frameset(out, &fs, Some(&truth))?)

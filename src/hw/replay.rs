@@ -115,6 +115,10 @@ pub struct TruthEntry {
     pub grid: String,
     /// Truth for the unwrap metrics (print area, grid, geodesics, minutiae pairs), JSON.
     pub unwrap: String,
+    /// The finger's offset from its frame-0 pose at every frame, JSON (absent before
+    /// `[sim.motion]` existed: a still finger).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion: Option<String>,
     pub cameras: Vec<CameraTruthFiles>,
 }
 
@@ -175,6 +179,8 @@ pub struct TruthFiles<'a> {
     pub minutiae_json: Vec<u8>,
     pub grid_json: Vec<u8>,
     pub unwrap_json: Vec<u8>,
+    /// The finger's offset at every frame of the sequence (`[sim.motion]`), JSON.
+    pub motion_json: Vec<u8>,
     pub cameras: Vec<CameraTruthRef<'a>>,
 }
 
@@ -265,6 +271,9 @@ pub fn write_frameset_with(
             stage
                 .write("truth/unwrap.json", &t.unwrap_json)
                 .map_err(io)?;
+            stage
+                .write("truth/motion.json", &t.motion_json)
+                .map_err(io)?;
             let mut cams = Vec::new();
             for (cam, ct) in fs.calibration.cameras.iter().zip(&t.cameras) {
                 let (w, h) = (cam.model.width as usize, cam.model.height as usize);
@@ -308,6 +317,7 @@ pub fn write_frameset_with(
                 minutiae: "truth/minutiae.json".into(),
                 grid: "truth/grid.json".into(),
                 unwrap: "truth/unwrap.json".into(),
+                motion: Some("truth/motion.json".into()),
                 cameras: cams,
             })
         }

@@ -719,6 +719,9 @@ pub struct SurfaceHit {
     pub t: f64,
     /// Ridge height above the base, mm.
     pub height: f64,
+    /// The base parameters of the hit (a seed for [`Finger::intersect_near`]).
+    pub theta: f64,
+    pub q: f64,
 }
 
 /// The first-joint (distal interphalangeal) flexion crease: a furrow across the finger, constant
@@ -792,7 +795,7 @@ impl Finger {
         self.rotation * d
     }
 
-    fn to_local(&self, p: &Vector3<f64>) -> Vector3<f64> {
+    pub fn to_local(&self, p: &Vector3<f64>) -> Vector3<f64> {
         self.rotation.transpose() * (p - self.translation_mm)
     }
 
@@ -843,6 +846,21 @@ impl Finger {
         )
     }
 
+    /// The ridged surface at rolled coordinates, local frame: (point, unit normal), if (s, t)
+    /// is on the finger.
+    pub fn surface_local_st(&self, s: f64, t: f64) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        let (theta, q) = self.base.param_of_st(s, t)?;
+        let b = self.base.sample(theta, q);
+        let (h0, hs, ht) = self.height(b.s, b.t);
+        let tangent_theta = b.d_theta + b.normal * (hs * b.ds_dtheta);
+        let tangent_q = b.d_q + b.normal * (hs * b.ds_dq + ht * b.dt_dq);
+        let mut normal = tangent_theta.cross(&tangent_q).try_normalize(1e-300)?;
+        if normal.dot(&b.normal) < 0.0 {
+            normal = -normal;
+        }
+        Some((b.point + b.normal * h0, normal))
+    }
+
     /// Ridged surface point at rolled coordinates (world), if (s, t) is on the finger.
     pub fn surface_point_st(&self, s: f64, t: f64) -> Option<(Vector3<f64>, Vector3<f64>)> {
         let (theta, q) = self.base.param_of_st(s, t)?;
@@ -863,7 +881,34 @@ impl Finger {
         let d = self.rotation.transpose() * d_world;
         // Start from a slightly inflated base so grazing rays that only meet ridge crests are
         // still seeded near the surface.
-        let (lambda0, mut theta, mut q) = self.base.intersect(&o, &d, 1e-6)?;
+        let start = self.base.intersect(&o, &d, 1e-6)?;
+        self.newton_hit(&o, &d, start, 0.0)
+    }
+
+    /// The hit of a world ray near a known one (`seed` = (λ, θ, q) of a nearby ray's hit, as
+    /// [`SurfaceHit`] gives them; `slack_mm` how far along the ray it may have moved): Newton
+    /// from the seed, no search. `None` when it does not converge there; the caller then falls
+    /// back to [`Finger::intersect`]. The same solution as `intersect` where both converge.
+    pub fn intersect_near(
+        &self,
+        o_world: &Vector3<f64>,
+        d_world: &Vector3<f64>,
+        seed: (f64, f64, f64),
+        slack_mm: f64,
+    ) -> Option<SurfaceHit> {
+        let o = self.to_local(o_world);
+        let d = self.rotation.transpose() * d_world;
+        self.newton_hit(&o, &d, seed, slack_mm)
+    }
+
+    fn newton_hit(
+        &self,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        (lambda0, mut theta, mut q): (f64, f64, f64),
+        slack_mm: f64,
+    ) -> Option<SurfaceHit> {
+        let (o, d) = (*o, *d);
         let mut lambda = lambda0;
         let mut converged = false;
         let mut sample = self.base.sample(theta, q);
@@ -893,7 +938,7 @@ impl Finger {
         }
         if !converged
             || (lambda - lambda0).abs()
-                > 10.0 * self.amplitude_mm + 3.0 * self.furrow_mm(sample.t) + 0.05
+                > 10.0 * self.amplitude_mm + 3.0 * self.furrow_mm(sample.t) + 0.05 + slack_mm
         {
             return None;
         }
@@ -914,6 +959,8 @@ impl Finger {
             s: sample.s,
             t: sample.t,
             height: h0,
+            theta,
+            q,
         })
     }
 

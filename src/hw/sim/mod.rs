@@ -11,6 +11,7 @@ pub mod projector;
 pub mod render;
 pub mod ridges;
 pub mod rng;
+pub mod scatter;
 pub mod shooting;
 pub mod truth;
 
@@ -23,6 +24,8 @@ pub use params::SimParams;
 use render::{Albedo, CameraCast, PatternLight};
 use ridges::{RidgeField, RidgeParams};
 use rng::{Rng, stream};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 
 /// Why a simulated rig cannot be built; names the `[sim]` key at fault.
 #[derive(Debug, thiserror::Error)]
@@ -47,6 +50,19 @@ pub struct SimRig {
     pub calibration: RigCalibration,
     pub casts: Vec<CameraCast>,
     lights: Vec<PatternLight>,
+    /// The finger's offset from its frame-0 pose at each frame of the sequence, world mm
+    /// (`[sim.motion]`; all zero for a still finger).
+    pub motion: Vec<[f64; 3]>,
+    /// With subsurface scattering: the skin grid, the still finger's light on it, and the
+    /// scattered light of each pattern once rendered (the same for every camera and scan).
+    skin: Option<SkinState>,
+}
+
+struct SkinState {
+    grid: scatter::SkinGrid,
+    still: scatter::GridLight,
+    profile: Vec<(f64, f64)>,
+    scattered: Mutex<HashMap<usize, Arc<Vec<f32>>>>,
 }
 
 fn vec3(a: [f64; 3]) -> Vector3<f64> {
@@ -161,7 +177,7 @@ impl SimRig {
         }
         let casts = cameras
             .iter()
-            .map(|c| CameraCast::new(&c.model, &projector, &finger, &albedo))
+            .map(|c| CameraCast::new(&c.model, &projector, &finger, &albedo, &params.skin))
             .collect();
         let extent = schedule.extent(p.width, p.height) as u32;
         let lights = schedule
@@ -169,7 +185,27 @@ impl SimRig {
             .iter()
             .map(|pat| PatternLight::new(pat, extent, p))
             .collect();
+        let motion = trajectory(
+            &params.motion,
+            seed,
+            schedule.frame_count(),
+            params.render.frame_period_us,
+        );
+        let profile = params.skin.profile();
+        let skin = (!profile.is_empty()).then(|| {
+            let grid = scatter::SkinGrid::new(&finger, &albedo, scatter::grid_spacing(&profile));
+            let axis = orientation_axis(schedule.orientation);
+            let still = grid.light(&finger, &projector, axis, &Vector3::zeros());
+            SkinState {
+                grid,
+                still,
+                profile,
+                scattered: Mutex::new(HashMap::new()),
+            }
+        });
         Ok(SimRig {
+            skin,
+            motion,
             params: params.clone(),
             schedule: schedule.clone(),
             finger,
@@ -219,11 +255,60 @@ impl SimRig {
             }
         };
         let key = render::noise_key(self.params.seed, scan, camera, k);
+        let shift = self
+            .motion
+            .get(k)
+            .map(|m| Vector3::from(*m))
+            .unwrap_or_default();
+        let moved;
+        let cast = if shift == Vector3::zeros() {
+            &self.casts[camera]
+        } else {
+            let p = &self.params;
+            moved = CameraCast::moved(
+                &self.calibration.cameras[camera].model,
+                &self.calibration.projector.model,
+                &self.finger,
+                &self.albedo,
+                &p.skin,
+                &shift,
+                Some(&self.casts[camera]),
+            );
+            &moved
+        };
+        let field = self.skin.as_ref().and_then(|sk| {
+            (k < self.lights.len()).then(|| {
+                let mut cache = sk.scattered.lock().unwrap_or_else(|e| e.into_inner());
+                cache
+                    .entry(k)
+                    .or_insert_with(|| {
+                        let moved;
+                        let gl = if shift == Vector3::zeros() {
+                            &sk.still
+                        } else {
+                            moved = sk.grid.light(
+                                &self.finger,
+                                &self.calibration.projector.model,
+                                orientation_axis(self.schedule.orientation),
+                                &shift,
+                            );
+                            &moved
+                        };
+                        Arc::new(sk.grid.scattered(gl, light, r.peak_dn as f32, &sk.profile))
+                    })
+                    .clone()
+            })
+        });
         render::render_frame(
-            &self.casts[camera],
+            cast,
             light,
             self.schedule.orientation,
             r,
+            &self.params.skin,
+            field
+                .as_ref()
+                .zip(self.skin.as_ref())
+                .map(|(f, sk)| (&sk.grid, f.as_slice())),
             key,
             sequence,
             sequence * r.frame_period_us,
@@ -233,6 +318,56 @@ impl SimRig {
     pub fn pattern_count(&self) -> usize {
         self.lights.len()
     }
+
+    /// truth/motion.json: the motion parameters and every frame's offset from frame 0.
+    pub fn motion_truth(&self) -> serde_json::Value {
+        let period = self.params.render.frame_period_us;
+        serde_json::json!({
+            "model": "translation: drift + tremor (docs/simulator.md, \"Motion\")",
+            "params": self.params.motion,
+            "frames": self.motion.iter().enumerate().map(|(k, d)| serde_json::json!({
+                "pattern": k,
+                "t_us": k as u64 * period,
+                "offset_mm": d,
+            })).collect::<Vec<_>>(),
+        })
+    }
+}
+
+fn orientation_axis(o: crate::algo::phase::FringeOrientation) -> usize {
+    match o {
+        crate::algo::phase::FringeOrientation::Vertical => 0,
+        crate::algo::phase::FringeOrientation::Horizontal => 1,
+    }
+}
+
+/// The finger's offset at each of `frames` frames `period_us` apart (`MotionParams`).
+pub fn trajectory(
+    m: &params::MotionParams,
+    seed: u64,
+    frames: usize,
+    period_us: u64,
+) -> Vec<[f64; 3]> {
+    if m.is_still() {
+        return vec![[0.0; 3]; frames];
+    }
+    let mut rng = Rng::new(seed, stream::MOTION);
+    // A direction uniform on the sphere, and a phase.
+    let z = rng.uniform(-1.0, 1.0);
+    let a = rng.uniform(0.0, std::f64::consts::TAU);
+    let r = (1.0 - z * z).sqrt();
+    let u = Vector3::new(r * a.cos(), r * a.sin(), z);
+    let phase = rng.uniform(0.0, std::f64::consts::TAU);
+    let amp = m.tremor_um * 1e-3;
+    (0..frames)
+        .map(|k| {
+            let t = k as f64 * period_us as f64 * 1e-6;
+            let tremor =
+                amp * ((std::f64::consts::TAU * m.tremor_hz * t + phase).sin() - phase.sin());
+            let d = vec3(m.drift_mm_s) * t + u * tremor;
+            [d.x, d.y, d.z]
+        })
+        .collect()
 }
 
 /// The finger's shape: the `[sim.finger]` keys, moved by the seeded `shape_jitter` (each key by
@@ -361,6 +496,26 @@ fn validate(p: &SimParams) -> Result<(), SimError> {
     ] {
         if !(v.is_finite() && v >= 0.0) {
             return Err(invalid(k, format!("must be ≥ 0, not {v}")));
+        }
+    }
+    let (sk, m) = (&p.skin, &p.motion);
+    for (k, v, lo, hi) in [
+        ("skin.scatter_scale", sk.scatter_scale, 0.0, 4.0),
+        ("skin.specular_f0", sk.specular_f0, 0.0, 1.0),
+        (
+            "skin.specular_exponent",
+            sk.specular_exponent,
+            1.0,
+            10_000.0,
+        ),
+        ("motion.drift_mm_s", m.drift_mm_s[0], -100.0, 100.0),
+        ("motion.drift_mm_s", m.drift_mm_s[1], -100.0, 100.0),
+        ("motion.drift_mm_s", m.drift_mm_s[2], -100.0, 100.0),
+        ("motion.tremor_um", m.tremor_um, 0.0, 1000.0),
+        ("motion.tremor_hz", m.tremor_hz, 0.1, 100.0),
+    ] {
+        if !(v >= lo && v <= hi) {
+            return Err(invalid(k, format!("must be in [{lo}, {hi}], not {v}")));
         }
     }
     if !(p.projector.pattern_bits >= 1 && p.projector.pattern_bits <= 16) {

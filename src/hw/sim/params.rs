@@ -13,6 +13,8 @@ pub struct SimParams {
     pub finger: FingerParams,
     pub print: PrintParams,
     pub render: RenderParams,
+    pub skin: SkinParams,
+    pub motion: MotionParams,
     pub projector: SimProjector,
     pub cameras: Vec<SimCamera>,
     pub devices: DeviceParams,
@@ -52,6 +54,8 @@ impl Default for SimParams {
             finger: FingerParams::default(),
             print: PrintParams::default(),
             render: RenderParams::default(),
+            skin: SkinParams::default(),
+            motion: MotionParams::default(),
             projector: SimProjector::default(),
             cameras: vec![
                 cam("cam-left", -45.0),
@@ -194,6 +198,129 @@ impl Default for RenderParams {
             exposure_us: 8000,
             frame_period_us: 16_667,
         }
+    }
+}
+
+/// Colour of the projector's light, which sets how far it spreads under the skin.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LightColour {
+    Red,
+    Green,
+    Blue,
+    /// Equal parts of the three (a white LED seen by a monochrome camera).
+    White,
+}
+
+/// `[sim.skin]`: how skin returns the projected light (docs/simulator.md, "Skin").
+///
+/// Subsurface scattering: light entering at one point leaves within millimetres of it, with the
+/// diffusion profile of d'Eon & Luebke (GPU Gems 3, ch. 14, 2007), a sum of six Gaussians fitted
+/// to measured skin, per colour channel; the profile's widths are scaled by `scatter_scale`
+/// (0: no scattering, light leaves where it lands — today's ideal). A thin specular layer (sebum,
+/// the stratum corneum's Fresnel reflection) keeps the pattern's full contrast: Schlick's
+/// Fresnel term with reflectance `specular_f0` at normal incidence and a normalised Blinn–Phong
+/// lobe of exponent `specular_exponent`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SkinParams {
+    pub light: LightColour,
+    /// Multiplies the profile's widths (1: the measured profile; 0: none), [0, 4].
+    pub scatter_scale: f64,
+    /// Specular reflectance at normal incidence (skin ≈ 0.028: refractive index 1.4), [0, 1].
+    pub specular_f0: f64,
+    /// Blinn–Phong exponent of the specular lobe, [1, 10000].
+    pub specular_exponent: f64,
+}
+
+impl Default for SkinParams {
+    fn default() -> Self {
+        SkinParams {
+            light: LightColour::Blue,
+            scatter_scale: 0.0,
+            specular_f0: 0.0,
+            specular_exponent: 20.0,
+        }
+    }
+}
+
+/// `[sim.motion]`: the finger's rigid motion during a capture — a hand held in the air drifts
+/// and trembles (physiological tremor, 8–12 Hz). A translation of the whole finger, frame by
+/// frame: frame k of the sequence (at tₖ = k · `render.frame_period_us`) is rendered with the
+/// finger moved by `drift_mm_s`·tₖ + `tremor_um`·u·(sin(2π·`tremor_hz`·tₖ + φ) − sin φ), with
+/// the direction u and phase φ drawn from the seed; frame 0 is the still finger the truth
+/// describes, and truth/motion.json gives every frame's offset. Rotation is not modelled.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MotionParams {
+    /// Constant velocity, world mm/s, each within ±100.
+    pub drift_mm_s: [f64; 3],
+    /// Tremor's peak displacement, µm, [0, 1000].
+    pub tremor_um: f64,
+    /// Tremor's frequency, Hz, [0.1, 100].
+    pub tremor_hz: f64,
+}
+
+impl Default for MotionParams {
+    fn default() -> Self {
+        MotionParams {
+            drift_mm_s: [0.0; 3],
+            tremor_um: 0.0,
+            tremor_hz: 10.0,
+        }
+    }
+}
+
+impl MotionParams {
+    pub fn is_still(&self) -> bool {
+        self.tremor_um == 0.0 && self.drift_mm_s.iter().all(|v| *v == 0.0)
+    }
+}
+
+/// d'Eon & Luebke's skin diffusion profile (GPU Gems 3, ch. 14, "Advanced Techniques for
+/// Realistic Real-Time Skin Rendering", 2007): variances in mm² and the (red, green, blue)
+/// weight of each normalised 2D Gaussian. Each channel's weights sum to 1.
+pub const SKIN_PROFILE: [(f64, [f64; 3]); 6] = [
+    (0.0064, [0.233, 0.455, 0.649]),
+    (0.0484, [0.100, 0.336, 0.344]),
+    (0.187, [0.118, 0.198, 0.0]),
+    (0.567, [0.113, 0.007, 0.007]),
+    (1.99, [0.358, 0.004, 0.0]),
+    (7.41, [0.078, 0.0, 0.0]),
+];
+
+impl SkinParams {
+    /// The scattering profile for this light: (σ in mm, weight) of each Gaussian with a weight,
+    /// widths scaled by `scatter_scale`; empty without scattering.
+    pub fn profile(&self) -> Vec<(f64, f64)> {
+        if self.scatter_scale <= 0.0 {
+            return Vec::new();
+        }
+        SKIN_PROFILE
+            .iter()
+            .map(|(var, w)| {
+                let weight = match self.light {
+                    LightColour::Red => w[0],
+                    LightColour::Green => w[1],
+                    LightColour::Blue => w[2],
+                    LightColour::White => (w[0] + w[1] + w[2]) / 3.0,
+                };
+                (var.sqrt() * self.scatter_scale, weight)
+            })
+            .filter(|&(_, w)| w > 0.0)
+            .collect()
+    }
+
+    /// The fraction of a sinusoid's modulation of period `period_mm` on a plane that survives
+    /// the scattering: the profile's transfer function Σ wₖ·exp(−2π²σₖ²/Λ²).
+    pub fn modulation_transfer(&self, period_mm: f64) -> f64 {
+        let p = self.profile();
+        if p.is_empty() {
+            return 1.0;
+        }
+        p.iter()
+            .map(|(s, w)| w * (-2.0 * (std::f64::consts::PI * s / period_mm).powi(2)).exp())
+            .sum()
     }
 }
 

@@ -8,7 +8,7 @@
 //! falloff, plus ambient light; then camera defocus blur, Gaussian noise and quantisation.
 
 use super::finger::Finger;
-use super::params::{RenderParams, SimProjector};
+use super::params::{RenderParams, SimProjector, SkinParams};
 use super::rng::{gaussian, mix64, stream};
 use crate::algo::camera::Pinhole;
 use crate::algo::phase::{FringeOrientation, Pattern};
@@ -39,7 +39,12 @@ pub struct CameraCast {
     pub proj: Vec<[f32; 2]>,
     /// albedo·cos(incidence)·falloff for lit pixels, else 0.
     pub radiance: Vec<f32>,
+    /// The specular layer's share of the light for lit pixels (Fresnel × normalised
+    /// Blinn–Phong lobe × cos(incidence) × falloff; `SkinParams`), else 0.
+    pub specular: Vec<f32>,
     pub albedo: Vec<f32>,
+    /// (λ, θ, q) of each hit, a seed for the cast of the finger moved a little (NaN: no hit).
+    pub seed: Vec<[f32; 3]>,
 }
 
 /// A smooth seeded albedo over the rolled domain (a few long-wavelength sinusoids).
@@ -88,21 +93,66 @@ impl CameraCast {
         projector: &Pinhole,
         finger: &Finger,
         albedo: &Albedo,
+        skin: &SkinParams,
+    ) -> CameraCast {
+        CameraCast::moved(
+            camera,
+            projector,
+            finger,
+            albedo,
+            skin,
+            &Vector3::zeros(),
+            None,
+        )
+    }
+
+    /// The cast of the finger translated by `shift` (world mm; the finger's motion during a
+    /// capture). With the still finger's cast as `reference`, each pixel's hit is found by
+    /// Newton from the reference hit (exact, and far cheaper than a search), falling back to
+    /// the full search where that does not converge or there was no hit.
+    pub fn moved(
+        camera: &Pinhole,
+        projector: &Pinhole,
+        finger: &Finger,
+        albedo: &Albedo,
+        skin: &SkinParams,
+        shift: &Vector3<f64>,
+        reference: Option<&CameraCast>,
     ) -> CameraCast {
         let (w, h) = (camera.width as usize, camera.height as usize);
         let n = w * h;
-        let origin = camera.centre_mm();
-        let light = projector.centre_mm();
-        let d0 = light.norm();
+        // The finger moved by `shift` is the still finger seen from `origin − shift` and lit
+        // from `light − shift`.
+        let origin = camera.centre_mm() - shift;
+        let light = projector.centre_mm() - shift;
+        let d0 = projector.centre_mm().norm();
         let nan3 = [f32::NAN; 3];
         let nan2 = [f32::NAN; 2];
+        let slack = 3.0 * shift.norm();
         let rows: Vec<Vec<PixelTruth>> = (0..h)
             .into_par_iter()
             .map(|row| {
                 (0..w)
                     .map(|col| {
                         let d = camera.pixel_ray(col as f64, row as f64);
-                        cast_pixel(&origin, &d, projector, finger, albedo, &light, d0)
+                        // Seeded only where the ray meets the surface squarely: a grazing ray
+                        // can converge on ridge crests the full search rightly passes by.
+                        let seed = reference.and_then(|r| {
+                            let i = row * w + col;
+                            let (s, n) = (r.seed[i], r.base_normal[i]);
+                            let facing =
+                                (d.x * n[0] as f64 + d.y * n[1] as f64 + d.z * n[2] as f64).abs()
+                                    / d.norm();
+                            (s[0].is_finite() && facing > 0.3).then_some((
+                                s[0] as f64,
+                                s[1] as f64,
+                                s[2] as f64,
+                            ))
+                        });
+                        let hit = seed
+                            .and_then(|s| finger.intersect_near(&origin, &d, s, slack))
+                            .or_else(|| finger.intersect(&origin, &d));
+                        cast_pixel(hit, shift, &d, projector, finger, albedo, skin, &light, d0)
                     })
                     .collect()
             })
@@ -117,7 +167,9 @@ impl CameraCast {
             st: vec![nan2; n],
             proj: vec![nan2; n],
             radiance: vec![0.0; n],
+            specular: vec![0.0; n],
             albedo: vec![0.0; n],
+            seed: vec![nan3; n],
         };
         for (i, px) in rows.into_iter().flatten().enumerate() {
             cast.flags[i] = px.flags;
@@ -127,7 +179,9 @@ impl CameraCast {
             cast.st[i] = px.st;
             cast.proj[i] = px.proj;
             cast.radiance[i] = px.radiance;
+            cast.specular[i] = px.specular;
             cast.albedo[i] = px.albedo;
+            cast.seed[i] = px.seed;
         }
         cast
     }
@@ -145,19 +199,26 @@ struct PixelTruth {
     st: [f32; 2],
     proj: [f32; 2],
     radiance: f32,
+    specular: f32,
     albedo: f32,
+    seed: [f32; 3],
 }
 
 fn f3(v: &Vector3<f64>) -> [f32; 3] {
     [v.x as f32, v.y as f32, v.z as f32]
 }
 
+/// The truth of one pixel whose ray found `hit` on the still finger (in its frame: the finger
+/// is moved by `shift`, `light` is the projector's centre − `shift`).
+#[allow(clippy::too_many_arguments)]
 fn cast_pixel(
-    origin: &Vector3<f64>,
+    hit: Option<super::finger::SurfaceHit>,
+    shift: &Vector3<f64>,
     d: &Vector3<f64>,
     projector: &Pinhole,
     finger: &Finger,
     albedo: &Albedo,
+    skin: &SkinParams,
     light: &Vector3<f64>,
     d0: f64,
 ) -> PixelTruth {
@@ -169,13 +230,16 @@ fn cast_pixel(
         st: [f32::NAN; 2],
         proj: [f32::NAN; 2],
         radiance: 0.0,
+        specular: 0.0,
         albedo: 0.0,
+        seed: [f32::NAN; 3],
     };
-    let Some(hit) = finger.intersect(origin, d) else {
+    let Some(hit) = hit else {
         return px;
     };
+    px.seed = [hit.lambda as f32, hit.theta as f32, hit.q as f32];
     px.flags = HIT;
-    px.point = f3(&hit.point);
+    px.point = f3(&(hit.point + shift));
     px.base_normal = f3(&hit.base_normal);
     px.height = hit.height as f32;
     px.st = [hit.s as f32, hit.t as f32];
@@ -189,7 +253,7 @@ fn cast_pixel(
     if hit.normal.dot(&l) <= 0.0 || !finger.unshadowed(&hit.point, hit.t, light) {
         return px;
     }
-    let Some([u, v]) = projector.project(&hit.point) else {
+    let Some([u, v]) = projector.project(&(hit.point + shift)) else {
         return px;
     };
     let (pw, ph) = (projector.width as f64, projector.height as f64);
@@ -199,7 +263,18 @@ fn cast_pixel(
     px.flags |= LIT;
     px.proj = [u as f32, v as f32];
     let cos_inc = hit.normal.dot(&l).max(0.0);
-    px.radiance = (a * cos_inc * (d0 / dist).powi(2)) as f32;
+    let falloff = (d0 / dist).powi(2);
+    px.radiance = (a * cos_inc * falloff) as f32;
+    if skin.specular_f0 > 0.0 {
+        // Normalised Blinn–Phong with Schlick's Fresnel term, as radiance relative to a white
+        // Lambertian surface (whose BRDF is 1/π): π·F·(n+2)/(8π)·(n·h)ⁿ·cos(incidence).
+        let v = -d.normalize();
+        let hv = (l + v).normalize();
+        let nh = hit.normal.dot(&hv).max(0.0);
+        let fresnel = skin.specular_f0 + (1.0 - skin.specular_f0) * (1.0 - l.dot(&hv)).powi(5);
+        let e = skin.specular_exponent;
+        px.specular = (fresnel * (e + 2.0) / 8.0 * nh.powf(e) * cos_inc * falloff) as f32;
+    }
     px
 }
 
@@ -297,6 +372,8 @@ pub fn render_frame(
     light: &PatternLight,
     orientation: FringeOrientation,
     r: &RenderParams,
+    skin: &SkinParams,
+    scattered: Option<(&super::scatter::SkinGrid, &[f32])>,
     noise_key: u64,
     sequence: u64,
     timestamp_us: u64,
@@ -306,19 +383,36 @@ pub fn render_frame(
         FringeOrientation::Vertical => 0,
         FringeOrientation::Horizontal => 1,
     };
+    let peak = r.peak_dn as f32;
+    // Light entering the skin at each pixel (the diffuse part before it spreads).
+    let entering = |i: usize| {
+        if cast.flags[i] & LIT != 0 {
+            cast.radiance[i] * peak * light.at(cast.proj[i][axis])
+        } else {
+            0.0
+        }
+    };
     let mut img: Vec<f32> = (0..w * h)
         .into_par_iter()
         .map(|i| {
             if cast.flags[i] & HIT == 0 {
                 return 0.0;
             }
-            let mut v = cast.albedo[i] * r.ambient_dn as f32;
-            if cast.flags[i] & LIT != 0 {
-                v += cast.radiance[i] * r.peak_dn as f32 * light.at(cast.proj[i][axis]);
-            }
-            v
+            let diffuse = match scattered {
+                // Subsurface scattering: what leaves the skin at this hit's (s, t).
+                Some((grid, field)) => grid.sample(field, cast.st[i][0], cast.st[i][1]),
+                None => entering(i),
+            };
+            cast.albedo[i] * r.ambient_dn as f32 + diffuse
         })
         .collect();
+    if skin.specular_f0 > 0.0 {
+        img.par_iter_mut().enumerate().for_each(|(i, o)| {
+            if cast.flags[i] & LIT != 0 {
+                *o += cast.specular[i] * peak * light.at(cast.proj[i][axis]);
+            }
+        });
+    }
     if r.blur_px > 0.0 {
         img = gaussian_blur(&img, w, h, r.blur_px);
     }
@@ -356,6 +450,68 @@ pub fn render_frame(
 /// Key for the noise of one frame of one scan of one camera.
 pub fn noise_key(seed: u64, scan: u64, camera: usize, frame: usize) -> u64 {
     mix64(seed ^ mix64(stream::NOISE ^ mix64(scan ^ mix64(((camera as u64) << 32) | frame as u64))))
+}
+
+/// A Gaussian blur of any σ (pixels): the exact separable kernel up to σ = 8, beyond it three
+/// running boxes (Wells 1986: the same variance, transfer within 1% of the Gaussian's where it
+/// is above 0.05), whose cost does not grow with σ. Beyond the image's edge: clamped (kernel) or
+/// zero (boxes) — the finger's light does not reach the edge on any shipped rig.
+pub fn blur_any(img: &[f32], w: usize, h: usize, sigma: f64) -> Vec<f32> {
+    if sigma <= 1e-3 {
+        return img.to_vec();
+    }
+    if sigma <= 8.0 {
+        return gaussian_blur(img, w, h, sigma);
+    }
+    // Three boxes of widths wl, wl, wu (odd) whose variances sum to σ² (Kovesi's choice).
+    let ideal = (12.0 * sigma * sigma / 3.0 + 1.0).sqrt();
+    let mut wl = ideal.floor() as usize;
+    if wl % 2 == 0 {
+        wl -= 1;
+    }
+    let wu = wl + 2;
+    let m = ((12.0 * sigma * sigma - 3.0 * (wl * wl) as f64 - 12.0 * wl as f64 - 9.0)
+        / (-4.0 * wl as f64 - 4.0))
+        .round() as usize;
+    let mut cur = img.to_vec();
+    for k in 0..3 {
+        let width = if k < m { wl } else { wu };
+        cur = box_pass(&cur, w, h, width / 2, true);
+        cur = box_pass(&cur, w, h, width / 2, false);
+    }
+    cur
+}
+
+/// One running-box average of half-width `r` along rows (`rows`) or columns, zero outside.
+fn box_pass(img: &[f32], w: usize, h: usize, r: usize, rows: bool) -> Vec<f32> {
+    let (n, lines, stride, step) = if rows { (w, h, w, 1) } else { (h, w, 1, w) };
+    let norm = 1.0 / (2 * r + 1) as f64;
+    let mut out = vec![0f32; w * h];
+    let cols: Vec<Vec<f32>> = (0..lines)
+        .into_par_iter()
+        .map(|l| {
+            let at = |i: isize| -> f64 {
+                if i < 0 || i >= n as isize {
+                    0.0
+                } else {
+                    img[l * stride + i as usize * step] as f64
+                }
+            };
+            let mut acc: f64 = (-(r as isize)..=r as isize).map(at).sum();
+            let mut line = Vec::with_capacity(n);
+            for i in 0..n as isize {
+                line.push((acc * norm) as f32);
+                acc += at(i + r as isize + 1) - at(i - r as isize);
+            }
+            line
+        })
+        .collect();
+    for (l, line) in cols.iter().enumerate() {
+        for (i, v) in line.iter().enumerate() {
+            out[l * stride + i * step] = *v;
+        }
+    }
+    out
 }
 
 /// Separable Gaussian blur, edges clamped.

@@ -63,6 +63,7 @@ pub mod stream {
     pub const ALBEDO: u64 = 4;
     pub const NOISE: u64 = 5;
     pub const SHAPE: u64 = 6;
+    pub const MOTION: u64 = 7;
 }
 
 #[cfg(test)]
