@@ -513,7 +513,7 @@ fn camera_reports(result: &ScanResult) -> Vec<CameraReport> {
                 id: c.id.clone(),
                 decoded_pixels: decoded,
                 points_in_cloud: origin.iter().filter(|o| o.0 as usize == i).count(),
-                decode: c.phase.stats,
+                decode: c.phase.stats.clone(),
                 triangulation_failed: decoded
                     .saturating_sub(c.points.valid() + c.outside_working_volume),
                 outside_working_volume: c.outside_working_volume,

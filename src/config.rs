@@ -210,10 +210,32 @@ impl Config {
 
     /// Parses and validates config text; `source` names it in errors.
     pub fn parse(text: &str, source: &str) -> Result<Config, ConfigError> {
-        let file: FileConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let parse_error = |e: toml::de::Error| ConfigError::Parse {
             source_name: source.to_string(),
             message: e.to_string().trim_end().replace('\n', "\n  "),
-        })?;
+        };
+        let mut file: FileConfig = toml::from_str(text).map_err(parse_error)?;
+        // A simulator preset fills in the `[sim]` keys the file does not set.
+        if let Some(name) = file.sim.preset.clone() {
+            let preset =
+                crate::hw::sim::params::preset(&name).ok_or_else(|| ConfigError::Invalid {
+                    source_name: source.to_string(),
+                    key: "sim.preset".into(),
+                    why: format!(
+                        "unknown preset {name:?} (presets: {})",
+                        crate::hw::sim::params::PRESETS.map(|p| p.0).join(", ")
+                    ),
+                })?;
+            let mut table: toml::Table = text.parse().map_err(parse_error)?;
+            let preset: toml::Table = preset.parse().map_err(parse_error)?;
+            let sim = table
+                .entry("sim")
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            if let toml::Value::Table(sim) = sim {
+                merge_under(sim, preset);
+            }
+            file = toml::Value::Table(table).try_into().map_err(parse_error)?;
+        }
         let cfg = Config {
             source: source.to_string(),
             file,
@@ -403,6 +425,19 @@ fn numeric_leaves(
     }
 }
 
+/// Adds `under`'s keys to `over` where `over` has none (tables merged key by key).
+fn merge_under(over: &mut toml::Table, under: toml::Table) {
+    for (k, v) in under {
+        match (over.get_mut(&k), v) {
+            (Some(toml::Value::Table(o)), toml::Value::Table(u)) => merge_under(o, u),
+            (Some(_), _) => {}
+            (None, v) => {
+                over.insert(k, v);
+            }
+        }
+    }
+}
+
 /// The range (closed) of every numeric config key, by its path with array indices written `[]`:
 /// checked at load and at `ctl reload` before anything else, so no value can ask a stage for
 /// unbounded work (print pixels ∝ ppi², base cells ∝ 1/cell_mm², landmarks × vertices, sweeps).
@@ -436,6 +471,7 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("decode.min_fringe_contrast", 0.0, 1.0),
     ("decode.grow_step_rad", 0.0, std::f64::consts::PI),
     ("decode.edge_margin_px", 0.0, 10_000.0),
+    ("decode.max_motion_px", 0.0, 10_000.0),
     ("merge.overlap_tolerance_mm", 1e-3, 10.0),
     ("merge.normal_span_px", 1.0, 100.0),
     ("merge.stride", 1.0, 64.0),

@@ -26,6 +26,17 @@ const LOW_MODULATION: u8 = 3;
 const INCONSISTENT: u8 = 4;
 const WASHED_OUT: u8 = 6;
 const UNLIT: u8 = 7;
+const INCONSISTENT_FRAMES: u8 = 8;
+const NEIGHBOURS_8: [(isize, isize); 8] = [
+    (-1, -1),
+    (0, -1),
+    (1, -1),
+    (-1, 0),
+    (1, 0),
+    (-1, 1),
+    (0, 1),
+    (1, 1),
+];
 
 /// Decodes one camera's frames (in schedule order) into projector coordinates.
 ///
@@ -90,7 +101,13 @@ pub fn decode_phase<T: Sample>(
     drop(samples);
     let sigma = noise.sigma_dn.max(1e-3 * full_scale / 255.0);
     let fine_floor = floor.max(params.min_snr * sigma);
+    let dof = residual_dof(&levels);
     let rules = Rules {
+        max_residual_var: if dof > 0 {
+            chi2_quantile_1e6(dof) / dof as f32 * sigma * sigma
+        } else {
+            f32::INFINITY
+        },
         min_ratio: params.min_fringe_contrast * fringe_contrast,
         floor,
         fine_floor,
@@ -105,7 +122,7 @@ pub fn decode_phase<T: Sample>(
     let mut modulation = vec![0f32; n_px];
     let mut texture = vec![0f32; n_px];
     let mut state = vec![UNLIT; n_px];
-    let per_row: Vec<(Vec<Candidate>, ResidualHistogram)> = coord
+    let per_row: Vec<(Vec<Candidate>, ResidualHistogram, SignedHistogram)> = coord
         .par_chunks_mut(w)
         .zip(modulation.par_chunks_mut(w))
         .zip(texture.par_chunks_mut(w))
@@ -122,10 +139,33 @@ pub fn decode_phase<T: Sample>(
         )
         .collect();
     let mut histogram = ResidualHistogram::default();
+    let mut signed = SignedHistogram::new(nl.saturating_sub(1));
     let mut candidates = Vec::new();
-    for (c, hist) in per_row {
+    for (c, hist, sh) in per_row {
         candidates.extend(c);
         histogram.add(&hist);
+        signed.add(&sh);
+    }
+    // The motion between levels: e = prediction − measurement in level k's radians, so the
+    // finer level's coordinate moved by −e/2π of its period.
+    let motion_px: Vec<f32> = (1..nl)
+        .map(|k| {
+            let period = (extent / schedule.levels[k].periods) as f32;
+            -signed.median(k - 1) / TAU * period
+        })
+        .collect();
+    if params.max_motion_px > 0.0
+        && let Some((k, m)) = motion_px
+            .iter()
+            .enumerate()
+            .find(|(_, m)| m.abs() > params.max_motion_px)
+    {
+        return Err(DecodeError::Motion {
+            previous: k,
+            level: k + 1,
+            motion_px: *m,
+            limit: params.max_motion_px,
+        });
     }
 
     // Pass 3.
@@ -138,6 +178,47 @@ pub fn decode_phase<T: Sample>(
             params.grow_step_rad,
             &[UNLIT, SATURATED, WASHED_OUT],
         );
+    }
+    // An order that disagrees with its neighbours' by more than half a period is wrong, or its
+    // pixel saw another surface point (an edge that moved, a mixed pixel): masked as
+    // inconsistent. Neighbours' coordinates differ by the local gradient, ≪ π on the surface.
+    if nl > 1 {
+        let decoded = |s: u8| s == SEED || s == GROWN;
+        let outliers: Vec<usize> = (0..h)
+            .into_par_iter()
+            .flat_map_iter(|y| {
+                let mut out = Vec::new();
+                for x in 0..w {
+                    let i = y * w + x;
+                    if !decoded(state[i]) {
+                        continue;
+                    }
+                    let mut nb = [0f32; 8];
+                    let mut n = 0;
+                    for (dx, dy) in NEIGHBOURS_8 {
+                        let (xx, yy) = (x as isize + dx, y as isize + dy);
+                        if xx < 0 || yy < 0 || xx >= w as isize || yy >= h as isize {
+                            continue;
+                        }
+                        let j = yy as usize * w + xx as usize;
+                        if decoded(state[j]) {
+                            nb[n] = coord[j];
+                            n += 1;
+                        }
+                    }
+                    if n >= 4 {
+                        let (_, med, _) = nb[..n].select_nth_unstable_by(n / 2, f32::total_cmp);
+                        if (coord[i] - *med).abs() > std::f32::consts::PI {
+                            out.push(i);
+                        }
+                    }
+                }
+                out
+            })
+            .collect();
+        for i in outliers {
+            state[i] = INCONSISTENT;
+        }
     }
     let scale = (extent / (std::f64::consts::TAU * schedule.levels[nl - 1].periods)) as f32;
     let (lo, hi) = (params.edge_margin_px, extent as f32 - params.edge_margin_px);
@@ -168,6 +249,7 @@ pub fn decode_phase<T: Sample>(
                     CANDIDATE => n.unreliable_order += 1,
                     SATURATED => n.saturated += 1,
                     INCONSISTENT => n.inconsistent_order += 1,
+                    INCONSISTENT_FRAMES => n.inconsistent_frames += 1,
                     WASHED_OUT => n.washed_out += 1,
                     LOW_MODULATION => n.low_modulation += 1,
                     _ => n.unlit += 1,
@@ -199,6 +281,7 @@ pub fn decode_phase<T: Sample>(
             fine_min_modulation_dn: fine_floor,
             fringe_contrast,
             median_order_residual_rad: histogram.median(),
+            motion_px,
         },
     })
 }
@@ -478,7 +561,17 @@ fn median_contrast(samples: &[Samples]) -> f32 {
     *r.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1
 }
 
+/// The χ² quantile with `dof` degrees of freedom exceeded with probability 10⁻⁶
+/// (Wilson–Hilferty: within 2% of the exact value for dof ≥ 1).
+fn chi2_quantile_1e6(dof: u32) -> f32 {
+    let (d, z) = (dof as f32, 4.753_424);
+    let a = 2.0 / (9.0 * d);
+    d * (1.0 - a + z * a.sqrt()).powi(3)
+}
+
 struct Rules {
+    /// Largest per-pixel phase-shift residual variance (Σ RSS / Σ (N − 3)) the noise explains.
+    max_residual_var: f32,
     /// Smallest finest/coarsest modulation ratio.
     min_ratio: f32,
     floor: f32,
@@ -524,6 +617,48 @@ impl ResidualHistogram {
     }
 }
 
+/// Signed order residuals of the seeds in 512 bins over [−π, π], per transition: their median
+/// without storing them.
+#[derive(Clone)]
+struct SignedHistogram(Vec<[u32; 512]>);
+
+impl SignedHistogram {
+    fn new(transitions: usize) -> SignedHistogram {
+        SignedHistogram(vec![[0; 512]; transitions])
+    }
+
+    fn push(&mut self, k: usize, e: f32) {
+        let b = ((e + std::f32::consts::PI) * (512.0 / TAU)) as usize;
+        self.0[k][b.min(511)] += 1;
+    }
+
+    fn add(&mut self, o: &SignedHistogram) {
+        for (a, b) in self.0.iter_mut().zip(&o.0) {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
+        }
+    }
+
+    /// The median of transition `k`, interpolated within its bin (0 when empty).
+    fn median(&self, k: usize) -> f32 {
+        let h = &self.0[k];
+        let n: u64 = h.iter().map(|&c| c as u64).sum();
+        if n == 0 {
+            return 0.0;
+        }
+        let mut seen = 0u64;
+        for (i, &c) in h.iter().enumerate() {
+            if c > 0 && 2 * (seen + c as u64) >= n {
+                let frac = (n as f64 / 2.0 - seen as f64) / c as f64;
+                return ((i as f64 + frac) * (TAU as f64 / 512.0)) as f32 - std::f32::consts::PI;
+            }
+            seen += c as u64;
+        }
+        0.0
+    }
+}
+
 /// Classifies one measured row: modulation rules per level, then temporal unwrapping with a
 /// per-pixel order test. At the transition k → k+1 the prediction `r·Φ_k` has noise
 /// `σ_pred = σ·√(r²·(2/N_k)/B_k² + (2/N_{k+1})/B_{k+1}²)`; rounding picks the order, and the pixel
@@ -541,11 +676,13 @@ fn classify_row(
     row: usize,
     state: &mut [u8],
     abs: &mut [f32],
-) -> (Vec<Candidate>, ResidualHistogram) {
+) -> (Vec<Candidate>, ResidualHistogram, SignedHistogram) {
     let nl = levels.len();
     let w = state.len();
     let mut candidates = Vec::new();
     let mut hist = ResidualHistogram::default();
+    let mut signed = SignedHistogram::new(nl.saturating_sub(1));
+    let mut residuals = [0f32; crate::limits::MAX_LEVELS];
     for col in 0..w {
         let b = |k: usize| sc.modulation[k][col];
         if sc.hi[col] >= rules.full_scale {
@@ -558,6 +695,10 @@ fn classify_row(
         }
         if b(nl - 1) < rules.fine_floor {
             state[col] = LOW_MODULATION;
+            continue;
+        }
+        if sc.residual_var[col] > rules.max_residual_var {
+            state[col] = INCONSISTENT_FRAMES;
             continue;
         }
         if nl > 1 && b(nl - 1) < rules.min_ratio * b(0) {
@@ -581,6 +722,7 @@ fn classify_row(
             let sp = rules.sigma * g.sqrt();
             let trust = TAU - rules.z * sp;
             let consistent = rules.z * sp + rules.slack;
+            residuals[k] = e;
             if e.abs() > consistent && consistent < trust {
                 st = INCONSISTENT;
                 break;
@@ -601,6 +743,9 @@ fn classify_row(
             SEED => {
                 abs[col] = a;
                 hist.push(e_last);
+                for (k, e) in residuals.iter().enumerate().take(nl).skip(1) {
+                    signed.push(k - 1, *e);
+                }
             }
             CANDIDATE => candidates.push(Candidate {
                 index: (row * w + col) as u32,
@@ -611,5 +756,5 @@ fn classify_row(
             _ => {}
         }
     }
-    (candidates, hist)
+    (candidates, hist, signed)
 }

@@ -177,6 +177,10 @@ pub struct DecodeParams {
     /// Coordinates within this many pixels of either projector edge are masked: a unit-frequency
     /// phase is cyclic, so noise can wrap a point at one edge to the other.
     pub edge_margin_px: f32,
+    /// Largest motion between pattern levels a capture may show, projector pixels (the median
+    /// signed order residual of each transition, `DecodeStats::motion_px`); beyond it the
+    /// decode fails naming the transition ("the finger moved"). 0: no limit.
+    pub max_motion_px: f32,
 }
 
 impl Default for DecodeParams {
@@ -190,6 +194,7 @@ impl Default for DecodeParams {
             min_fringe_contrast: 0.5,
             grow_step_rad: 1.0,
             edge_margin_px: 8.0,
+            max_motion_px: 2.0,
         }
     }
 }
@@ -197,7 +202,7 @@ impl Default for DecodeParams {
 impl DecodeParams {
     /// Checks every field against its documented bound; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
-        let bounds: [(&str, f32, f32, f32); 8] = [
+        let bounds: [(&str, f32, f32, f32); 9] = [
             ("min_modulation", self.min_modulation, 0.0, 1.0),
             ("min_snr", self.min_snr, 0.0, 1000.0),
             ("noise_dn", self.noise_dn, 0.0, 255.0),
@@ -206,6 +211,7 @@ impl DecodeParams {
             ("min_fringe_contrast", self.min_fringe_contrast, 0.0, 1.0),
             ("grow_step_rad", self.grow_step_rad, 0.0, PI),
             ("edge_margin_px", self.edge_margin_px, 0.0, 10_000.0),
+            ("max_motion_px", self.max_motion_px, 0.0, 10_000.0),
         ];
         for (key, v, lo, hi) in bounds {
             if !(v.is_finite() && v >= lo && v <= hi) {
@@ -242,6 +248,10 @@ pub struct DecodeCounts {
     pub washed_out: usize,
     /// A precise prediction contradicted (motion, multipath, a wrong schedule).
     pub inconsistent_order: usize,
+    /// A level's frames do not fit one sinusoid beyond what the noise allows (the phase-shift
+    /// residual past its χ² quantile at 10⁻⁶): the surface point changed during the level —
+    /// motion, or a pixel on an edge that motion moves across.
+    pub inconsistent_frames: usize,
     /// Order not reliable and no reliable neighbour to grow it from.
     pub unreliable_order: usize,
     /// Within `edge_margin_px` of a projector edge.
@@ -249,7 +259,7 @@ pub struct DecodeCounts {
 }
 
 /// What the decoder measured and decided for one camera.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct DecodeStats {
     pub noise: super::noise::NoiseEstimate,
     pub counts: DecodeCounts,
@@ -261,6 +271,11 @@ pub struct DecodeStats {
     /// Median |order residual| of the decoded pixels at the finest transition, radians (0 for a
     /// one-level schedule): near the noise for a right schedule, near π/2 for a wrong one.
     pub median_order_residual_rad: f32,
+    /// Per transition between consecutive levels (coarse → fine), the median signed shift of
+    /// the finer level's coordinate from the coarser level's prediction over the trusted
+    /// pixels, projector pixels: the finger's motion between the two levels' frames, projected
+    /// on the encoded axis (≈ 0 for a still finger; the systematic part of the order residual).
+    pub motion_px: Vec<f32>,
 }
 
 /// A camera's decoded projector coordinate and quality, row-major.
@@ -288,6 +303,7 @@ impl DecodeCounts {
         self.low_modulation += o.low_modulation;
         self.washed_out += o.washed_out;
         self.inconsistent_order += o.inconsistent_order;
+        self.inconsistent_frames += o.inconsistent_frames;
         self.unreliable_order += o.unreliable_order;
         self.projector_edge += o.projector_edge;
     }
@@ -327,6 +343,17 @@ pub enum DecodeError {
     },
     #[error("invalid pattern schedule: {0}")]
     Schedule(String),
+    #[error(
+        "the finger moved during the capture: level {level}'s fringes are {motion_px:+.2} \
+         projector px from level {previous}'s prediction (decode.max_motion_px = {limit}); \
+         hold still and scan again"
+    )]
+    Motion {
+        previous: usize,
+        level: usize,
+        motion_px: f32,
+        limit: f32,
+    },
 }
 
 pub use super::decode::decode_phase;

@@ -189,6 +189,7 @@ impl SimRig {
             &params.motion,
             seed,
             schedule.frame_count(),
+            motion_reference(schedule),
             params.render.frame_period_us,
         );
         let profile = params.skin.profile();
@@ -323,7 +324,8 @@ impl SimRig {
     pub fn motion_truth(&self) -> serde_json::Value {
         let period = self.params.render.frame_period_us;
         serde_json::json!({
-            "model": "translation: drift + tremor (docs/simulator.md, \"Motion\")",
+            "model": "translation: drift + tremor (docs/algorithms.md, \"Motion\")",
+            "reference_pattern": motion_reference(&self.schedule),
             "params": self.params.motion,
             "frames": self.motion.iter().enumerate().map(|(k, d)| serde_json::json!({
                 "pattern": k,
@@ -334,6 +336,17 @@ impl SimRig {
     }
 }
 
+/// The frame whose pose the truth describes: the middle of the finest (last) level's frames,
+/// which give the cloud its depth.
+pub fn motion_reference(schedule: &PatternSchedule) -> usize {
+    let n = schedule.levels.len();
+    let first: usize = schedule.levels[..n - 1]
+        .iter()
+        .map(|l| l.steps as usize)
+        .sum();
+    first + schedule.levels[n - 1].steps as usize / 2
+}
+
 fn orientation_axis(o: crate::algo::phase::FringeOrientation) -> usize {
     match o {
         crate::algo::phase::FringeOrientation::Vertical => 0,
@@ -341,11 +354,13 @@ fn orientation_axis(o: crate::algo::phase::FringeOrientation) -> usize {
     }
 }
 
-/// The finger's offset at each of `frames` frames `period_us` apart (`MotionParams`).
+/// The finger's offset at each of `frames` frames `period_us` apart from its pose at frame
+/// `reference` (`MotionParams`).
 pub fn trajectory(
     m: &params::MotionParams,
     seed: u64,
     frames: usize,
+    reference: usize,
     period_us: u64,
 ) -> Vec<[f64; 3]> {
     if m.is_still() {
@@ -359,12 +374,14 @@ pub fn trajectory(
     let u = Vector3::new(r * a.cos(), r * a.sin(), z);
     let phase = rng.uniform(0.0, std::f64::consts::TAU);
     let amp = m.tremor_um * 1e-3;
+    let at = |k: usize| {
+        let t = k as f64 * period_us as f64 * 1e-6;
+        vec3(m.drift_mm_s) * t + u * amp * (std::f64::consts::TAU * m.tremor_hz * t + phase).sin()
+    };
+    let r = at(reference);
     (0..frames)
         .map(|k| {
-            let t = k as f64 * period_us as f64 * 1e-6;
-            let tremor =
-                amp * ((std::f64::consts::TAU * m.tremor_hz * t + phase).sin() - phase.sin());
-            let d = vec3(m.drift_mm_s) * t + u * tremor;
+            let d = at(k) - r;
             [d.x, d.y, d.z]
         })
         .collect()

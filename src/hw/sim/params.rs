@@ -8,6 +8,10 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimParams {
+    /// A named set of skin, light and motion values (`PRESETS`) filling in the keys the file
+    /// does not set; none: the ideal defaults.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub preset: Option<String>,
     /// Seeds the finger (ridges, minutiae, pose, albedo) and the sensor noise.
     pub seed: u64,
     pub finger: FingerParams,
@@ -18,6 +22,23 @@ pub struct SimParams {
     pub projector: SimProjector,
     pub cameras: Vec<SimCamera>,
     pub devices: DeviceParams,
+}
+
+/// The simulator's presets (`[sim] preset = "…"`): "ideal" (the defaults: light leaves where it
+/// lands, a still finger), "typical" and "hard" (config/presets/, their values and sources
+/// commented there).
+pub const PRESETS: [(&str, &str); 3] = [
+    ("ideal", ""),
+    (
+        "typical",
+        include_str!("../../../config/presets/typical.toml"),
+    ),
+    ("hard", include_str!("../../../config/presets/hard.toml")),
+];
+
+/// A preset's TOML (the `[sim]` tables without the `sim.` prefix).
+pub fn preset(name: &str) -> Option<&'static str> {
+    PRESETS.iter().find(|p| p.0 == name).map(|p| p.1)
 }
 
 /// `[sim.devices]`: timing of the simulated projector device and cameras.
@@ -50,6 +71,7 @@ impl Default for SimParams {
             }
         };
         SimParams {
+            preset: None,
             seed: 1,
             finger: FingerParams::default(),
             print: PrintParams::default(),
@@ -212,7 +234,7 @@ pub enum LightColour {
     White,
 }
 
-/// `[sim.skin]`: how skin returns the projected light (docs/simulator.md, "Skin").
+/// `[sim.skin]`: how skin returns the projected light (docs/algorithms.md, "Skin").
 ///
 /// Subsurface scattering: light entering at one point leaves within millimetres of it, with the
 /// diffusion profile of d'Eon & Luebke (GPU Gems 3, ch. 14, 2007), a sum of six Gaussians fitted
@@ -246,10 +268,11 @@ impl Default for SkinParams {
 
 /// `[sim.motion]`: the finger's rigid motion during a capture — a hand held in the air drifts
 /// and trembles (physiological tremor, 8–12 Hz). A translation of the whole finger, frame by
-/// frame: frame k of the sequence (at tₖ = k · `render.frame_period_us`) is rendered with the
-/// finger moved by `drift_mm_s`·tₖ + `tremor_um`·u·(sin(2π·`tremor_hz`·tₖ + φ) − sin φ), with
-/// the direction u and phase φ drawn from the seed; frame 0 is the still finger the truth
-/// describes, and truth/motion.json gives every frame's offset. Rotation is not modelled.
+/// frame: at tₖ = k · `render.frame_period_us` the finger is at
+/// `drift_mm_s`·tₖ + `tremor_um`·u·sin(2π·`tremor_hz`·tₖ + φ) (u and φ drawn from the seed),
+/// offset so that the reference frame — the middle of the finest level's frames, which give the
+/// cloud its depth — is the still finger the truth describes; truth/motion.json gives every
+/// frame's offset. Rotation is not modelled.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MotionParams {
