@@ -468,22 +468,41 @@ fn systemd_hears_ready_watchdog_and_stopping() {
             ("WATCHDOG_USEC", "1000000"),
         ],
     );
-    let mut got = String::new();
-    let mut buf = [0u8; 512];
-    while !(got.contains("READY=1") && got.contains("WATCHDOG=1")) {
-        let n = rx.recv(&mut buf).expect("no notification");
-        got.push_str(&String::from_utf8_lossy(&buf[..n]));
-        got.push('\n');
+    // Read on a thread all along: a Unix datagram socket queues only
+    // net.unix.max_dgram_qlen (10) datagrams, and the daemon does not wait for a reader.
+    let got = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+    let reader = {
+        let got = got.clone();
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 512];
+            rx.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+            while let Ok(n) = rx.recv(&mut buf) {
+                let mut g = got.lock().unwrap();
+                g.push_str(&String::from_utf8_lossy(&buf[..n]));
+                g.push('\n');
+                if g.contains("STOPPING=1") {
+                    break;
+                }
+            }
+        })
+    };
+    let t0 = Instant::now();
+    loop {
+        let g = got.lock().unwrap().clone();
+        if g.contains("READY=1") && g.contains("WATCHDOG=1") {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "no notification: {g}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
     }
     d.scan_ok();
     let (code, _) = d.terminate();
     assert_eq!(code, Some(0));
-    rx.set_read_timeout(Some(Duration::from_millis(200)))
-        .unwrap();
-    while let Ok(n) = rx.recv(&mut buf) {
-        got.push_str(&String::from_utf8_lossy(&buf[..n]));
-        got.push('\n');
-    }
+    reader.join().unwrap();
+    let got = got.lock().unwrap().clone();
     assert!(got.contains("STATUS=capturing"), "{got}");
     assert!(got.contains("STOPPING=1"), "{got}");
 }
@@ -753,12 +772,13 @@ fn the_control_socket_is_bounded() {
 /// stalled for two minutes exits 0 well before the stall ends.
 #[test]
 fn a_stage_past_its_budget_fails_the_scan_and_sigterm_is_not_held_up() {
-    let mut d = Daemon::start("budget", "processing_budget_ms = 1500", "");
+    // 5 s: a scan here takes ~1.3 s, more on a loaded machine, and must not be what fails.
+    let mut d = Daemon::start("budget", "processing_budget_ms = 5000", "");
     d.inject(&["stall", "unwrap", "120000"]);
     let v = d.scan();
     let e = v["error"].as_str().unwrap_or_default();
     assert!(
-        v["ok"] == false && e.contains("processing_budget_ms = 1500 ms in stage unwrap"),
+        v["ok"] == false && e.contains("processing_budget_ms = 5000 ms in stage unwrap"),
         "{v}"
     );
     assert!(d.running());
@@ -779,7 +799,7 @@ fn a_stage_past_its_budget_fails_the_scan_and_sigterm_is_not_held_up() {
     let (code, log) = d.terminate();
     let took = t0.elapsed();
     assert_eq!(code, Some(0), "{log}");
-    // Bounded by the budget (1.5 s) plus the capture in flight, not by the 120 s stall.
+    // Bounded by the budget (5 s) plus the capture in flight, not by the 120 s stall.
     assert!(took < Duration::from_secs(30), "SIGTERM took {took:?}");
     assert!(log.contains("in stage render"), "{log}");
 }
