@@ -108,8 +108,10 @@ impl CameraCast {
 
     /// The cast of the finger translated by `shift` (world mm; the finger's motion during a
     /// capture). With the still finger's cast as `reference`, each pixel's hit is found by
-    /// Newton from the reference hit (exact, and far cheaper than a search), falling back to
-    /// the full search where that does not converge or there was no hit.
+    /// Newton from the reference hit (the search's own solution where both converge), falling
+    /// back to the full search where the ray is grazing, Newton does not converge or there was
+    /// no hit. Not much cheaper than a full cast (~3.5 s per default-rig camera here): the
+    /// shadow ray and the ridge field dominate.
     pub fn moved(
         camera: &Pinhole,
         projector: &Pinhole,
