@@ -75,28 +75,27 @@ pub fn parse(raw: &[u8]) -> Result<Command, String> {
         _ => {
             return Err(format!(
                 "unknown command{} (status, scan, trigger, reload, inject FAULT…, clear)",
-                match words.first() {
-                    Some(w) if plain(w) => format!(" {w:?}"),
-                    _ => String::new(),
-                }
+                quoted(words.first().copied())
             ));
         }
     })
 }
 
-/// A word short and plain enough to be quoted back in an error.
-fn plain(w: &str) -> bool {
-    w.len() <= 32 && w.chars().all(|c| c.is_ascii_alphanumeric() || c == '-')
+/// ` "word"` for an error message when the word is short and plain (the input is the
+/// client's, of any content), else nothing.
+fn quoted(w: Option<&str>) -> String {
+    match w {
+        Some(w) if w.len() <= 32 && w.chars().all(|c| c.is_ascii_alphanumeric() || c == '-') => {
+            format!(" {w:?}")
+        }
+        _ => String::new(),
+    }
 }
 
 fn number(w: &str, max: u64) -> Result<u64, String> {
-    let n: u64 = w.parse().map_err(|_| {
-        if plain(w) {
-            format!("not a number: {w:?}")
-        } else {
-            "not a number".to_string()
-        }
-    })?;
+    let n: u64 = w
+        .parse()
+        .map_err(|_| format!("not a number{}", quoted(Some(w))))?;
     if n > max {
         return Err(format!("{n} is above the limit of {max}"));
     }
@@ -124,11 +123,7 @@ fn parse_fault(words: &[&str]) -> Result<Fault, String> {
                 .ok_or_else(|| {
                     format!(
                         "no processing stage{} (stages: {})",
-                        if plain(stage) {
-                            format!(" {stage:?}")
-                        } else {
-                            String::new()
-                        },
+                        quoted(Some(stage)),
                         STALL_STAGES.join(", ")
                     )
                 })?,
@@ -151,10 +146,7 @@ fn parse_fault(words: &[&str]) -> Result<Fault, String> {
         _ => {
             return Err(format!(
                 "unknown fault{}; faults: {FAULTS}",
-                match words.first() {
-                    Some(w) if plain(w) => format!(" {w:?}"),
-                    _ => String::new(),
-                }
+                quoted(words.first().copied())
             ));
         }
     })
