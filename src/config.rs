@@ -472,6 +472,7 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("decode.grow_step_rad", 0.0, std::f64::consts::PI),
     ("decode.edge_margin_px", 0.0, 10_000.0),
     ("decode.max_motion_px", 0.0, 10_000.0),
+    ("decode.min_region_px", 1.0, 1_000_000.0),
     ("merge.overlap_tolerance_mm", 1e-3, 10.0),
     ("merge.normal_span_px", 1.0, 100.0),
     ("merge.stride", 1.0, 64.0),

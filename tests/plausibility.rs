@@ -120,6 +120,8 @@ fn replay_without_unwrap_writes_the_cloud_only() {
             "low_modulation",
             "washed_out",
             "inconsistent_order",
+            "unconfirmed_order",
+            "inconsistent_frames",
             "unreliable_order",
             "projector_edge",
         ]

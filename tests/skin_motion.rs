@@ -280,34 +280,36 @@ fn motion_is_measured_from_the_data_and_refused_past_the_limit() {
         e.contains("the finger moved during the capture") && e.contains("decode.max_motion_px = 2"),
         "{e}"
     );
-    // A 30 µm tremor: what is decoded keeps few wrong orders, the rest masked by cause.
+    // A 30 µm tremor: what is decoded has no wrong order, the rest is masked by cause (26
+    // wrong orders without the decoder's region rule, `decode.min_region_px = 1`).
     let (rig, fs, tremor) = decode("[sim.motion]\ntremor_um = 30.0\n", 2.0);
     let tremor = tremor.unwrap();
     let r = decode_report(&fs, &tremor, &sim_truth(&rig));
-    let masked: usize = tremor
-        .cameras
-        .iter()
-        .map(|c| c.phase.stats.counts.inconsistent_frames)
-        .sum();
+    let count = |f: fn(&rollscan::algo::phase::DecodeCounts) -> usize| -> usize {
+        tremor
+            .cameras
+            .iter()
+            .map(|c| f(&c.phase.stats.counts))
+            .sum()
+    };
+    let (frames, specks) = (
+        count(|c| c.inconsistent_frames),
+        count(|c| c.unconfirmed_order),
+    );
     eprintln!(
-        "tremor 30 µm: decoded {:.3}, order errors {}, inconsistent frames {masked}",
+        "tremor 30 µm: decoded {:.3}, order errors {}, inconsistent frames {frames}, \
+         unconfirmed {specks}",
         r.all.decoded_fraction, r.all.fringe_order_errors
     );
-    assert!(masked > 0);
-    assert!(
-        r.all.fringe_order_errors * 1000 <= r.all.pixels_decoded,
-        "{} order errors in {} decoded",
-        r.all.fringe_order_errors,
-        r.all.pixels_decoded
-    );
+    assert!(frames > 0 && specks > 0);
+    assert_eq!(r.all.fringe_order_errors, 0);
+    assert!(r.all.decoded_fraction >= 0.9, "{}", r.all.decoded_fraction);
 }
 
-/// The presets: "typical" decodes ≥ 90% of the lit pixels with at most 0.05% wrong fringe
-/// orders (measured 24 of 83,550 decoded on the small rig: pixels near the simulated finger's cut-off
-/// body end and in a dim band, where the moving finger uncovers or leaves the pixel within a
-/// level — the issue's 0 is not reached yet; without motion it is 0);
-/// "hard" moves beyond the limit and the scan fails saying so; an unknown name is refused naming
-/// the key; a key set in the file wins over the preset's.
+/// The presets: "typical" decodes ≥ 90% of the lit pixels with no wrong fringe order (24 of
+/// 83,550 decoded on the small rig before the decoder's region rule: specks near the moving
+/// finger's edges); "hard" moves beyond the limit and the scan fails saying so; an unknown name
+/// is refused naming the key; a key set in the file wins over the preset's.
 #[test]
 fn presets_typical_decodes_and_hard_is_refused() {
     let e = Config::parse("[sim]\npreset = \"bright\"\n", "x.toml")
@@ -341,12 +343,7 @@ fn presets_typical_decodes_and_hard_is_refused() {
                     a.ridge_amplitude_ratio
                 );
                 assert!(ok, "{preset}: decoded although it moved past the limit");
-                assert!(
-                    a.fringe_order_errors * 2000 <= a.pixels_decoded,
-                    "{preset}: {} order errors in {} decoded",
-                    a.fringe_order_errors,
-                    a.pixels_decoded
-                );
+                assert_eq!(a.fringe_order_errors, 0, "{preset}");
                 assert!(
                     a.decoded_fraction >= 0.9,
                     "{preset}: {}",

@@ -27,6 +27,7 @@ const INCONSISTENT: u8 = 4;
 const WASHED_OUT: u8 = 6;
 const UNLIT: u8 = 7;
 const INCONSISTENT_FRAMES: u8 = 8;
+const UNCONFIRMED: u8 = 9;
 const NEIGHBOURS_8: [(isize, isize); 8] = [
     (-1, -1),
     (0, -1),
@@ -179,49 +180,18 @@ pub fn decode_phase<T: Sample>(
             &[UNLIT, SATURATED, WASHED_OUT],
         );
     }
-    // An order that disagrees with its neighbours' by more than half a period is wrong, or its
-    // pixel saw another surface point (an edge that moved, a mixed pixel): masked as
-    // inconsistent. Neighbours' coordinates differ by the local gradient, ≪ π on the surface.
-    if nl > 1 {
-        let decoded = |s: u8| s == SEED || s == GROWN;
-        let outliers: Vec<usize> = (0..h)
-            .into_par_iter()
-            .flat_map_iter(|y| {
-                let mut out = Vec::new();
-                for x in 0..w {
-                    let i = y * w + x;
-                    if !decoded(state[i]) {
-                        continue;
-                    }
-                    let mut nb = [0f32; 8];
-                    let mut n = 0;
-                    for (dx, dy) in NEIGHBOURS_8 {
-                        let (xx, yy) = (x as isize + dx, y as isize + dy);
-                        if xx < 0 || yy < 0 || xx >= w as isize || yy >= h as isize {
-                            continue;
-                        }
-                        let j = yy as usize * w + xx as usize;
-                        if decoded(state[j]) {
-                            nb[n] = coord[j];
-                            n += 1;
-                        }
-                    }
-                    if n >= 4 {
-                        let (_, med, _) = nb[..n].select_nth_unstable_by(n / 2, f32::total_cmp);
-                        if (coord[i] - *med).abs() > std::f32::consts::PI {
-                            out.push(i);
-                        }
-                    }
-                }
-                out
-            })
-            .collect();
-        for i in outliers {
-            state[i] = INCONSISTENT;
-        }
-    }
     let scale = (extent / (std::f64::consts::TAU * schedule.levels[nl - 1].periods)) as f32;
     let (lo, hi) = (params.edge_margin_px, extent as f32 - params.edge_margin_px);
+    if nl > 1 {
+        check_neighbours(
+            &mut state,
+            &coord,
+            w,
+            h,
+            (lo / scale, hi / scale),
+            params.min_region_px as usize,
+        );
+    }
     let row_counts: Vec<DecodeCounts> = coord
         .par_chunks_mut(w)
         .zip(modulation.par_chunks_mut(w))
@@ -250,6 +220,7 @@ pub fn decode_phase<T: Sample>(
                     SATURATED => n.saturated += 1,
                     INCONSISTENT => n.inconsistent_order += 1,
                     INCONSISTENT_FRAMES => n.inconsistent_frames += 1,
+                    UNCONFIRMED => n.unconfirmed_order += 1,
                     WASHED_OUT => n.washed_out += 1,
                     LOW_MODULATION => n.low_modulation += 1,
                     _ => n.unlit += 1,
@@ -293,6 +264,98 @@ struct LevelTable {
     trig: Vec<(f32, f32)>,
     two_over_n: f32,
     ratio_to_previous: f32,
+}
+
+/// The neighbour check of the decoded orders, in two steps.
+///
+/// 1. An order that disagrees with most of its decoded neighbours (at least 4) by more than
+///    half a period is wrong, or its pixel saw another surface point (an edge that moved, a
+///    mixed pixel): masked as inconsistent. Neighbours' coordinates differ by the local
+///    gradient, ≪ π on the surface.
+/// 2. Decoded pixels joined where 8-neighbours agree (within π) form regions; a region smaller
+///    than `min_region` pixels has no neighbour to confirm its order and is masked as
+///    unconfirmed. Such regions are specks left where most of the area failed — near an edge
+///    that moved during the capture a mixed pixel's frames can still fit a sinusoid at a wrong
+///    phase, alone or with a few like it — while a correct pixel on the decoded area's border
+///    belongs to the area's region however few neighbours it has.
+///
+/// `usable` is the absolute fine phase range inside the projector's edge margin: pixels outside
+/// it are dropped later, and neither checked nor joined.
+fn check_neighbours(
+    state: &mut [u8],
+    coord: &[f32],
+    w: usize,
+    h: usize,
+    usable: (f32, f32),
+    min_region: usize,
+) {
+    let decoded = |state: &[u8], i: usize| {
+        (state[i] == SEED || state[i] == GROWN) && (usable.0..=usable.1).contains(&coord[i])
+    };
+    let neighbours = move |i: usize| {
+        let (x, y) = ((i % w) as isize, (i / w) as isize);
+        NEIGHBOURS_8.iter().filter_map(move |&(dx, dy)| {
+            let (xx, yy) = (x + dx, y + dy);
+            (xx >= 0 && yy >= 0 && xx < w as isize && yy < h as isize)
+                .then(|| yy as usize * w + xx as usize)
+        })
+    };
+    let agree = |i: usize, j: usize| (coord[j] - coord[i]).abs() <= std::f32::consts::PI;
+    // Step 1. Counting the neighbours that agree rather than taking their median: the same
+    // verdict wherever most neighbours agree, at a fraction of a sort's cost.
+    let shared: &[u8] = state;
+    let outliers: Vec<usize> = (0..h)
+        .into_par_iter()
+        .flat_map_iter(|y| {
+            (y * w..(y + 1) * w)
+                .filter(|&i| decoded(shared, i))
+                .filter(|&i| {
+                    let (mut n, mut agreeing) = (0u32, 0u32);
+                    for j in neighbours(i).filter(|&j| decoded(shared, j)) {
+                        n += 1;
+                        agreeing += u32::from(agree(i, j));
+                    }
+                    n >= 4 && 2 * agreeing < n
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    for i in outliers {
+        state[i] = INCONSISTENT;
+    }
+    if min_region <= 1 {
+        return;
+    }
+    // Step 2: a flood fill per region; `seen` marks visited pixels, `small` holds a region's
+    // pixels only while it is still smaller than `min_region`.
+    let mut seen = vec![false; state.len()];
+    let (mut stack, mut small) = (Vec::new(), Vec::new());
+    for start in 0..state.len() {
+        if seen[start] || !decoded(state, start) {
+            continue;
+        }
+        seen[start] = true;
+        stack.push(start);
+        small.clear();
+        let mut size = 0usize;
+        while let Some(i) = stack.pop() {
+            size += 1;
+            if size < min_region {
+                small.push(i);
+            }
+            for j in neighbours(i) {
+                if !seen[j] && decoded(state, j) && agree(i, j) {
+                    seen[j] = true;
+                    stack.push(j);
+                }
+            }
+        }
+        if size < min_region {
+            for &i in &small {
+                state[i] = UNCONFIRMED;
+            }
+        }
+    }
 }
 
 fn level_tables(schedule: &PatternSchedule) -> Vec<LevelTable> {

@@ -181,6 +181,10 @@ pub struct DecodeParams {
     /// signed order residual of each transition, `DecodeStats::motion_px`); beyond it the
     /// decode fails naming the transition ("the finger moved"). 0: no limit.
     pub max_motion_px: f32,
+    /// Decoded pixels joined where 8-neighbours agree on the order form regions; a region
+    /// smaller than this has nothing to confirm its order and is masked as unconfirmed (specks
+    /// near edges that moved during the capture). 1 turns the rule off.
+    pub min_region_px: u32,
 }
 
 impl Default for DecodeParams {
@@ -195,6 +199,7 @@ impl Default for DecodeParams {
             grow_step_rad: 1.0,
             edge_margin_px: 8.0,
             max_motion_px: 2.0,
+            min_region_px: 32,
         }
     }
 }
@@ -217,6 +222,12 @@ impl DecodeParams {
             if !(v.is_finite() && v >= lo && v <= hi) {
                 return Err(format!("{key}: must be in [{lo}, {hi}], not {v}"));
             }
+        }
+        if !(1..=1_000_000).contains(&self.min_region_px) {
+            return Err(format!(
+                "min_region_px: must be in [1, 1000000], not {}",
+                self.min_region_px
+            ));
         }
         if self.min_modulation >= 1.0 || self.min_modulation <= 0.0 {
             return Err(format!(
@@ -254,6 +265,9 @@ pub struct DecodeCounts {
     pub inconsistent_frames: usize,
     /// Order not reliable and no reliable neighbour to grow it from.
     pub unreliable_order: usize,
+    /// Decoded, but fewer than 4 of the 8 neighbours are, so none can confirm the order (specks
+    /// where most of the area failed, corners of the decoded region).
+    pub unconfirmed_order: usize,
     /// Within `edge_margin_px` of a projector edge.
     pub projector_edge: usize,
 }
@@ -303,6 +317,7 @@ impl DecodeCounts {
         self.low_modulation += o.low_modulation;
         self.washed_out += o.washed_out;
         self.inconsistent_order += o.inconsistent_order;
+        self.unconfirmed_order += o.unconfirmed_order;
         self.inconsistent_frames += o.inconsistent_frames;
         self.unreliable_order += o.unreliable_order;
         self.projector_edge += o.projector_edge;
@@ -470,7 +485,7 @@ mod tests {
         }
         frames[5][2] = 255; // saturated in one frame
         let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
-        let map = decode_phase(&refs, 4, 1, 255.0, &s, 912.0, &DecodeParams::default()).unwrap();
+        let map = decode_phase(&refs, 4, 1, 255.0, &s, 912.0, &tiny_image_params()).unwrap();
         assert!(map.coord[0].is_finite() && map.coord[3].is_finite());
         assert!(map.coord[1].is_nan() && map.coord[2].is_nan());
     }
@@ -485,9 +500,54 @@ mod tests {
             frames[n][1] = other[n][0];
         }
         let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
-        let map = decode_phase(&refs, 2, 1, 255.0, &s, 912.0, &DecodeParams::default()).unwrap();
+        let map = decode_phase(&refs, 2, 1, 255.0, &s, 912.0, &tiny_image_params()).unwrap();
         assert!(map.coord[0].is_finite());
         assert!(map.coord[1].is_nan(), "got {}", map.coord[1]);
+    }
+
+    /// A few pixels are no region the neighbour check could confirm: its region rule is off.
+    fn tiny_image_params() -> DecodeParams {
+        DecodeParams {
+            min_region_px: 1,
+            ..DecodeParams::default()
+        }
+    }
+
+    #[test]
+    fn a_speck_of_wrong_orders_is_masked_as_unconfirmed() {
+        // A 40×40 capture of a ramp with a dark 6×6 patch; in the patch's middle a 2×2 speck
+        // shows the fringes of a point a whole middle-level period away, consistently in every
+        // frame (a mixed pixel that fits a sinusoid at a wrong phase, where most of the area
+        // failed): every frame test passes, and with 3 decoded neighbours each the majority
+        // rule cannot apply. Only the region rule can tell.
+        let s = PatternSchedule::default();
+        let (w, h) = (40usize, 40usize);
+        let row = ramp_frames(&s, w as u32, 912.0, 200.0);
+        let other = ramp_frames(&s, w as u32, 912.0, 200.0 + 912.0 / 8.0);
+        let mut frames: Vec<Vec<u8>> = row.iter().map(|r| r.repeat(h)).collect();
+        let speck = |x: usize, y: usize| (20..22).contains(&x) && (20..22).contains(&y);
+        for (f, o) in frames.iter_mut().zip(&other) {
+            for y in 18..24 {
+                for x in 18..24 {
+                    f[y * w + x] = if speck(x, y) { o[x] } else { 3 };
+                }
+            }
+        }
+        let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
+        let decode = |p: &DecodeParams| {
+            decode_phase(&refs, w as u32, h as u32, 255.0, &s, 912.0, p).unwrap()
+        };
+        let map = decode(&DecodeParams::default());
+        for i in (0..w * h).filter(|i| speck(i % w, i / w)) {
+            assert!(map.coord[i].is_nan(), "{i}: {}", map.coord[i]);
+        }
+        assert_eq!(map.stats.counts.unconfirmed_order, 4);
+        assert_eq!(map.stats.counts.unlit, 32);
+        assert_eq!(map.stats.counts.decoded, w * h - 36);
+        // Without the rule the speck is decoded a middle period (114 px) off.
+        let off = decode(&tiny_image_params());
+        let c = off.coord[20 * w + 20] as f64;
+        assert!((c - (200.0 + 20.0 * 0.73 + 912.0 / 8.0)).abs() < 1.0, "{c}");
     }
 
     #[test]
