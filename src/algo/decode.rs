@@ -289,9 +289,11 @@ fn check_neighbours(
     usable: (f32, f32),
     min_region: usize,
 ) {
-    let decoded = |state: &[u8], i: usize| {
-        (state[i] == SEED || state[i] == GROWN) && (usable.0..=usable.1).contains(&coord[i])
-    };
+    let mut ok: Vec<bool> = state
+        .par_iter()
+        .zip(coord)
+        .map(|(&s, c)| (s == SEED || s == GROWN) && (usable.0..=usable.1).contains(c))
+        .collect();
     let neighbours = move |i: usize| {
         let (x, y) = ((i % w) as isize, (i / w) as isize);
         NEIGHBOURS_8.iter().filter_map(move |&(dx, dy)| {
@@ -302,57 +304,114 @@ fn check_neighbours(
     };
     let agree = |i: usize, j: usize| (coord[j] - coord[i]).abs() <= std::f32::consts::PI;
     // Step 1. Counting the neighbours that agree rather than taking their median: the same
-    // verdict wherever most neighbours agree, at a fraction of a sort's cost.
-    let shared: &[u8] = state;
-    let outliers: Vec<usize> = (0..h)
+    // verdict wherever most neighbours agree, at a fraction of a sort's cost. The same pass
+    // notes the pixels on a region's border (a neighbour missing, undecoded or disagreeing) for
+    // step 2.
+    let (outliers, mut border): (Vec<usize>, Vec<usize>) = (0..h)
         .into_par_iter()
-        .flat_map_iter(|y| {
-            (y * w..(y + 1) * w)
-                .filter(|&i| decoded(shared, i))
-                .filter(|&i| {
-                    let (mut n, mut agreeing) = (0u32, 0u32);
-                    for j in neighbours(i).filter(|&j| decoded(shared, j)) {
+        .map(|y| {
+            let (mut out, mut border) = (Vec::new(), Vec::new());
+            for i in (y * w..(y + 1) * w).filter(|&i| ok[i]) {
+                let (mut n, mut agreeing) = (0u32, 0u32);
+                each_neighbour(i, w, h, |j| {
+                    if ok[j] {
                         n += 1;
                         agreeing += u32::from(agree(i, j));
                     }
-                    n >= 4 && 2 * agreeing < n
-                })
-                .collect::<Vec<_>>()
+                });
+                if n >= 4 && 2 * agreeing < n {
+                    out.push(i);
+                } else if agreeing < 8 {
+                    border.push(i);
+                }
+            }
+            (out, border)
         })
-        .collect();
-    for i in outliers {
+        .reduce(
+            || (Vec::new(), Vec::new()),
+            |(mut a, mut b), (c, d)| {
+                a.extend(c);
+                b.extend(d);
+                (a, b)
+            },
+        );
+    for &i in &outliers {
         state[i] = INCONSISTENT;
+        ok[i] = false;
     }
     if min_region <= 1 {
         return;
     }
-    // Step 2: a flood fill per region; `seen` marks visited pixels, `small` holds a region's
-    // pixels only while it is still smaller than `min_region`.
-    let mut seen = vec![false; state.len()];
-    let (mut stack, mut small) = (Vec::new(), Vec::new());
-    for start in 0..state.len() {
-        if seen[start] || !decoded(state, start) {
+    // Step 2. Every region has pixels on its border, so fills from the border pixels (those of
+    // step 1 and the neighbours of its outliers), in raster order, find every region. A fill
+    // stops once it holds `min_region` pixels or touches a pixel an earlier fill found in a
+    // large region (then its pixels are marked as in one too); a fill that runs out first is a
+    // small region. The cost is about the border's length.
+    for &i in &outliers {
+        each_neighbour(i, w, h, |j| {
+            if ok[j] {
+                border.push(j)
+            }
+        });
+    }
+    border.sort_unstable();
+    border.dedup();
+    let mut large = vec![false; state.len()];
+    let mut region: Vec<usize> = Vec::with_capacity(min_region);
+    for i in border {
+        if !ok[i] || large[i] {
             continue;
         }
-        seen[start] = true;
-        stack.push(start);
-        small.clear();
-        let mut size = 0usize;
-        while let Some(i) = stack.pop() {
-            size += 1;
-            if size < min_region {
-                small.push(i);
-            }
-            for j in neighbours(i) {
-                if !seen[j] && decoded(state, j) && agree(i, j) {
-                    seen[j] = true;
-                    stack.push(j);
+        region.clear();
+        region.push(i);
+        let (mut k, mut is_large) = (0, false);
+        'fill: while k < region.len() {
+            let p = region[k];
+            k += 1;
+            for j in neighbours(p) {
+                if ok[j] && agree(p, j) && !region.contains(&j) {
+                    if large[j] || region.len() + 1 >= min_region {
+                        is_large = true;
+                        break 'fill;
+                    }
+                    region.push(j);
                 }
             }
         }
-        if size < min_region {
-            for &i in &small {
-                state[i] = UNCONFIRMED;
+        for &p in &region {
+            if is_large {
+                large[p] = true;
+            } else {
+                state[p] = UNCONFIRMED;
+                ok[p] = false;
+            }
+        }
+    }
+}
+
+/// Calls `f` with the index of each of pixel `i`'s 8 neighbours inside a `w`×`h` image (fixed
+/// offsets away from the image's edge, where nearly every pixel is).
+#[inline(always)]
+fn each_neighbour(i: usize, w: usize, h: usize, mut f: impl FnMut(usize)) {
+    let (x, y) = (i % w, i / w);
+    if x > 0 && y > 0 && x + 1 < w && y + 1 < h {
+        for j in [
+            i - w - 1,
+            i - w,
+            i - w + 1,
+            i - 1,
+            i + 1,
+            i + w - 1,
+            i + w,
+            i + w + 1,
+        ] {
+            f(j);
+        }
+    } else {
+        for (dx, dy) in NEIGHBOURS_8 {
+            let (xx, yy) = (x as isize + dx, y as isize + dy);
+            if xx >= 0 && yy >= 0 && xx < w as isize && yy < h as isize {
+                f(yy as usize * w + xx as usize);
             }
         }
     }
