@@ -56,6 +56,9 @@ pub struct AcquireParams {
     pub frame_timeout_ms: u64,
     /// Capture attempts after the first when a frame is missing or stale or a device timed out.
     pub retries: u32,
+    /// Captures after the first when the decoder measures more motion than
+    /// `decode.max_motion_px` allows (the daemon captures the scan again, "hold still").
+    pub motion_retries: u32,
 }
 
 impl Default for AcquireParams {
@@ -69,6 +72,7 @@ impl Default for AcquireParams {
             switch_timeout_ms: 100,
             frame_timeout_ms: 250,
             retries: 2,
+            motion_retries: 1,
         }
     }
 }

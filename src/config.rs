@@ -345,6 +345,9 @@ impl Config {
         if a.retries > 10 {
             return Err(self.invalid("acquire.retries", "at most 10"));
         }
+        if a.motion_retries > 10 {
+            return Err(self.invalid("acquire.motion_retries", "at most 10"));
+        }
         let p = &f.projector;
         if p.baud == 0 || p.reply_timeout_ms == 0 {
             return Err(self.invalid("projector.baud", "baud and reply_timeout_ms must be > 0"));
@@ -450,6 +453,7 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("acquire.switch_timeout_ms", 1.0, 60_000.0),
     ("acquire.frame_timeout_ms", 1.0, 60_000.0),
     ("acquire.retries", 0.0, 10.0),
+    ("acquire.motion_retries", 0.0, 10.0),
     ("projector.baud", 1200.0, 4e6),
     ("projector.reply_timeout_ms", 1.0, 60_000.0),
     ("projector.retries", 0.0, 10.0),

@@ -54,6 +54,8 @@ struct ScanRequest {
     trigger: Trigger,
     queued: Instant,
     reply: Option<Sender<Outcome>>,
+    /// Captures already refused for motion (`acquire.motion_retries`).
+    moved: u32,
 }
 
 /// The result of one scan, as `rollscan ctl scan` prints it.
@@ -92,6 +94,8 @@ pub struct Status {
     pub scans_failed: u64,
     /// Capture attempts retried (lost or stale frames, timeouts).
     pub capture_retries: u64,
+    /// Scans captured again because the finger moved (`acquire.motion_retries`).
+    pub motion_retries: u64,
     /// Triggers refused because the queue was full.
     pub triggers_refused: u64,
     pub last_scan: Option<PathBuf>,
@@ -177,6 +181,7 @@ impl Shared {
             trigger,
             queued: Instant::now(),
             reply,
+            moved: 0,
         };
         match tx.try_send(req) {
             Ok(()) => {
@@ -281,10 +286,10 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
             .spawn(move || capture_loop(rig, sim_rig, &sh, &req_rx, &tx, proc_tx))?
     };
     let processing = {
-        let sh = shared.clone();
+        let (sh, retry_tx) = (shared.clone(), req_tx.clone());
         std::thread::Builder::new()
             .name("processing".into())
-            .spawn(move || process_loop(processor, &sh, proc_rx))?
+            .spawn(move || process_loop(processor, &sh, proc_rx, &retry_tx))?
     };
     let control = {
         let sh = shared.clone();
@@ -577,6 +582,7 @@ fn process_loop(
     processor: Processor,
     sh: &Arc<Shared>,
     rx: Receiver<(ScanRequest, Capture, Arc<Config>)>,
+    retry_tx: &Sender<ScanRequest>,
 ) {
     let processor = Arc::new(processor);
     for (req, cap, cfg) in rx {
@@ -684,9 +690,69 @@ fn process_loop(
                     let _ = r.send(outcome);
                 }
             }
+            Err(e) if moved(&e) => {
+                let error = format!("{e:#}");
+                if req.moved < cfg.file.acquire.motion_retries
+                    && !sh.shutdown.load(Ordering::SeqCst)
+                {
+                    // Captured again at the back of the queue: the scan keeps its number and
+                    // its requester, who hears of it once it succeeds or runs out of retries.
+                    tracing::warn!(
+                        "scan {}: {error}; capturing again ({} of acquire.motion_retries = {})",
+                        req.number,
+                        req.moved + 1,
+                        cfg.file.acquire.motion_retries
+                    );
+                    let req = ScanRequest {
+                        moved: req.moved + 1,
+                        ..req
+                    };
+                    match retry_tx.try_send(req) {
+                        Ok(()) => sh.set(|s| {
+                            s.queued += 1;
+                            s.motion_retries += 1;
+                        }),
+                        Err(e) => {
+                            let req = e.into_inner();
+                            fail(
+                                sh,
+                                req,
+                                format!("{error} (not captured again: the scan queue is full)"),
+                                cap.attempts,
+                            )
+                        }
+                    }
+                } else {
+                    let captures = req.moved + 1;
+                    fail(
+                        sh,
+                        req,
+                        format!(
+                            "{error} ({captures} capture(s), acquire.motion_retries = {})",
+                            cfg.file.acquire.motion_retries
+                        ),
+                        cap.attempts,
+                    )
+                }
+            }
             Err(e) => fail(sh, req, format!("{e:#}"), cap.attempts),
         }
     }
+}
+
+/// Whether a scan failed because the finger moved more than `decode.max_motion_px` allows.
+fn moved(e: &anyhow::Error) -> bool {
+    use crate::algo::phase::DecodeError;
+    use crate::pipeline::PipelineError;
+    e.chain().any(|c| {
+        matches!(
+            c.downcast_ref::<PipelineError>(),
+            Some(PipelineError::Decode {
+                error: DecodeError::Motion { .. },
+                ..
+            })
+        )
+    })
 }
 
 /// Most control connections served at once (each one thread); more are answered "busy" and

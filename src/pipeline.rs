@@ -50,10 +50,12 @@ pub struct ScanResult {
 
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
-    #[error("camera {camera:?}: {source}")]
+    /// The decode error's text is part of this one's, so it is not also its `source` (an
+    /// `{:#}` chain would print it twice).
+    #[error("camera {camera:?}: {error}")]
     Decode {
         camera: String,
-        source: crate::algo::phase::DecodeError,
+        error: crate::algo::phase::DecodeError,
     },
     #[error("frame set does not match its calibration: {0}")]
     Mismatch(String),
@@ -108,9 +110,9 @@ pub fn decode_camera(
     let proj = &fs.calibration.projector.model;
     let extent = fs.schedule.extent(proj.width, proj.height);
     let (w, h) = (dev.model.width, dev.model.height);
-    let err = |source| PipelineError::Decode {
+    let err = |error| PipelineError::Decode {
         camera: dev.id.clone(),
-        source,
+        error,
     };
     let phase = timed(stages, format!("decode:{}", dev.id), || {
         match frames.first().map(|f| &f.pixels) {

@@ -384,6 +384,34 @@ fn a_camera_that_disappears_fails_naming_it_and_is_reopened() {
     );
 }
 
+/// A finger that moves more than `decode.max_motion_px` allows is captured again
+/// (`acquire.motion_retries`), and when every capture moved the scan fails naming the motion and
+/// the captures taken; nothing is written and the daemon goes on.
+#[test]
+fn a_moving_finger_is_captured_again_then_fails_naming_the_motion() {
+    let mut d = Daemon::start(
+        "motion",
+        "",
+        "[acquire]\nmotion_retries = 2\n[sim.motion]\ndrift_mm_s = [0.0, 0.0, 10.0]\n",
+    );
+    let v = d.scan();
+    assert!(v["ok"] == false, "a 10 mm/s drift was scanned: {v}");
+    let e = v["error"].as_str().unwrap();
+    for x in [
+        "the finger moved during the capture",
+        "decode.max_motion_px = 2",
+        "3 capture(s), acquire.motion_retries = 2",
+    ] {
+        assert!(e.contains(x), "{e:?} lacks {x:?}");
+    }
+    assert!(whole_scan_folders(&d.spool).is_empty());
+    let s = d.status();
+    assert_eq!(s["motion_retries"].as_u64(), Some(2), "{s}");
+    assert_eq!(s["scans_failed"].as_u64(), Some(1), "{s}");
+    assert_eq!(d.log().matches("capturing again").count(), 2, "{}", d.log());
+    assert!(d.running());
+}
+
 #[test]
 fn a_projector_error_status_fails_naming_it() {
     let mut d = Daemon::start("status", "", "");
