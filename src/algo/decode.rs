@@ -356,32 +356,39 @@ fn check_neighbours(
     }
     border.sort_unstable();
     border.dedup();
-    let mut large = vec![false; state.len()];
-    let mut region: Vec<usize> = Vec::with_capacity(min_region);
+    // `mark`: 0 not visited, 1 in a large region, 2 in the fill under way (so a fill costs its
+    // size, whatever `min_region` is).
+    const LARGE: u8 = 1;
+    const FILLING: u8 = 2;
+    let mut mark = vec![0u8; state.len()];
+    let mut region: Vec<usize> = Vec::with_capacity(min_region.min(4096));
     for i in border {
-        if !ok[i] || large[i] {
+        if !ok[i] || mark[i] == LARGE {
             continue;
         }
         region.clear();
         region.push(i);
+        mark[i] = FILLING;
         let (mut k, mut is_large) = (0, false);
         'fill: while k < region.len() {
             let p = region[k];
             k += 1;
             for j in neighbours(p) {
-                if ok[j] && agree(p, j) && !region.contains(&j) {
-                    if large[j] || region.len() + 1 >= min_region {
+                if ok[j] && mark[j] != FILLING && agree(p, j) {
+                    if mark[j] == LARGE || region.len() + 1 >= min_region {
                         is_large = true;
                         break 'fill;
                     }
+                    mark[j] = FILLING;
                     region.push(j);
                 }
             }
         }
         for &p in &region {
             if is_large {
-                large[p] = true;
+                mark[p] = LARGE;
             } else {
+                mark[p] = 0;
                 state[p] = UNCONFIRMED;
                 ok[p] = false;
             }

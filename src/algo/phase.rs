@@ -548,6 +548,13 @@ mod tests {
         let off = decode(&tiny_image_params());
         let c = off.coord[20 * w + 20] as f64;
         assert!((c - (200.0 + 20.0 * 0.73 + 912.0 / 8.0)).abs() < 1.0, "{c}");
+        // At the range's top every region here is small: all masked, none decoded.
+        let all = decode(&DecodeParams {
+            min_region_px: 1_000_000,
+            ..DecodeParams::default()
+        });
+        assert_eq!(all.stats.counts.decoded, 0);
+        assert_eq!(all.stats.counts.unconfirmed_order, w * h - 32);
     }
 
     #[test]
