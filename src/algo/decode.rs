@@ -362,7 +362,7 @@ fn check_neighbours(
     const FILLING: u8 = 2;
     let mut mark = vec![0u8; state.len()];
     let mut region: Vec<usize> = Vec::with_capacity(min_region.min(4096));
-    for i in border {
+    for &i in &border {
         if !ok[i] || mark[i] == LARGE {
             continue;
         }
@@ -393,6 +393,48 @@ fn check_neighbours(
                 ok[p] = false;
             }
         }
+    }
+    // Step 3. On a region's border the light a pixel reads can come mostly from its brighter
+    // neighbours (scattered in the skin, or blurred), and its phase then is theirs, smoothly
+    // joined to them: the rules above cannot see it. Its coordinate leaves the plane its
+    // decoded neighbours (7×7, at least 6) span; one more than a quarter of the finest period
+    // off that plane is masked as inconsistent. (Inside a region the plane holds to ~2 px on the
+    // default rig under skin scattering, a quarter period being 3.6 px.)
+    let off_plane = |i: usize| {
+        let (x, y) = ((i % w) as isize, (i / w) as isize);
+        let (mut m, mut v) = (
+            nalgebra::Matrix3::<f64>::zeros(),
+            nalgebra::Vector3::zeros(),
+        );
+        let mut n = 0;
+        for dy in -3..=3isize {
+            for dx in -3..=3isize {
+                let (xx, yy) = (x + dx, y + dy);
+                if (dx, dy) == (0, 0) || xx < 0 || yy < 0 || xx >= w as isize || yy >= h as isize {
+                    continue;
+                }
+                let j = yy as usize * w + xx as usize;
+                if ok[j] {
+                    let a = nalgebra::Vector3::new(1.0, dx as f64, dy as f64);
+                    m += a * a.transpose();
+                    v += a * (coord[j] - coord[i]) as f64;
+                    n += 1;
+                }
+            }
+        }
+        // The fitted plane at the pixel, relative to its own coordinate.
+        (n >= 6)
+            .then(|| m.try_inverse().map(|inv| (inv * v)[0].abs()))
+            .flatten()
+            .unwrap_or(0.0)
+    };
+    let off: Vec<usize> = border
+        .par_iter()
+        .copied()
+        .filter(|&i| ok[i] && off_plane(i) > std::f64::consts::FRAC_PI_2)
+        .collect();
+    for i in off {
+        state[i] = INCONSISTENT;
     }
 }
 

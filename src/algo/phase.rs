@@ -558,6 +558,46 @@ mod tests {
     }
 
     #[test]
+    fn a_rim_pixel_pulled_off_its_neighbours_plane_is_masked() {
+        // A 40×40 ramp whose right half is dark; one pixel of the last lit column reads the
+        // fringes of a point `pull` px further on (light from brighter neighbours). Pulled 5 px
+        // — more than a quarter of the 14.25 px finest period, less than half — it agrees with
+        // its neighbours but leaves their plane: masked. Pulled 2 px: kept.
+        let s = PatternSchedule::default();
+        let (w, h) = (40usize, 40usize);
+        let rim = 20 * w + 19;
+        for (pull, masked) in [(5.0, true), (2.0, false)] {
+            let row = ramp_frames(&s, w as u32, 912.0, 200.0);
+            let pulled = ramp_frames(&s, w as u32, 912.0, 200.0 + pull);
+            let frames: Vec<Vec<u8>> = row
+                .iter()
+                .zip(&pulled)
+                .map(|(r, p)| {
+                    let mut line = r.clone();
+                    for v in &mut line[20..] {
+                        *v = 3;
+                    }
+                    let mut f = line.repeat(h);
+                    f[rim] = p[19];
+                    f
+                })
+                .collect();
+            let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
+            let p = DecodeParams::default();
+            let map = decode_phase(&refs, w as u32, h as u32, 255.0, &s, 912.0, &p).unwrap();
+            assert_eq!(
+                map.coord[rim].is_nan(),
+                masked,
+                "pull {pull}: {}",
+                map.coord[rim]
+            );
+            let c = &map.stats.counts;
+            assert_eq!(c.decoded, 20 * h - usize::from(masked), "pull {pull}");
+            assert_eq!(c.inconsistent_order, usize::from(masked), "pull {pull}");
+        }
+    }
+
+    #[test]
     fn wrong_frame_count_is_an_error() {
         let s = PatternSchedule::default();
         let f = vec![0u8; 4];
