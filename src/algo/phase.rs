@@ -257,7 +257,9 @@ pub struct DecodeCounts {
     pub low_modulation: usize,
     /// Fine fringes washed out relative to the coarse ones (`min_fringe_contrast`).
     pub washed_out: usize,
-    /// A precise prediction contradicted (motion, multipath, a wrong schedule).
+    /// A precise prediction contradicted (motion, multipath, a wrong schedule), an order most
+    /// decoded neighbours disagree with, or a border pixel off its neighbours' plane by more
+    /// than a quarter of the finest period (light from brighter neighbours).
     pub inconsistent_order: usize,
     /// A level's frames do not fit one sinusoid beyond what the noise allows (the phase-shift
     /// residual past its χ² quantile at 10⁻⁶): the surface point changed during the level —
