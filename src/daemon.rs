@@ -713,11 +713,14 @@ fn process_loop(
                             s.motion_retries += 1;
                         }),
                         Err(e) => {
-                            let req = e.into_inner();
+                            let why = match e {
+                                TrySendError::Full(_) => "the scan queue is full",
+                                TrySendError::Disconnected(_) => "the daemon is stopping",
+                            };
                             fail(
                                 sh,
-                                req,
-                                format!("{error} (not captured again: the scan queue is full)"),
+                                e.into_inner(),
+                                format!("{error} (not captured again: {why})"),
                                 cap.attempts,
                             )
                         }
