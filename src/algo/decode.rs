@@ -266,7 +266,7 @@ struct LevelTable {
     ratio_to_previous: f32,
 }
 
-/// The neighbour check of the decoded orders, in two steps.
+/// The neighbour check of the decoded orders, in three steps.
 ///
 /// 1. An order that disagrees with most of its decoded neighbours (at least 4) by more than
 ///    half a period is wrong, or its pixel saw another surface point (an edge that moved, a
@@ -278,6 +278,9 @@ struct LevelTable {
 ///    that moved during the capture a mixed pixel's frames can still fit a sinusoid at a wrong
 ///    phase, alone or with a few like it — while a correct pixel on the decoded area's border
 ///    belongs to the area's region however few neighbours it has.
+/// 3. A border pixel more than a quarter of the finest period off the plane of its decoded 7×7
+///    neighbours is masked as inconsistent: lit mostly by light from brighter neighbours, it
+///    carries their phase, joined smoothly to them.
 ///
 /// `usable` is the absolute fine phase range inside the projector's edge margin: pixels outside
 /// it are dropped later, and neither checked nor joined.
@@ -294,14 +297,6 @@ fn check_neighbours(
         .zip(coord)
         .map(|(&s, c)| (s == SEED || s == GROWN) && (usable.0..=usable.1).contains(c))
         .collect();
-    let neighbours = move |i: usize| {
-        let (x, y) = ((i % w) as isize, (i / w) as isize);
-        NEIGHBOURS_8.iter().filter_map(move |&(dx, dy)| {
-            let (xx, yy) = (x + dx, y + dy);
-            (xx >= 0 && yy >= 0 && xx < w as isize && yy < h as isize)
-                .then(|| yy as usize * w + xx as usize)
-        })
-    };
     let agree = |i: usize, j: usize| (coord[j] - coord[i]).abs() <= std::f32::consts::PI;
     // Step 1. Counting the neighbours that agree rather than taking their median: the same
     // verdict wherever most neighbours agree, at a fraction of a sort's cost. The same pass
@@ -373,7 +368,12 @@ fn check_neighbours(
         'fill: while k < region.len() {
             let p = region[k];
             k += 1;
-            for j in neighbours(p) {
+            let (mut nb, mut n) = ([0usize; 8], 0);
+            each_neighbour(p, w, h, |j| {
+                nb[n] = j;
+                n += 1;
+            });
+            for &j in &nb[..n] {
                 if ok[j] && mark[j] != FILLING && agree(p, j) {
                     if mark[j] == LARGE || region.len() + 1 >= min_region {
                         is_large = true;
