@@ -477,6 +477,7 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("decode.edge_margin_px", 0.0, 10_000.0),
     ("decode.max_motion_px", 0.0, 10_000.0),
     ("decode.min_region_px", 1.0, 1_000_000.0),
+    ("decode.scatter_variance_mm2", 0.0, 0.1),
     ("merge.overlap_tolerance_mm", 1e-3, 10.0),
     ("merge.normal_span_px", 1.0, 100.0),
     ("merge.stride", 1.0, 64.0),

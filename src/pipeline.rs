@@ -139,9 +139,20 @@ pub fn decode_camera(
         }
     })
     .map_err(err)?;
-    let points = timed(stages, format!("triangulate:{}", dev.id), || {
+    let mut phase = phase;
+    let mut points = timed(stages, format!("triangulate:{}", dev.id), || {
         prepared.triangulators[camera].triangulate(&phase)
     });
+    if params.decode.scatter_variance_mm2 > 0.0 {
+        points = timed(stages, format!("scatter:{}", dev.id), || {
+            phase.stats.scatter = crate::algo::subsurface::correct_scatter_bias(
+                &mut phase,
+                &points,
+                params.decode.scatter_variance_mm2,
+            );
+            prepared.triangulators[camera].triangulate(&phase)
+        });
+    }
     Ok(CameraResult {
         id: dev.id.clone(),
         phase,

@@ -362,3 +362,86 @@ fn presets_typical_decodes_and_hard_is_refused() {
         }
     }
 }
+
+/// The scattering-bias correction (`decode.scatter_variance_mm2`), on the default rig's right
+/// camera at full resolution under blue light (the ridges 16 px apart, where the texture
+/// resolves their ripple): against truth it lowers the projector-coordinate error of the
+/// pixels it corrects and the depth error of the camera; with no scattering to correct, the
+/// same variance makes them worse (so the value is a property of skin, not a free gain); 0
+/// leaves the decode as it was, bit for bit.
+#[test]
+fn the_scattering_bias_is_corrected_from_the_texture() {
+    let camera = "[[sim.cameras]]\nid = \"cam-right\"\nwidth = 1280\nheight = 1024\nfx = 3900.0\n\
+        fy = 3900.0\ncx = 639.5\ncy = 511.5\n\
+        distortion = { k1 = -0.05, k2 = 0.02, p1 = 0.0002, p2 = -0.0001, k3 = 0.0 }\n\
+        position_mm = [77.78174593052022, 0.0, 77.78174593052023]\n\
+        look_at_mm = [0.0, 0.0, 0.0]\nup = [-1.0, 0.0, 0.0]\n";
+    let run = |skin: &str, variance: f64| {
+        let cfg = Config::parse(
+            &format!("{camera}{skin}[decode]\nscatter_variance_mm2 = {variance}\n"),
+            "one-camera.toml",
+        )
+        .unwrap();
+        let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
+        let fs = rig.capture(0);
+        let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
+        let result = process(&fs, &prepared, &cfg.process_params()).expect("decode");
+        let r = decode_report(&fs, &result, &sim_truth(&rig));
+        let cast = &rig.casts[0];
+        let phase = &result.cameras[0].phase;
+        (
+            r.all,
+            phase.coord.clone(),
+            phase.stats.scatter,
+            cast.proj.clone(),
+        )
+    };
+    let blue = "[sim.skin]\nlight = \"blue\"\nscatter_scale = 1.0\n";
+    let (off, c_off, none, truth) = run(blue, 0.0);
+    assert_eq!(none.corrected, 0);
+    let (on, c_on, done, _) = run(blue, 0.0137);
+    // The pixels the correction touched, before and after, against the true coordinate.
+    let (mut before, mut after, mut n) = (0f64, 0f64, 0usize);
+    for i in 0..c_on.len() {
+        if c_on[i].is_finite() && c_on[i] != c_off[i] && truth[i][0].is_finite() {
+            before += ((c_off[i] - truth[i][0]) as f64).powi(2);
+            after += ((c_on[i] - truth[i][0]) as f64).powi(2);
+            n += 1;
+        }
+    }
+    let (before, after) = ((before / n as f64).sqrt(), (after / n as f64).sqrt());
+    eprintln!(
+        "blue: corrected {} px (shift RMS {:.3} px): their coordinate RMS {before:.3} → \
+         {after:.3} px; camera depth RMS {:.1} → {:.1} µm, ridge ratio {:.3} → {:.3}",
+        done.corrected,
+        done.shift_rms_px,
+        off.depth_rms_um,
+        on.depth_rms_um,
+        off.ridge_amplitude_ratio,
+        on.ridge_amplitude_ratio
+    );
+    assert!(
+        n as f64 > 0.99 * done.corrected as f64,
+        "{n} of {}",
+        done.corrected
+    );
+    assert!(
+        n as f64 > 0.8 * off.pixels_decoded as f64,
+        "{n} of {}",
+        off.pixels_decoded
+    );
+    // Measured: 0.224 → 0.173 px, 45.4 → 41.3 µm, ridges ×1.53 → ×1.10 (the grazing-lit
+    // flank, 15% of this camera's pixels, keeps most of its error: docs/algorithms.md).
+    assert!(after < 0.85 * before, "{before:.3} → {after:.3} px");
+    assert!(on.depth_rms_um < 0.95 * off.depth_rms_um);
+    assert!((on.ridge_amplitude_ratio - 1.0).abs() < (off.ridge_amplitude_ratio - 1.0).abs());
+    assert_eq!(on.pixels_decoded, off.pixels_decoded);
+    // No scattering: the correction has nothing true to remove.
+    let (ideal, _, _, _) = run("", 0.0);
+    let (wrong, _, _, _) = run("", 0.0137);
+    eprintln!(
+        "no scattering: depth RMS {:.1} µm, {:.1} µm with the correction",
+        ideal.depth_rms_um, wrong.depth_rms_um
+    );
+    assert!(wrong.depth_rms_um > ideal.depth_rms_um);
+}

@@ -253,6 +253,7 @@ pub fn decode_phase<T: Sample>(
             fringe_contrast,
             median_order_residual_rad: histogram.median(),
             motion_px,
+            scatter: Default::default(),
         },
     })
 }

@@ -21,6 +21,7 @@ pub mod normals;
 pub mod order_growth;
 pub mod phase;
 pub mod plausibility;
+pub mod subsurface;
 pub mod triangulate;
 pub mod unwrap;
 

@@ -185,6 +185,11 @@ pub struct DecodeParams {
     /// smaller than this has nothing to confirm its order and is masked as unconfirmed (specks
     /// near edges that moved during the capture). 1 turns the rule off.
     pub min_region_px: u32,
+    /// The skin's effective scattering variance for the phase bias, mm²
+    /// ([`super::subsurface`]): after triangulation each coordinate is corrected by
+    /// `−variance·∇c·∇ln A` and the camera triangulated again. 0 (the default) leaves the phase
+    /// as decoded.
+    pub scatter_variance_mm2: f32,
 }
 
 impl Default for DecodeParams {
@@ -200,6 +205,7 @@ impl Default for DecodeParams {
             edge_margin_px: 8.0,
             max_motion_px: 2.0,
             min_region_px: 32,
+            scatter_variance_mm2: 0.0,
         }
     }
 }
@@ -207,7 +213,7 @@ impl Default for DecodeParams {
 impl DecodeParams {
     /// Checks every field against its documented bound; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
-        let bounds: [(&str, f32, f32, f32); 9] = [
+        let bounds: [(&str, f32, f32, f32); 10] = [
             ("min_modulation", self.min_modulation, 0.0, 1.0),
             ("min_snr", self.min_snr, 0.0, 1000.0),
             ("noise_dn", self.noise_dn, 0.0, 255.0),
@@ -217,6 +223,7 @@ impl DecodeParams {
             ("grow_step_rad", self.grow_step_rad, 0.0, PI),
             ("edge_margin_px", self.edge_margin_px, 0.0, 10_000.0),
             ("max_motion_px", self.max_motion_px, 0.0, 10_000.0),
+            ("scatter_variance_mm2", self.scatter_variance_mm2, 0.0, 0.1),
         ];
         for (key, v, lo, hi) in bounds {
             if !(v.is_finite() && v >= lo && v <= hi) {
@@ -292,6 +299,8 @@ pub struct DecodeStats {
     /// pixels, projector pixels: the finger's motion between the two levels' frames, projected
     /// on the encoded axis (≈ 0 for a still finger; the systematic part of the order residual).
     pub motion_px: Vec<f32>,
+    /// The scattering-bias correction (`DecodeParams::scatter_variance_mm2`; zero when off).
+    pub scatter: super::subsurface::ScatterCorrection,
 }
 
 /// A camera's decoded projector coordinate and quality, row-major.
