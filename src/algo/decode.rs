@@ -281,7 +281,9 @@ struct LevelTable {
 ///    belongs to the area's region however few neighbours it has.
 /// 3. A border pixel more than a quarter of the finest period off the plane of its decoded 7×7
 ///    neighbours is masked as inconsistent: lit mostly by light from brighter neighbours, it
-///    carries their phase, joined smoothly to them.
+///    carries their phase, joined smoothly to them. One with fewer than 6 decoded pixels in its
+///    7×7 has no plane to be checked against — the tip of a chain of dim pixels reaching out of
+///    a region, each agreeing with the next — and is masked as unconfirmed.
 ///
 /// `usable` is the absolute fine phase range inside the projector's edge margin: pixels outside
 /// it are dropped later, and neither checked nor joined.
@@ -399,9 +401,11 @@ fn check_neighbours(
     // neighbours (scattered in the skin, or blurred), and its phase then is theirs, smoothly
     // joined to them: the rules above cannot see it. Its coordinate leaves the plane its
     // decoded neighbours (7×7, at least 6) span; one more than a quarter of the finest period
-    // off that plane is masked as inconsistent. (Inside a region the plane holds to ~2 px on the
+    // off that plane is masked as inconsistent, one without 6 such neighbours as unconfirmed
+    // (on the default rig under "typical", a dim pixel at the end of a sparse chain was 10.7 px
+    // off, joined to a region through neighbours that agreed with it). (Inside a region the plane holds to ~2 px on the
     // default rig under skin scattering, a quarter period being 3.6 px.)
-    let off_plane = |i: usize| {
+    let off_plane = |ok: &[bool], i: usize| {
         let (x, y) = ((i % w) as isize, (i / w) as isize);
         let (mut m, mut v) = (
             nalgebra::Matrix3::<f64>::zeros(),
@@ -423,19 +427,33 @@ fn check_neighbours(
                 }
             }
         }
-        // The fitted plane at the pixel, relative to its own coordinate.
+        // The fitted plane at the pixel, relative to its own coordinate; None when too few
+        // neighbours span one.
         (n >= 6)
             .then(|| m.try_inverse().map(|inv| (inv * v)[0].abs()))
             .flatten()
-            .unwrap_or(0.0)
     };
-    let off: Vec<usize> = border
-        .par_iter()
-        .copied()
-        .filter(|&i| ok[i] && off_plane(i) > std::f64::consts::FRAC_PI_2)
-        .collect();
-    for i in off {
-        state[i] = INCONSISTENT;
+    // A pixel masked here no longer vouches for its neighbours: a sparse cluster of dim pixels
+    // that span planes for each other erodes over a few rounds (the default rig's "typical" has
+    // such clusters of ~10 pixels). Bounded: a region's own border pixels keep ≫ 6 neighbours.
+    for _round in 0..16 {
+        let off: Vec<(usize, u8)> = border
+            .par_iter()
+            .copied()
+            .filter(|&i| ok[i])
+            .filter_map(|i| match off_plane(&ok, i) {
+                None => Some((i, UNCONFIRMED)),
+                Some(d) if d > std::f64::consts::FRAC_PI_2 => Some((i, INCONSISTENT)),
+                Some(_) => None,
+            })
+            .collect();
+        if off.is_empty() {
+            break;
+        }
+        for (i, s) in off {
+            state[i] = s;
+            ok[i] = false;
+        }
     }
 }
 

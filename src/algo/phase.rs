@@ -467,16 +467,9 @@ mod tests {
             let (w, extent) = (1000u32, 912.0);
             let frames = ramp_frames(&schedule, w, extent, 90.0);
             let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
-            let map = decode_phase(
-                &refs,
-                w,
-                1,
-                255.0,
-                &schedule,
-                extent,
-                &DecodeParams::default(),
-            )
-            .unwrap();
+            // One row: its end pixels have too few neighbours for the neighbour check.
+            let map =
+                decode_phase(&refs, w, 1, 255.0, &schedule, extent, &tiny_image_params()).unwrap();
             for c in 0..w as usize {
                 let truth = 90.0 + c as f64 * 0.73;
                 let got = map.coord[c] as f64;
@@ -606,6 +599,53 @@ mod tests {
             assert_eq!(c.decoded, 20 * h - usize::from(masked), "pull {pull}");
             assert_eq!(c.inconsistent_order, usize::from(masked), "pull {pull}");
         }
+    }
+
+    #[test]
+    fn the_tip_of_a_chain_of_dim_pixels_is_masked_as_unconfirmed() {
+        // A 40×40 ramp whose right half is dark but for a chain of four pixels reaching out of
+        // the lit half along row 20; the chain's tip reads the fringes of a point 6 px further
+        // on. Each link agrees with the next (the region rule joins the tip to the lit half),
+        // the tip has one decoded neighbour (the majority rule cannot judge it) and only three
+        // decoded pixels in its 7×7 (no plane to check it against): masked as unconfirmed, the
+        // rest of the chain kept.
+        let s = PatternSchedule::default();
+        let (w, h) = (40usize, 40usize);
+        let row = ramp_frames(&s, w as u32, 912.0, 200.0);
+        let pulled = ramp_frames(&s, w as u32, 912.0, 206.0);
+        let tip = 20 * w + 23;
+        let frames: Vec<Vec<u8>> = row
+            .iter()
+            .zip(&pulled)
+            .map(|(r, p)| {
+                let mut line = r.clone();
+                for v in &mut line[20..] {
+                    *v = 3;
+                }
+                let mut f = line.repeat(h);
+                f[20 * w + 20..20 * w + 23].copy_from_slice(&r[20..23]);
+                f[tip] = p[23];
+                f
+            })
+            .collect();
+        let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
+        let map = decode_phase(
+            &refs,
+            w as u32,
+            h as u32,
+            255.0,
+            &s,
+            912.0,
+            &DecodeParams::default(),
+        )
+        .unwrap();
+        assert!(map.coord[tip].is_nan(), "tip: {}", map.coord[tip]);
+        for x in 20..23 {
+            assert!(map.coord[20 * w + x].is_finite(), "link {x}");
+        }
+        let c = &map.stats.counts;
+        assert_eq!(c.unconfirmed_order, 1);
+        assert_eq!(c.decoded, 20 * h + 3);
     }
 
     #[test]
