@@ -537,6 +537,8 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("sim.render.ambient_dn", 0.0, 65_535.0),
     ("sim.render.noise_dn", 0.0, 1000.0),
     ("sim.render.blur_px", 0.0, 20.0),
+    ("sim.render.aperture_mm", 0.0, 50.0),
+    ("sim.render.focus_mm", 1.0, 10_000.0),
     ("sim.render.bit_depth", 8.0, 16.0),
     ("sim.render.exposure_us", 1.0, 1e6),
     ("sim.render.frame_period_us", 1.0, 1e6),

@@ -445,3 +445,79 @@ fn the_scattering_bias_is_corrected_from_the_texture() {
     );
     assert!(wrong.depth_rms_um > ideal.depth_rms_um);
 }
+
+/// Depth of field (`[sim.render] aperture_mm`, `focus_mm`): each pixel's fringes keep the
+/// Gaussian transfer exp(−ω²(σ² − σ₀²)/2) of the extra blur its depth gives it, at the fringe
+/// frequency ω it sees (from the true projector coordinate's image gradient), against the same
+/// capture through a pinhole (measured within 0.003 in each σ bin); and the decode keeps every
+/// fringe order. The lens is extreme (20 mm pupil, the small rig's pixels 4× the default
+/// rig's) so the finger spans σ 0.5–1.4 px. (Without sensor noise one dim silhouette pixel,
+/// B = 3.4 DN, mixing light blurred from either side of the turning surface, decoded 11.9 px
+/// off: the noise-scaled floors are then only `decode.min_modulation`.)
+#[test]
+fn defocus_lowers_modulation_by_the_blur_at_each_depth() {
+    let decode = |extra: &str| {
+        let cfg = small_config(&format!("[sim.render]\n{extra}"));
+        let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
+        let fs = rig.capture(0);
+        let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
+        let result = process(&fs, &prepared, &cfg.process_params()).expect("decode");
+        let r = decode_report(&fs, &result, &sim_truth(&rig));
+        (rig, fs, result, r)
+    };
+    let (_, _, sharp, _) = decode("");
+    let (rig, fs, blurred, report) = decode("aperture_mm = 20.0\nfocus_mm = 104.0\n");
+    eprintln!(
+        "defocused: decoded {:.4}, order errors {}, depth RMS {:.1} µm",
+        report.all.decoded_fraction, report.all.fringe_order_errors, report.all.depth_rms_um
+    );
+    let proj = &fs.calibration.projector.model;
+    let finest = fs.schedule.levels.last().unwrap().periods;
+    let period = fs.schedule.extent(proj.width, proj.height) / finest;
+    let sigma0 = rig.params.render.blur_px;
+    // Per σ bin: (Σ measured ratio, Σ predicted ratio, pixels).
+    let edges = [0.5, 0.8, 1.1, 1.4, f64::INFINITY];
+    let mut bins = vec![(0f64, 0f64, 0usize); edges.len() - 1];
+    for (cam, cast) in rig.casts.iter().enumerate() {
+        let sigma = rig.defocus[cam].as_ref().expect("a lens");
+        let w = cast.width as usize;
+        let (bs, bb) = (&sharp.cameras[cam].phase, &blurred.cameras[cam].phase);
+        for i in w + 1..cast.proj.len() - w - 1 {
+            let c = |j: usize| cast.proj[j][0] as f64;
+            let (gx, gy) = ((c(i + 1) - c(i - 1)) / 2.0, (c(i + w) - c(i - w)) / 2.0);
+            if !(bs.coord[i].is_finite()
+                && bb.coord[i].is_finite()
+                && gx.is_finite()
+                && gy.is_finite())
+            {
+                continue;
+            }
+            let omega = std::f64::consts::TAU * gx.hypot(gy) / period;
+            let s = sigma[i] as f64;
+            let predicted = (-omega * omega * (s * s - sigma0 * sigma0) / 2.0).exp();
+            let k = edges.partition_point(|&e| e <= s) - 1;
+            bins[k].0 += (bb.modulation[i] / bs.modulation[i]) as f64;
+            bins[k].1 += predicted;
+            bins[k].2 += 1;
+        }
+    }
+    let mut checked = 0;
+    for (k, (m, p, n)) in bins.iter().enumerate() {
+        if *n < 500 {
+            continue;
+        }
+        let (m, p) = (m / *n as f64, p / *n as f64);
+        eprintln!(
+            "σ {:.1}–{:.1} px: {n} px, modulation ×{m:.3}, Gaussian transfer ×{p:.3}",
+            edges[k],
+            edges[k + 1]
+        );
+        assert!(
+            (m - p).abs() < 0.05,
+            "σ bin {k}: measured ×{m:.3}, predicted ×{p:.3}"
+        );
+        checked += 1;
+    }
+    assert!(checked >= 3, "the finger spans too few depths: {bins:?}");
+    assert_eq!(report.all.fringe_order_errors, 0);
+}

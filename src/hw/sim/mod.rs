@@ -53,6 +53,9 @@ pub struct SimRig {
     /// The finger's offset from its frame-0 pose at each frame of the sequence, world mm
     /// (`[sim.motion]`; all zero for a still finger).
     pub motion: Vec<[f64; 3]>,
+    /// With a lens aperture (`[sim.render] aperture_mm`): per camera, each pixel's blur σ in
+    /// pixels at its hit's distance (the still finger's; `blur_px` where nothing is hit).
+    pub defocus: Vec<Option<Vec<f32>>>,
     /// With subsurface scattering: the skin grid, the still finger's light on it, and the
     /// scattered light of each pattern once rendered (the same for every camera and scan).
     skin: Option<SkinState>,
@@ -175,9 +178,14 @@ impl SimRig {
                 model,
             });
         }
-        let casts = cameras
+        let casts: Vec<CameraCast> = cameras
             .iter()
             .map(|c| CameraCast::new(&c.model, &projector, &finger, &albedo, &params.skin))
+            .collect();
+        let defocus = cameras
+            .iter()
+            .zip(&casts)
+            .map(|(c, cast)| render::defocus_map(&c.model, cast, &params.render))
             .collect();
         let extent = schedule.extent(p.width, p.height) as u32;
         let lights = schedule
@@ -205,6 +213,7 @@ impl SimRig {
             }
         });
         Ok(SimRig {
+            defocus,
             skin,
             motion,
             params: params.clone(),
@@ -310,6 +319,7 @@ impl SimRig {
                 .as_ref()
                 .zip(self.skin.as_ref())
                 .map(|(f, sk)| (&sk.grid, f.as_slice())),
+            self.defocus[camera].as_deref(),
             key,
             sequence,
             sequence * r.frame_period_us,
@@ -508,6 +518,7 @@ fn validate(p: &SimParams) -> Result<(), SimError> {
     for (k, v) in [
         ("render.noise_dn", r.noise_dn),
         ("render.blur_px", r.blur_px),
+        ("render.aperture_mm", r.aperture_mm),
         ("render.ambient_dn", r.ambient_dn),
         ("projector.defocus_px", p.projector.defocus_px),
     ] {
@@ -530,6 +541,8 @@ fn validate(p: &SimParams) -> Result<(), SimError> {
         ("motion.drift_mm_s", m.drift_mm_s[2], -100.0, 100.0),
         ("motion.tremor_um", m.tremor_um, 0.0, 1000.0),
         ("motion.tremor_hz", m.tremor_hz, 0.1, 100.0),
+        ("render.aperture_mm", r.aperture_mm, 0.0, 50.0),
+        ("render.focus_mm", r.focus_mm, 1.0, 10_000.0),
     ] {
         if !(v >= lo && v <= hi) {
             return Err(invalid(k, format!("must be in [{lo}, {hi}], not {v}")));

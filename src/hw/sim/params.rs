@@ -201,8 +201,16 @@ pub struct RenderParams {
     pub ambient_dn: f64,
     /// Gaussian sensor noise, σ in DN.
     pub noise_dn: f64,
-    /// Camera defocus: Gaussian σ in camera pixels (0 disables).
+    /// Camera blur at the focal distance: Gaussian σ in camera pixels (0 disables).
     pub blur_px: f64,
+    /// Depth of field: the camera lens's entrance-pupil diameter, mm (0: a pinhole, every
+    /// depth as sharp as the focal plane). A point at distance `d` from a camera focused at
+    /// `focus_mm` spreads over a disc of diameter `aperture·f_px·|d − focus|/(d·focus)` pixels
+    /// (thin lens, f ≪ focus), a Gaussian of σ a quarter of that, added in variance to
+    /// `blur_px`.
+    pub aperture_mm: f64,
+    /// The distance from each camera's centre that is in focus, mm.
+    pub focus_mm: f64,
     /// 8 or 16.
     pub bit_depth: u8,
     pub exposure_us: u64,
@@ -216,6 +224,8 @@ impl Default for RenderParams {
             ambient_dn: 6.0,
             noise_dn: 2.0,
             blur_px: 0.5,
+            aperture_mm: 0.0,
+            focus_mm: 110.0,
             bit_depth: 8,
             exposure_us: 8000,
             frame_period_us: 16_667,

@@ -376,6 +376,7 @@ pub fn render_frame(
     r: &RenderParams,
     skin: &SkinParams,
     scattered: Option<(&super::scatter::SkinGrid, &[f32])>,
+    defocus: Option<&[f32]>,
     noise_key: u64,
     sequence: u64,
     timestamp_us: u64,
@@ -415,7 +416,9 @@ pub fn render_frame(
             }
         });
     }
-    if r.blur_px > 0.0 {
+    if let Some(sigma) = defocus {
+        img = variable_blur(&img, w, h, sigma);
+    } else if r.blur_px > 0.0 {
         img = gaussian_blur(&img, w, h, r.blur_px);
     }
     let full = ((1u32 << r.bit_depth) - 1) as f32;
@@ -447,6 +450,61 @@ pub fn render_frame(
         sequence,
         timestamp_us,
     }
+}
+
+/// Each pixel's blur σ (camera pixels) for a lens of `aperture_mm` focused at `focus_mm`
+/// (`RenderParams`): the thin lens's disc of confusion at the hit's distance, as a Gaussian of
+/// σ = diameter / 4 (a uniform disc's), added in variance to `blur_px`. None for a pinhole.
+pub fn defocus_map(camera: &Pinhole, cast: &CameraCast, r: &RenderParams) -> Option<Vec<f32>> {
+    if r.aperture_mm <= 0.0 {
+        return None;
+    }
+    let centre = camera.centre_mm();
+    let f_px = 0.5 * (camera.fx + camera.fy);
+    Some(
+        cast.point
+            .par_iter()
+            .map(|p| {
+                if !p[0].is_finite() {
+                    return r.blur_px as f32;
+                }
+                let d =
+                    (nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - centre).norm();
+                let disc = r.aperture_mm * f_px * (d - r.focus_mm).abs() / (d * r.focus_mm);
+                (r.blur_px.powi(2) + (disc / 4.0).powi(2)).sqrt() as f32
+            })
+            .collect(),
+    )
+}
+
+/// A blur whose Gaussian σ varies per pixel (`sigma`, pixels; the defocus of a finger that
+/// is not all at the focal distance): the image blurred at a ladder of σ (steps of 0.25 px,
+/// or 10% beyond 2.5 px) and each pixel interpolated in variance between the two levels
+/// around its own σ. The blend's transfer is within ~1% of the Gaussian's at the fringe
+/// periods of the shipped rigs (≥ 5 px).
+pub fn variable_blur(img: &[f32], w: usize, h: usize, sigma: &[f32]) -> Vec<f32> {
+    let (lo, hi) = sigma
+        .iter()
+        .fold((f32::INFINITY, 0f32), |(a, b), &s| (a.min(s), b.max(s)));
+    let mut levels = vec![lo.max(0.0) as f64];
+    while *levels.last().unwrap() < hi as f64 {
+        let s = *levels.last().unwrap();
+        levels.push(s + (0.1 * s).max(0.25));
+    }
+    let blurred: Vec<Vec<f32>> = levels.iter().map(|&s| blur_any(img, w, h, s)).collect();
+    (0..w * h)
+        .into_par_iter()
+        .map(|i| {
+            let s = sigma[i] as f64;
+            let k = levels.partition_point(|&l| l <= s).clamp(1, levels.len()) - 1;
+            if k + 1 >= levels.len() {
+                return blurred[k][i];
+            }
+            let (v0, v1) = (levels[k].powi(2), levels[k + 1].powi(2));
+            let t = ((s * s - v0) / (v1 - v0)).clamp(0.0, 1.0) as f32;
+            blurred[k][i] + (blurred[k + 1][i] - blurred[k][i]) * t
+        })
+        .collect()
 }
 
 /// Key for the noise of one frame of one scan of one camera.
