@@ -482,7 +482,12 @@ fn defocus_lowers_modulation_by_the_blur_at_each_depth() {
         let sigma = rig.defocus[cam].as_ref().expect("a lens");
         let w = cast.width as usize;
         let (bs, bb) = (&sharp.cameras[cam].phase, &blurred.cameras[cam].phase);
-        for i in w + 1..cast.proj.len() - w - 1 {
+        for (i, &s) in sigma
+            .iter()
+            .enumerate()
+            .take(cast.proj.len() - w - 1)
+            .skip(w + 1)
+        {
             let c = |j: usize| cast.proj[j][0] as f64;
             let (gx, gy) = ((c(i + 1) - c(i - 1)) / 2.0, (c(i + w) - c(i - w)) / 2.0);
             if !(bs.coord[i].is_finite()
@@ -493,7 +498,7 @@ fn defocus_lowers_modulation_by_the_blur_at_each_depth() {
                 continue;
             }
             let omega = std::f64::consts::TAU * gx.hypot(gy) / period;
-            let s = sigma[i] as f64;
+            let s = s as f64;
             let predicted = (-omega * omega * (s * s - sigma0 * sigma0) / 2.0).exp();
             let k = edges.partition_point(|&e| e <= s) - 1;
             bins[k].0 += (bb.modulation[i] / bs.modulation[i]) as f64;
