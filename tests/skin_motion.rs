@@ -526,3 +526,32 @@ fn defocus_lowers_modulation_by_the_blur_at_each_depth() {
     assert!(checked >= 3, "the finger spans too few depths: {bins:?}");
     assert_eq!(report.all.fringe_order_errors, 0);
 }
+
+/// "typical" skin, light and lens on the default rig (1280 × 1024 cameras, where the print is
+/// made; the small rig's ridges are 4 px apart), the finger held still — its 0.3 mm/s drift and
+/// 10 µm tremor are the small rig's tests above (rendering every frame at its pose takes ~75 s
+/// here); on this rig they take the print NCC from 0.899 to 0.865 and the decoded share from
+/// 95.8% to 94.1% (docs/algorithms.md, "Fidelity"): no wrong fringe order, ≥ 90% decoded, and a
+/// print that correlates with the true ridge pattern at ≥ 0.8 (and not with its mirror image).
+#[test]
+fn typical_skin_on_the_default_rig_prints_above_0_8() {
+    let cfg = Config::parse(
+        "[sim]\npreset = \"typical\"\n[sim.motion]\ndrift_mm_s = [0.0, 0.0, 0.0]\ntremor_um = 0.0\n",
+        "typical-still.toml",
+    )
+    .unwrap();
+    let scanner = rollscan::app::SimScanner::new(&cfg, None).unwrap();
+    let (_, _, _, report) = scanner.scan(&cfg, 0).unwrap();
+    let d = &report.decode.as_ref().unwrap().all;
+    let u = report.unwrap.as_ref().expect("a print");
+    let (ncc, mirrored) = (u.print_ncc.unwrap(), u.print_ncc_mirrored.unwrap());
+    eprintln!(
+        "typical, still, default rig: decoded {:.4}, order errors {}, depth RMS {:.1} µm, \
+         print NCC {ncc:.3} (mirrored {mirrored:.3})",
+        d.decoded_fraction, d.fringe_order_errors, d.depth_rms_um
+    );
+    assert_eq!(d.fringe_order_errors, 0);
+    assert!(d.decoded_fraction >= 0.9, "{}", d.decoded_fraction);
+    assert!(ncc >= 0.8, "{ncc}");
+    assert!(mirrored < 0.3, "{mirrored}");
+}

@@ -10,10 +10,13 @@
 //! `δc = σ²·∇c·∇ln E`. It ripples at the ridge period: on the simulated rig under blue light it
 //! is most of the depth error (0.13–0.22 px RMS per camera, 31 µm in depth, noiseless).
 //!
-//! The decoder measures `ln E` only through the texture `A = G * E` (the mean of the finest
-//! level's frames), whose ridge ripple scattering has already attenuated; and a sum of
-//! Gaussians weighs its terms differently at the carrier and at the ridge frequency. Both are
-//! folded into one effective variance, `decode.scatter_variance_mm2`: a property of the skin
+//! The decoder sees `E` only through the texture `A = G * E` (the mean of the finest level's
+//! frames), whose ridge ripple scattering has already attenuated — which is what the phase
+//! sees too: for one Gaussian, in the limit of fringes long against σ, the shift is exactly
+//! `σ²·∇ln A`, since `∇(G * E) = (∇G) * E` and `∇G(v) = −(v/σ²)·G(v)` make the centroid of the
+//! light reaching a point `σ²·∇A/A` away from it. A sum of Gaussians weighs its terms
+//! differently at the carrier and at the ridge frequency; that, and the finite fringe period,
+//! are folded into one effective variance, `decode.scatter_variance_mm2`: a property of the skin
 //! under the scanner's light, calibrated against truth (for blue light and d'Eon's profile
 //! 0.0137 mm², the least-squares slope of the measured coordinate error on `∇c·∇ln A`,
 //! 0.0131–0.0141 over the default rig's three cameras; docs/algorithms.md). The correction is
