@@ -183,8 +183,7 @@ fn sixteen_bit_frames_decode_like_eight_bit() {
 /// its fine-level modulation in the *noise-free* render of the same scene is at least 3σ (below
 /// that no decoder measures its phase to better than ~0.3 rad).
 #[test]
-fn data_derived_thresholds_across_noise_and_schemes() {
-    use rollscan::hw::sim::render::{HIT, LIT};
+fn data_derived_thresholds_across_noise_three_step() {
     let three_step = PatternSchedule {
         levels: vec![
             PatternLevel {
@@ -198,61 +197,73 @@ fn data_derived_thresholds_across_noise_and_schemes() {
         ],
         ..PatternSchedule::default()
     };
-    for (name, schedule) in [
-        ("3-step 1/16", three_step),
-        ("default", PatternSchedule::default()),
-    ] {
-        // The noise-free render's fine modulation, per camera and pixel.
-        let mut clean = Config::load(None).unwrap();
-        clean.file.patterns = schedule.clone();
-        clean.file.sim.render.noise_dn = 0.0;
-        clean.file.decode.noise_dn = 0.05;
-        let (_, clean_result) = run_full(&clean);
-        for sigma in [0.5, 2.0, 5.0] {
-            let mut cfg = Config::load(None).unwrap();
-            cfg.file.patterns = schedule.clone();
-            cfg.file.sim.render.noise_dn = sigma;
-            let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
-            let (report, result) = run_full(&cfg);
-            let effective = (sigma * sigma + 1.0 / 12.0).sqrt();
-            for (ci, (c, cam)) in report.cameras.iter().zip(&result.cameras).enumerate() {
-                let m = &c.metrics;
-                let st = &cam.phase.stats;
-                let b_true = &clean_result.cameras[ci].phase.modulation;
-                let flags = &rig.casts[ci].flags;
-                let decodable: Vec<usize> = (0..flags.len())
-                    .filter(|&i| {
-                        flags[i] & (HIT | LIT) == HIT | LIT && b_true[i] as f64 >= 3.0 * effective
-                    })
-                    .collect();
-                let kept = decodable
-                    .iter()
-                    .filter(|&&i| cam.phase.coord[i].is_finite())
-                    .count() as f64
-                    / decodable.len() as f64;
-                let figures = format!(
-                    "{name} σ={sigma} {}: kept {kept:.4} of {} decodable\n{m:#?}\n{st:#?}",
-                    c.id,
-                    decodable.len()
-                );
-                eprintln!(
-                    "{name} σ={sigma} {}: kept {kept:.4} of decodable, {:.4} of seen, order errors {}, noise {:.3} ({:?}, {} px), grown {}",
-                    c.id,
-                    m.decoded_fraction,
-                    m.fringe_order_errors,
-                    st.noise.sigma_dn,
-                    st.noise.method,
-                    st.noise.samples,
-                    st.counts.decoded_grown
-                );
-                assert_eq!(m.fringe_order_errors, 0, "{figures}");
-                assert!(
-                    (st.noise.sigma_dn as f64 / effective - 1.0).abs() <= 0.2,
-                    "noise {} vs {effective}: {figures}",
-                    st.noise.sigma_dn
-                );
-                assert!(kept >= 0.97, "{figures}");
-            }
+    data_derived_thresholds_across_noise("3-step 1/16", three_step);
+}
+
+#[test]
+fn data_derived_thresholds_across_noise_default_schedule() {
+    data_derived_thresholds_across_noise("default", PatternSchedule::default());
+}
+
+/// One rig per schedule: the noise is a render parameter, so the same rig captures the
+/// noise-free and the noisy frame sets.
+fn data_derived_thresholds_across_noise(name: &str, schedule: PatternSchedule) {
+    use rollscan::hw::sim::render::{HIT, LIT};
+    let mut cfg = Config::load(None).unwrap();
+    cfg.file.patterns = schedule;
+    let mut rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).unwrap();
+    let decode = |rig: &SimRig, cfg: &Config| {
+        let fs = rig.capture(0);
+        let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
+        let result = process(&fs, &prepared, &cfg.process_params()).expect("decode");
+        (decode_report(&fs, &result, &sim_truth(rig)), result)
+    };
+    // The noise-free render's fine modulation, per camera and pixel.
+    let mut clean = cfg.clone();
+    clean.file.decode.noise_dn = 0.05;
+    rig.params.render.noise_dn = 0.0;
+    let (_, clean_result) = decode(&rig, &clean);
+    for sigma in [0.5, 2.0, 5.0] {
+        rig.params.render.noise_dn = sigma;
+        let (report, result) = decode(&rig, &cfg);
+        let effective = (sigma * sigma + 1.0 / 12.0).sqrt();
+        for (ci, (c, cam)) in report.cameras.iter().zip(&result.cameras).enumerate() {
+            let m = &c.metrics;
+            let st = &cam.phase.stats;
+            let b_true = &clean_result.cameras[ci].phase.modulation;
+            let flags = &rig.casts[ci].flags;
+            let decodable: Vec<usize> = (0..flags.len())
+                .filter(|&i| {
+                    flags[i] & (HIT | LIT) == HIT | LIT && b_true[i] as f64 >= 3.0 * effective
+                })
+                .collect();
+            let kept = decodable
+                .iter()
+                .filter(|&&i| cam.phase.coord[i].is_finite())
+                .count() as f64
+                / decodable.len() as f64;
+            let figures = format!(
+                "{name} σ={sigma} {}: kept {kept:.4} of {} decodable\n{m:#?}\n{st:#?}",
+                c.id,
+                decodable.len()
+            );
+            eprintln!(
+                "{name} σ={sigma} {}: kept {kept:.4} of decodable, {:.4} of seen, order errors {}, noise {:.3} ({:?}, {} px), grown {}",
+                c.id,
+                m.decoded_fraction,
+                m.fringe_order_errors,
+                st.noise.sigma_dn,
+                st.noise.method,
+                st.noise.samples,
+                st.counts.decoded_grown
+            );
+            assert_eq!(m.fringe_order_errors, 0, "{figures}");
+            assert!(
+                (st.noise.sigma_dn as f64 / effective - 1.0).abs() <= 0.2,
+                "noise {} vs {effective}: {figures}",
+                st.noise.sigma_dn
+            );
+            assert!(kept >= 0.97, "{figures}");
         }
     }
 }
