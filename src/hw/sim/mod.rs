@@ -518,7 +518,6 @@ fn validate(p: &SimParams) -> Result<(), SimError> {
     for (k, v) in [
         ("render.noise_dn", r.noise_dn),
         ("render.blur_px", r.blur_px),
-        ("render.aperture_mm", r.aperture_mm),
         ("render.ambient_dn", r.ambient_dn),
         ("projector.defocus_px", p.projector.defocus_px),
     ] {
