@@ -436,8 +436,15 @@ fn check_neighbours(
     // A pixel masked here no longer vouches for its neighbours: a sparse cluster of dim pixels
     // that span planes for each other erodes over a few rounds (the default rig's "typical" has
     // such clusters of ~10 pixels). Bounded: a region's own border pixels keep ≫ 6 neighbours.
+    // A round rechecks only the border pixels whose 7×7 lost a pixel in the round before (the
+    // others' verdicts cannot change).
+    let mut is_border = vec![false; state.len()];
+    for &i in &border {
+        is_border[i] = true;
+    }
+    let mut pending = border;
     for _round in 0..16 {
-        let off: Vec<(usize, u8)> = border
+        let off: Vec<(usize, u8)> = pending
             .par_iter()
             .copied()
             .filter(|&i| ok[i])
@@ -450,10 +457,24 @@ fn check_neighbours(
         if off.is_empty() {
             break;
         }
-        for (i, s) in off {
+        for &(i, s) in &off {
             state[i] = s;
             ok[i] = false;
         }
+        pending.clear();
+        for &(i, _) in &off {
+            let (x, y) = ((i % w) as isize, (i / w) as isize);
+            for yy in (y - 3).max(0)..(y + 4).min(h as isize) {
+                for xx in (x - 3).max(0)..(x + 4).min(w as isize) {
+                    let j = yy as usize * w + xx as usize;
+                    if is_border[j] && ok[j] {
+                        pending.push(j);
+                    }
+                }
+            }
+        }
+        pending.sort_unstable();
+        pending.dedup();
     }
 }
 
