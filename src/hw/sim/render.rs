@@ -491,20 +491,41 @@ pub fn variable_blur(img: &[f32], w: usize, h: usize, sigma: &[f32]) -> Vec<f32>
         let s = *levels.last().unwrap();
         levels.push(s + (0.1 * s).max(0.25));
     }
-    let blurred: Vec<Vec<f32>> = levels.iter().map(|&s| blur_any(img, w, h, s)).collect();
-    (0..w * h)
-        .into_par_iter()
-        .map(|i| {
-            let s = sigma[i] as f64;
-            let k = levels.partition_point(|&l| l <= s).clamp(1, levels.len()) - 1;
-            if k + 1 >= levels.len() {
-                return blurred[k][i];
-            }
-            let (v0, v1) = (levels[k].powi(2), levels[k + 1].powi(2));
-            let t = ((s * s - v0) / (v1 - v0)).clamp(0.0, 1.0) as f32;
-            blurred[k][i] + (blurred[k + 1][i] - blurred[k][i]) * t
+    // Each pixel's level below its σ; two blurred images are held at a time, whatever the
+    // ladder's length (σ up to ~60 px at the aperture's bound: ~40 levels).
+    let below: Vec<u32> = sigma
+        .par_iter()
+        .map(|&s| {
+            (levels
+                .partition_point(|&l| l <= s as f64)
+                .clamp(1, levels.len())
+                - 1) as u32
         })
-        .collect()
+        .collect();
+    let mut out = vec![0f32; w * h];
+    let mut lower = blur_any(img, w, h, levels[0]);
+    for k in 0..levels.len() {
+        let upper = (k + 1 < levels.len()).then(|| blur_any(img, w, h, levels[k + 1]));
+        out.par_iter_mut().enumerate().for_each(|(i, o)| {
+            if below[i] as usize != k {
+                return;
+            }
+            *o = match &upper {
+                None => lower[i],
+                Some(up) => {
+                    let s = sigma[i] as f64;
+                    let (v0, v1) = (levels[k].powi(2), levels[k + 1].powi(2));
+                    let t = ((s * s - v0) / (v1 - v0)).clamp(0.0, 1.0) as f32;
+                    lower[i] + (up[i] - lower[i]) * t
+                }
+            };
+        });
+        match upper {
+            Some(up) => lower = up,
+            None => break,
+        }
+    }
+    out
 }
 
 /// Key for the noise of one frame of one scan of one camera.
