@@ -403,7 +403,8 @@ fn check_neighbours(
     // decoded neighbours (7×7, at least 6) span; one more than a quarter of the finest period
     // off that plane is masked as inconsistent, one without 6 such neighbours as unconfirmed
     // (on the default rig under "typical", a dim pixel at the end of a sparse chain was 10.7 px
-    // off, joined to a region through neighbours that agreed with it). (Inside a region the plane holds to ~2 px on the
+    // off, joined to a region through neighbours that agreed with it). (Inside a region the
+    // plane holds to ~2 px on the
     // default rig under skin scattering, a quarter period being 3.6 px.)
     let off_plane = |ok: &[bool], i: usize| {
         let (x, y) = ((i % w) as isize, (i / w) as isize);

@@ -274,8 +274,10 @@ pub struct DecodeCounts {
     pub inconsistent_frames: usize,
     /// Order not reliable and no reliable neighbour to grow it from.
     pub unreliable_order: usize,
-    /// Decoded, but fewer than 4 of the 8 neighbours are, so none can confirm the order (specks
-    /// where most of the area failed, corners of the decoded region).
+    /// Decoded, but nothing confirms the order: the pixel's region (joined where 8-neighbours
+    /// agree) is smaller than `min_region_px`, or it lies on a region's border with fewer than 6
+    /// decoded pixels in its 7×7 (specks where most of the area failed, the tips of chains of
+    /// dim pixels).
     pub unconfirmed_order: usize,
     /// Within `edge_margin_px` of a projector edge.
     pub projector_edge: usize,
@@ -561,6 +563,31 @@ mod tests {
         assert_eq!(all.stats.counts.unconfirmed_order, w * h - 32);
     }
 
+    /// A `w`×`h` capture of the ramp starting at 200 px whose columns from 20 on are dark (3 DN),
+    /// each frame then edited by `patch(frame, ramp row, row of the ramp moved `pull` px on)`.
+    fn half_dark_ramp(
+        s: &PatternSchedule,
+        w: usize,
+        h: usize,
+        pull: f64,
+        patch: impl Fn(&mut [u8], &[u8], &[u8]),
+    ) -> Vec<Vec<u8>> {
+        let row = ramp_frames(s, w as u32, 912.0, 200.0);
+        let pulled = ramp_frames(s, w as u32, 912.0, 200.0 + pull);
+        row.iter()
+            .zip(&pulled)
+            .map(|(r, p)| {
+                let mut line = r.clone();
+                for v in &mut line[20..] {
+                    *v = 3;
+                }
+                let mut f = line.repeat(h);
+                patch(&mut f, r, p);
+                f
+            })
+            .collect()
+    }
+
     #[test]
     fn a_rim_pixel_pulled_off_its_neighbours_plane_is_masked() {
         // A 40×40 ramp whose right half is dark; one pixel of the last lit column reads the
@@ -571,21 +598,7 @@ mod tests {
         let (w, h) = (40usize, 40usize);
         let rim = 20 * w + 19;
         for (pull, masked) in [(5.0, true), (2.0, false)] {
-            let row = ramp_frames(&s, w as u32, 912.0, 200.0);
-            let pulled = ramp_frames(&s, w as u32, 912.0, 200.0 + pull);
-            let frames: Vec<Vec<u8>> = row
-                .iter()
-                .zip(&pulled)
-                .map(|(r, p)| {
-                    let mut line = r.clone();
-                    for v in &mut line[20..] {
-                        *v = 3;
-                    }
-                    let mut f = line.repeat(h);
-                    f[rim] = p[19];
-                    f
-                })
-                .collect();
+            let frames = half_dark_ramp(&s, w, h, pull, |f, _, p| f[rim] = p[19]);
             let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
             let p = DecodeParams::default();
             let map = decode_phase(&refs, w as u32, h as u32, 255.0, &s, 912.0, &p).unwrap();
@@ -611,23 +624,11 @@ mod tests {
         // rest of the chain kept.
         let s = PatternSchedule::default();
         let (w, h) = (40usize, 40usize);
-        let row = ramp_frames(&s, w as u32, 912.0, 200.0);
-        let pulled = ramp_frames(&s, w as u32, 912.0, 206.0);
         let tip = 20 * w + 23;
-        let frames: Vec<Vec<u8>> = row
-            .iter()
-            .zip(&pulled)
-            .map(|(r, p)| {
-                let mut line = r.clone();
-                for v in &mut line[20..] {
-                    *v = 3;
-                }
-                let mut f = line.repeat(h);
-                f[20 * w + 20..20 * w + 23].copy_from_slice(&r[20..23]);
-                f[tip] = p[23];
-                f
-            })
-            .collect();
+        let frames = half_dark_ramp(&s, w, h, 6.0, |f, r, p| {
+            f[20 * w + 20..20 * w + 23].copy_from_slice(&r[20..23]);
+            f[tip] = p[23];
+        });
         let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
         let map = decode_phase(
             &refs,

@@ -113,7 +113,7 @@ fn bias(
     // A pixel takes part when it is decoded, triangulated and lit.
     let usable =
         |i: usize| coord[i].is_finite() && points.points[i][0].is_finite() && texture[i] > 0.0;
-    let shifts: Vec<(usize, f32)> = (R as usize..h.saturating_sub(R as usize))
+    (R as usize..h.saturating_sub(R as usize))
         .into_par_iter()
         .flat_map_iter(|y| {
             let mut row = Vec::new();
@@ -175,8 +175,7 @@ fn bias(
             }
             row
         })
-        .collect();
-    shifts
+        .collect()
 }
 
 #[cfg(test)]
