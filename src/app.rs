@@ -9,9 +9,10 @@ use crate::algo::metrics::{
     DecodeMetrics, DistortionMetrics, PixelTruth, decode_metrics, grid_distortion, ncc, pool,
 };
 use crate::algo::unwrap::{
-    Method, Print, RidgeSignal, StretchMap, UnwrapParams, Unwrapped, curvature_signal,
-    render_print, render_stretch, unwrap_cloud,
+    FineGrid, Method, Print, RidgeSignal, StretchMap, UnwrapParams, Unwrapped, curvature_signal,
+    render_map, render_print, render_stretch, unwrap_cloud,
 };
+use crate::algo::texture::{Fusion, fuse, texture_map};
 use crate::config::Config;
 use crate::hw::replay::{self, CameraTruthRef, TruthFiles};
 use crate::hw::sim::SimRig;
@@ -52,6 +53,11 @@ pub struct Report {
 #[derive(Serialize)]
 pub struct UnwrapReport {
     pub method: Method,
+    /// What the print draws (`unwrap.ridge_signal`).
+    pub ridge_signal: RidgeSignal,
+    /// `fused`: how the height and the texture were weighed (docs/outputs.md).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fusion: Option<Fusion>,
     pub print: PrintReport,
     /// Normalised stress of the flattening after landmark MDS and after refinement (surface).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -74,6 +80,11 @@ pub struct UnwrapReport {
     pub print_ncc: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub print_ncc_mirrored: Option<f64>,
+    /// `fused`: the print correlation each signal alone would have had.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub print_ncc_height: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub print_ncc_texture: Option<f64>,
     /// Four minutiae pairs' distances in 3D, on the surface and in the print (thesis table 4.1).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub minutiae_pairs: Option<Vec<crate::hw::sim::truth::MinutiaPair>>,
@@ -94,6 +105,39 @@ pub struct UnwrapOut {
     pub unwrapped: Unwrapped,
     pub print: Print,
     pub stretch: StretchMap,
+    /// What the print draws.
+    pub signal: RidgeSignal,
+    /// `fused`: the two signals it was made of, and how.
+    pub fused: Option<FusedParts>,
+}
+
+/// The texture signal's inputs beside the points: each point's mean image level (the cloud's
+/// gray colour) and where the light came from (the projector's centre), world mm.
+pub struct Shading<'a> {
+    pub colors: &'a [[u8; 3]],
+    pub light_mm: [f64; 3],
+}
+
+impl<'a> Shading<'a> {
+    /// A scan's shading: its cloud's colours lit by the calibrated projector (`None` for a
+    /// cloud without colours).
+    pub fn of_scan(
+        cloud: &'a crate::types::PointCloud,
+        calibration: &crate::types::RigCalibration,
+    ) -> Option<Shading<'a>> {
+        Some(Shading {
+            colors: cloud.colors.as_deref()?,
+            light_mm: calibration.projector.model.centre_mm().into(),
+        })
+    }
+}
+
+/// The two signals a `fused` print was made of, on the print's fine grid.
+pub struct FusedParts {
+    pub fine: FineGrid,
+    pub height: Vec<f64>,
+    pub texture: Vec<f64>,
+    pub fusion: Fusion,
 }
 
 impl UnwrapOut {
@@ -140,12 +184,28 @@ impl UnwrapOut {
     }
 }
 
-/// Runs the unwrap stages on a cloud, timing them into `stages`.
+/// Runs the unwrap stages on a cloud, timing them into `stages`. The `texture` and `fused`
+/// signals need the scan's `shading`.
 pub fn unwrap_and_render(
     points: &[[f32; 3]],
     p: &UnwrapParams,
+    shading: Option<&Shading>,
     stages: &mut Vec<StageTime>,
 ) -> Result<UnwrapOut> {
+    let needs_texture = matches!(p.ridge_signal, RidgeSignal::Texture | RidgeSignal::Fused);
+    let shading = match shading {
+        Some(s) if needs_texture && s.colors.len() != points.len() => anyhow::bail!(
+            "the cloud has {} colours for {} points",
+            s.colors.len(),
+            points.len()
+        ),
+        None if needs_texture => anyhow::bail!(
+            "unwrap.ridge_signal = {:?} needs a scan's texture and the projector's position; a \
+             cloud read from a file has no light (use \"height\" or \"curvature\")",
+            signal_name(p.ridge_signal)
+        ),
+        s => s,
+    };
     crate::progress::enter("unwrap");
     let t0 = Instant::now();
     let mut unwrapped = unwrap_cloud(points, p).context("unwrapping the cloud")?;
@@ -162,7 +222,42 @@ pub fn unwrap_and_render(
     }
     crate::progress::enter("render");
     let t1r = Instant::now();
-    let print = render_print(points, &unwrapped, p.ppi).context("rendering the print")?;
+    let mut fused = None;
+    let print = match (p.ridge_signal, shading) {
+        (RidgeSignal::Texture | RidgeSignal::Fused, Some(sh)) => {
+            let fine = FineGrid::of(points.len(), &unwrapped.base).context("rendering the print")?;
+            let t0 = Instant::now();
+            let gray: Vec<u8> = sh.colors.iter().map(|c| c[0]).collect();
+            let texture = texture_map(points, &gray, sh.light_mm, &unwrapped.base, &fine);
+            stages.push(StageTime {
+                stage: "texture".into(),
+                wall_ms: t0.elapsed().as_secs_f64() * 1e3,
+            });
+            if p.ridge_signal == RidgeSignal::Texture {
+                render_map(&unwrapped, &fine, &texture, p.ppi)
+            } else {
+                let t0 = Instant::now();
+                let height = fine.bin(points, &unwrapped.base, |k| {
+                    Some(unwrapped.ridge_mm[k] as f64)
+                });
+                let (map, fusion) = fuse(&height, &texture, sh.light_mm, &unwrapped.base, &fine);
+                stages.push(StageTime {
+                    stage: "fusion".into(),
+                    wall_ms: t0.elapsed().as_secs_f64() * 1e3,
+                });
+                let print = render_map(&unwrapped, &fine, &map, p.ppi);
+                fused = Some(FusedParts {
+                    fine,
+                    height,
+                    texture,
+                    fusion,
+                });
+                print
+            }
+        }
+        _ => render_print(points, &unwrapped, p.ppi),
+    }
+    .context("rendering the print")?;
     stages.push(StageTime {
         stage: format!(
             "unwrap:{}",
@@ -182,7 +277,17 @@ pub fn unwrap_and_render(
         unwrapped,
         print,
         stretch,
+        signal: p.ridge_signal,
+        fused,
     })
+}
+
+/// The config name of a ridge signal.
+fn signal_name(s: RidgeSignal) -> String {
+    serde_json::to_value(s)
+        .ok()
+        .and_then(|v| v.as_str().map(String::from))
+        .unwrap_or_default()
 }
 
 /// The stages after the cloud: the finger check, then (if it passes and a print is wanted) the
@@ -214,6 +319,7 @@ pub fn print_stage(
     cfg: &Config,
     unwrap: &UnwrapParams,
     print: bool,
+    shading: Option<&Shading>,
     stages: &mut Vec<StageTime>,
 ) -> Result<PrintStage> {
     if let Some(i) = points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
@@ -244,7 +350,7 @@ pub fn print_stage(
             no_print: Some("no print asked for (--no-unwrap or output.print = false)".into()),
         });
     }
-    let out = unwrap_and_render(points, unwrap, stages)?;
+    let out = unwrap_and_render(points, unwrap, shading, stages)?;
     Ok(PrintStage {
         finger,
         out: Some(out),
@@ -298,6 +404,8 @@ fn unwrap_report(out: &UnwrapOut) -> UnwrapReport {
     let f = out.unwrapped.flattening.as_ref();
     UnwrapReport {
         method: out.unwrapped.method,
+        ridge_signal: out.signal,
+        fusion: out.fused.as_ref().map(|f| f.fusion),
         print: PrintReport {
             file: "print.png",
             width_px: out.print.width,
@@ -313,6 +421,8 @@ fn unwrap_report(out: &UnwrapOut) -> UnwrapReport {
         distortion: None,
         print_ncc: None,
         print_ncc_mirrored: None,
+        print_ncc_height: None,
+        print_ncc_texture: None,
         minutiae_pairs: None,
     }
 }
@@ -555,7 +665,8 @@ pub fn unwrap_metrics(
     );
     use rayon::prelude::*;
     let origin = cloud.origin.as_deref().unwrap_or(&[]);
-    let samples: Vec<[f64; 3]> = origin
+    // (cloud point, truth, mirrored truth) for every point in the print area.
+    let samples: Vec<(usize, [f64; 2])> = origin
         .par_iter()
         .enumerate()
         .filter_map(|(k, o)| {
@@ -563,16 +674,32 @@ pub fn unwrap_metrics(
             if !(s.abs() <= truth.s_half_mm && t >= truth.t_min_mm && t <= truth.t_max_mm) {
                 return None;
             }
-            let p = out.unwrapped.point_uw[k];
-            let [want, mirrored] = signal(o.0, o.1, s, t);
-            Some([out.print.sample(p[0] as f64, p[1] as f64), want, mirrored])
+            Some((k, signal(o.0, o.1, s, t)))
         })
         .collect();
-    let got: Vec<f64> = samples.iter().map(|x| x[0]).collect();
-    let want: Vec<f64> = samples.iter().map(|x| x[1]).collect();
-    let mirrored: Vec<f64> = samples.iter().map(|x| x[2]).collect();
-    report.print_ncc = Some(ncc(&got, &want));
-    report.print_ncc_mirrored = Some(ncc(&got, &mirrored));
+    let want: Vec<f64> = samples.iter().map(|x| x.1[0]).collect();
+    let mirrored: Vec<f64> = samples.iter().map(|x| x.1[1]).collect();
+    let got = |print: &Print| -> Vec<f64> {
+        samples
+            .iter()
+            .map(|(k, _)| {
+                let p = out.unwrapped.point_uw[*k];
+                print.sample(p[0] as f64, p[1] as f64)
+            })
+            .collect()
+    };
+    let g = got(&out.print);
+    report.print_ncc = Some(ncc(&g, &want));
+    report.print_ncc_mirrored = Some(ncc(&g, &mirrored));
+    if let Some(f) = &out.fused {
+        let part = |map: &[f64]| {
+            render_map(&out.unwrapped, &f.fine, map, out.print.ppi)
+                .ok()
+                .map(|p| ncc(&got(&p), &want))
+        };
+        report.print_ncc_height = part(&f.height);
+        report.print_ncc_texture = part(&f.texture);
+    }
 }
 
 /// Everything a scan job needs once: the config's rig, built and prepared.
@@ -691,6 +818,7 @@ impl SimScanner {
                         cfg,
                         &cfg.file.unwrap,
                         cfg.file.output.print,
+                        Shading::of_scan(&result.cloud, &fs.calibration).as_ref(),
                         &mut stages,
                     )
                 })
@@ -816,7 +944,7 @@ pub fn unwrap_ply(
     if let Some(m) = method {
         p.method = m;
     }
-    let ps = print_stage(&cloud.points, cfg, &p, true, &mut stages)
+    let ps = print_stage(&cloud.points, cfg, &p, true, None, &mut stages)
         .with_context(|| format!("{}", ply.display()))?;
     let report = Report {
         rollscan_version: env!("CARGO_PKG_VERSION"),
@@ -900,6 +1028,7 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path, print: bool) -> Result
         cfg,
         &cfg.file.unwrap,
         print && cfg.file.output.print,
+        Shading::of_scan(&result.cloud, &fs.calibration).as_ref(),
         &mut result.stages,
     )
     .with_context(|| format!("{}: unwrapping failed", dir.display()))?;
@@ -1028,6 +1157,7 @@ pub fn process_capture(
                 cfg,
                 &cfg.file.unwrap,
                 cfg.file.output.print,
+                Shading::of_scan(&result.cloud, &fs.calibration).as_ref(),
                 &mut result.stages,
             )
             .context("unwrapping failed")?;

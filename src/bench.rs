@@ -174,7 +174,12 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
         for _ in 0..repeat.min(5) {
             let base = heap_reset_peak();
             let mut stages = Vec::new();
-            let out = crate::app::unwrap_and_render(&cloud.points, &cfg.file.unwrap, &mut stages)?;
+            let out = crate::app::unwrap_and_render(
+                &cloud.points,
+                &cfg.file.unwrap,
+                crate::app::Shading::of_scan(&cloud, &fs.calibration).as_ref(),
+                &mut stages,
+            )?;
             heap = heap.max(heap_peak() - base);
             drop(out);
             let (u, r) = (stage_ms(&stages, "unwrap"), stage_ms(&stages, "render"));
@@ -210,7 +215,7 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
             let mut u = cfg.file.unwrap;
             u.ridge_signal = crate::algo::unwrap::RidgeSignal::Curvature;
             u.knn.k = k;
-            let out = crate::app::unwrap_and_render(&cloud.points, &u, &mut Vec::new())?;
+            let out = crate::app::unwrap_and_render(&cloud.points, &u, None, &mut Vec::new())?;
             let mut rep = crate::app::UnwrapReport::empty(&out);
             scanner.measure_unwrap(&cloud, &out, &mut rep);
             println!(
@@ -288,7 +293,7 @@ fn methods_table(
         let mut last = None;
         for _ in 0..repeat.clamp(1, 5) {
             let mut stages = Vec::new();
-            let out = crate::app::unwrap_and_render(&cloud.points, &u, &mut stages)?;
+            let out = crate::app::unwrap_and_render(&cloud.points, &u, None, &mut stages)?;
             times.push(stage_ms(&stages, "unwrap") + stage_ms(&stages, "render"));
             last = Some(out);
         }

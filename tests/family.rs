@@ -135,7 +135,7 @@ fn member(index: usize) {
         for method in METHODS {
             let mut u = cfg.file.unwrap;
             u.method = method;
-            let out = unwrap_and_render(&cloud.points, &u, &mut Vec::new()).unwrap();
+            let out = unwrap_and_render(&cloud.points, &u, None, &mut Vec::new()).unwrap();
             let mut rep = UnwrapReport::empty(&out);
             scanner.measure_unwrap(cloud, &out, &mut rep);
             let d = rep.distortion.unwrap();

@@ -22,6 +22,7 @@ pub mod order_growth;
 pub mod phase;
 pub mod plausibility;
 pub mod subsurface;
+pub mod texture;
 pub mod triangulate;
 pub mod unwrap;
 

@@ -58,7 +58,8 @@ impl std::str::FromStr for Method {
 #[serde(deny_unknown_fields, default)]
 pub struct UnwrapParams {
     pub method: Method,
-    /// What the print draws: the height above the smoothed base, or the mean curvature H.
+    /// What the print draws: the height above the smoothed base, the mean curvature H, the
+    /// texture's ridges, or height and texture fused.
     pub ridge_signal: RidgeSignal,
     /// Neighbourhoods for normals and curvature (the `curvature` signal).
     pub knn: super::knn::KnnParams,
@@ -85,6 +86,12 @@ pub enum RidgeSignal {
     Height,
     /// Mean curvature H of the quadric fit (thesis §3.3–3.4), 1/mm.
     Curvature,
+    /// The ridges as the mean image shades them, converted to a height ([`super::texture`]):
+    /// needs a scan (each point's texture and the projector's position).
+    Texture,
+    /// Height and texture fused region by region by their measured quality
+    /// ([`super::texture::fuse`]).
+    Fused,
 }
 
 impl Default for UnwrapParams {
@@ -404,13 +411,121 @@ impl Print {
     }
 }
 
+/// The fine (θ, v) grid a print samples its signal from: square cells of 0.75 of the cloud's
+/// mean point spacing on the skin (θ steps of one cell at the frame's radius), over the base
+/// grid's extent.
+#[derive(Clone, Copy, Debug)]
+pub struct FineGrid {
+    pub nu: usize,
+    pub nv: usize,
+    /// θ step, rad.
+    pub dtheta: f64,
+    /// v step, mm (and the θ step's arc at the frame's radius).
+    pub cell_mm: f64,
+}
+
+impl FineGrid {
+    /// The fine grid for `n_points` points over the unwrapped base; at most 60 M cells.
+    pub fn of(n_points: usize, base: &BaseSurface) -> Result<FineGrid, AlgoError> {
+        let g = &base.grid;
+        let covered = base.radius.iter().filter(|r| r.is_finite()).count() as f64 * g.dy * g.dy;
+        let spacing = (covered / n_points.max(1) as f64).sqrt().max(1e-3);
+        let cell = 0.75 * spacing;
+        let fdt = cell / base.frame.radius_mm;
+        let (nu, nv) = (
+            ((g.nu - 1) as f64 * g.dtheta / fdt).ceil() as usize + 1,
+            ((g.nv - 1) as f64 * g.dy / cell).ceil() as usize + 1,
+        );
+        if nu * nv > 60_000_000 {
+            return Err(AlgoError::Degenerate(
+                "the point spacing is too fine for the ridge map".into(),
+            ));
+        }
+        Ok(FineGrid {
+            nu,
+            nv,
+            dtheta: fdt,
+            cell_mm: cell,
+        })
+    }
+
+    /// Base coordinates (θ, v) of cell (i, j).
+    pub fn base_coords(&self, base: &BaseSurface, i: usize, j: usize) -> (f64, f64) {
+        (
+            base.grid.theta0 + i as f64 * self.dtheta,
+            base.grid.y0 + j as f64 * self.cell_mm,
+        )
+    }
+
+    /// Bins one value per point (`None`: no value) into the grid and smooths it over 0.7 cells
+    /// (wider in θ where the tip's rows shrink): NaN where no point is near.
+    pub fn bin(
+        &self,
+        points: &[[f32; 3]],
+        base: &BaseSurface,
+        value: impl Fn(usize) -> Option<f64>,
+    ) -> Vec<f64> {
+        let (g, frame) = (&base.grid, &base.frame);
+        let (mut sum, mut cnt) = (vec![0.0; self.nu * self.nv], vec![0.0; self.nu * self.nv]);
+        for (k, q) in points.iter().enumerate() {
+            let Some(h) = value(k).filter(|h| h.is_finite()) else {
+                continue;
+            };
+            let c = frame.to_base(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
+            let (i, j) = (
+                ((c[0] - g.theta0) / self.dtheta).round(),
+                ((c[1] - g.y0) / self.cell_mm).round(),
+            );
+            if i >= 0.0 && j >= 0.0 && (i as usize) < self.nu && (j as usize) < self.nv {
+                let k = j as usize * self.nu + i as usize;
+                sum[k] += h;
+                cnt[k] += 1.0;
+            }
+        }
+        self.smooth(&sum, &cnt, base, 0.7, 0.05)
+    }
+
+    /// [`normalised_smooth_rows`] on this grid, σ in cells (stretched on the tip).
+    pub fn smooth(
+        &self,
+        sum: &[f64],
+        weight: &[f64],
+        base: &BaseSurface,
+        sigma_cells: f64,
+        min_weight: f64,
+    ) -> Vec<f64> {
+        let (frame, y0, cell) = (&base.frame, base.grid.y0, self.cell_mm);
+        normalised_smooth_rows(
+            sum,
+            weight,
+            self.nu,
+            self.nv,
+            sigma_cells,
+            min_weight,
+            |j| frame.theta_stretch(y0 + j as f64 * cell),
+        )
+    }
+}
+
 /// Renders the ridge signal at `ppi`: every print pixel inside the unwrapped surface is mapped
 /// back through the base grid's cells to (θ, y) and samples a ridge-height map binned from the
 /// points, so the print has no holes where the scan has none; then contrast is normalised over
 /// ~1 mm and ridges (positive height) drawn dark.
 pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Print, AlgoError> {
+    let fine = FineGrid::of(points.len(), &un.base)?;
+    let map = fine.bin(points, &un.base, |k| Some(un.ridge_mm[k] as f64));
+    render_map(un, &fine, &map, ppi)
+}
+
+/// Renders a signal given on the fine grid (positive on ridges; NaN where there is none) as a
+/// print, as [`render_print`] does the height.
+pub fn render_map(
+    un: &Unwrapped,
+    fine: &FineGrid,
+    hmap: &[f64],
+    ppi: f64,
+) -> Result<Print, AlgoError> {
     let g = &un.base.grid;
-    let frame = &un.base.frame;
     // Print raster over the unwrapped extent.
     let (mut u0, mut u1, mut w0, mut w1) = (
         f64::INFINITY,
@@ -438,40 +553,7 @@ pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Pri
             crate::limits::MAX_IMAGE_PIXELS
         )));
     }
-    // Ridge-height map on a fine (θ, v) grid.
-    let n_pts = points.len() as f64;
-    let covered = un.base.radius.iter().filter(|r| r.is_finite()).count() as f64 * g.dy * g.dy;
-    let spacing = (covered / n_pts).sqrt().max(1e-3);
-    let cell = 0.75 * spacing;
-    let fdt = cell / frame.radius_mm;
-    let (fnu, fnv) = (
-        ((g.nu - 1) as f64 * g.dtheta / fdt).ceil() as usize + 1,
-        ((g.nv - 1) as f64 * g.dy / cell).ceil() as usize + 1,
-    );
-    if fnu * fnv > 60_000_000 {
-        return Err(AlgoError::Degenerate(
-            "the point spacing is too fine for the ridge map".into(),
-        ));
-    }
-    let (mut sum, mut cnt) = (vec![0.0; fnu * fnv], vec![0.0; fnu * fnv]);
-    for (q, h) in points.iter().zip(&un.ridge_mm) {
-        if !h.is_finite() {
-            continue;
-        }
-        let c = frame.to_base(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
-        let (i, j) = (
-            ((c[0] - g.theta0) / fdt).round(),
-            ((c[1] - g.y0) / cell).round(),
-        );
-        if i >= 0.0 && j >= 0.0 && (i as usize) < fnu && (j as usize) < fnv {
-            let k = j as usize * fnu + i as usize;
-            sum[k] += *h as f64;
-            cnt[k] += 1.0;
-        }
-    }
-    let hmap = normalised_smooth_rows(&sum, &cnt, fnu, fnv, 0.7, 0.05, |j| {
-        frame.theta_stretch(g.y0 + j as f64 * cell)
-    });
+    let (fnu, fnv, fdt, cell) = (fine.nu, fine.nv, fine.dtheta, fine.cell_mm);
     let (width, height) = (
         ((u1 - u0) * k).ceil() as usize + 1,
         ((w1 - w0) * k).ceil() as usize + 1,
@@ -496,7 +578,7 @@ pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Pri
                 let y = g.y0 + grid_uv.y * g.dy;
                 let fi = (th - g.theta0) / fdt;
                 let fj = (y - g.y0) / cell;
-                raw[py * width + px] = bilinear(&hmap, fnu, fnv, (fi, fj));
+                raw[py * width + px] = bilinear(hmap, fnu, fnv, (fi, fj));
             });
         }
     }

@@ -1,0 +1,283 @@
+//! The second ridge signal: the ridges as the mean image shows them, and its fusion with the
+//! height, region by region, by measured quality.
+//!
+//! Lit by one source, skin of albedo ρ under a ridge height h has the mean image
+//! A ∝ ρ·(n·l) with n = n₀ − ∇h, so ln A = ln ρ + ln cos i − tan i·∂_d h: the ridges appear as
+//! the height's derivative along d, the light's direction projected on the skin, scaled by the
+//! tangent of the incidence angle i. The texture alone is therefore a quarter period off the
+//! ridges and blind where they run along the light or the light falls head-on. [`texture_map`]
+//! undoes that on the print's fine (θ, v) grid: ln A high-passed (σ 0.5 mm, below the ridge
+//! band), integrated along d with the leaky kernel ½·sign(s)·e^{−|s|/L} (the integral 1/(iω)
+//! above the ridge band's lowest frequency along d, 1/L; L = 0.4 mm) and divided by tan i, which
+//! gives a height in mm from the texture alone. The light's position is the projector's centre
+//! from the calibration, so the signal needs a scan: a foreign cloud has no light.
+//!
+//! [`fuse`] then weighs the two signals per region by how well each shows ridges: the coherence
+//! c of its structure tensor (gradients at σ 0.07 mm, tensor over σ 1 mm; the orientation
+//! certainty of fingerprint quality measures), and for the texture also cos² of the angle
+//! between that orientation's ridge normal and d — the share of a ridge pattern's contrast that
+//! reaches the texture, which is 0 for a streak drawn along d by integrating noise. Each signal is
+//! normalised to unit local contrast (σ 0.5 mm) and weighted by √q/(1 − q), the weight a
+//! signal of correlation √q with the truth gets in a least-squares combination, taking the
+//! quality q as its share of ridge power.
+
+use super::base::BaseSurface;
+use super::unwrap::FineGrid;
+use nalgebra::{Matrix2, Vector2, Vector3};
+use rayon::prelude::*;
+
+/// Leaky integration length along the light, mm: the lowest frequency along d the conversion
+/// integrates (1/L rad/mm; ridges 0.45 mm apart are at 14 rad/mm across).
+pub const INTEGRATION_MM: f64 = 0.4;
+/// The high-pass that removes shading by the finger's shape before the integration, mm (σ).
+pub const HIGH_PASS_MM: f64 = 0.5;
+/// Skin lit more obliquely than this (cos i) carries no texture signal: its shading is noise.
+pub const MIN_COS_INCIDENCE: f64 = 0.05;
+/// Below this tan i the light falls too squarely to shade the ridges: the division is capped.
+pub const MIN_TAN_INCIDENCE: f64 = 0.1;
+
+/// The light at a fine-grid cell: the direction d on the skin in index steps per mm of arc,
+/// d as a unit vector in (θ-arc, v) mm, and tan i. `None` off the base or unlit.
+#[derive(Clone, Copy, Debug)]
+struct CellLight {
+    steps_per_mm: Vector2<f64>,
+    dir: Vector2<f64>,
+    tan_i: f64,
+}
+
+/// The light's direction and incidence at every fine cell over the base surface.
+fn cell_lights(fine: &FineGrid, base: &BaseSurface, light_mm: &Vector3<f64>) -> Vec<Option<CellLight>> {
+    let frame = &base.frame;
+    (0..fine.nu * fine.nv)
+        .into_par_iter()
+        .map(|k| {
+            let (th, v) = fine.base_coords(base, k % fine.nu, k / fine.nu);
+            let r = base.radius_at(th, v);
+            if !r.is_finite() {
+                return None;
+            }
+            let at = |dth: f64, dv: f64| {
+                let rr = base.radius_at(th + dth, v + dv);
+                frame.base_to_world(th + dth, v + dv, if rr.is_finite() { rr } else { r })
+            };
+            let p = frame.base_to_world(th, v, r);
+            // Tangents per index step, central differences.
+            let ti = (at(fine.dtheta, 0.0) - at(-fine.dtheta, 0.0)) * 0.5;
+            let tj = (at(0.0, fine.cell_mm) - at(0.0, -fine.cell_mm)) * 0.5;
+            let mut n = ti.cross(&tj);
+            let (ray_o, ray_d) = frame.base_ray(th, v);
+            let _ = ray_o;
+            if n.dot(&ray_d) < 0.0 {
+                n = -n;
+            }
+            let n = n.try_normalize(1e-12)?;
+            let l = (light_mm - p).try_normalize(1e-12)?;
+            let cos_i = l.dot(&n);
+            if cos_i < MIN_COS_INCIDENCE {
+                return None;
+            }
+            let lt = l - n * cos_i;
+            let sin_i = lt.norm();
+            let g = Matrix2::new(ti.dot(&ti), ti.dot(&tj), ti.dot(&tj), tj.dot(&tj));
+            let b = Vector2::new(ti.dot(&lt), tj.dot(&lt));
+            let a = g.try_inverse()? * b;
+            let (si, sj) = (ti.norm(), tj.norm());
+            let (steps_per_mm, dir) = if sin_i > 1e-6 {
+                (
+                    a / sin_i,
+                    Vector2::new(a.x * si, a.y * sj).try_normalize(1e-12)?,
+                )
+            } else {
+                (Vector2::zeros(), Vector2::zeros())
+            };
+            Some(CellLight {
+                steps_per_mm,
+                dir,
+                tan_i: sin_i / cos_i,
+            })
+        })
+        .collect()
+}
+
+/// The texture's ridge signal on the fine grid, as a height in mm (NaN where the skin is not
+/// lit or has no texture): `gray[k]` is point k's mean image level (0 and 255 — black and
+/// saturated — carry no shading), `light_mm` the light's position.
+pub fn texture_map(
+    points: &[[f32; 3]],
+    gray: &[u8],
+    light_mm: [f64; 3],
+    base: &BaseSurface,
+    fine: &FineGrid,
+) -> Vec<f64> {
+    let (nu, nv) = (fine.nu, fine.nv);
+    let log = fine.bin(points, base, |k| {
+        let g = gray[k];
+        (g > 0 && g < 255).then(|| (g as f64).ln())
+    });
+    // High-pass: the shape's shading out, the ridge band kept.
+    let valid: Vec<f64> = log.iter().map(|v| v.is_finite() as u8 as f64).collect();
+    let vals: Vec<f64> = log.iter().map(|v| if v.is_finite() { *v } else { 0.0 }).collect();
+    let mean = fine.smooth(&vals, &valid, base, HIGH_PASS_MM / fine.cell_mm, 0.05);
+    let hp: Vec<f64> = log.iter().zip(&mean).map(|(v, m)| v - m).collect();
+    let lights = cell_lights(fine, base, &Vector3::from(light_mm));
+    let ds = fine.cell_mm;
+    let steps = ((3.0 * INTEGRATION_MM / ds).ceil() as usize).clamp(1, 400);
+    let kernel: Vec<f64> = (1..=steps)
+        .map(|m| 0.5 * ds * (-(m as f64) * ds / INTEGRATION_MM).exp())
+        .collect();
+    (0..nu * nv)
+        .into_par_iter()
+        .map(|k| {
+            let (Some(cl), true) = (lights[k], hp[k].is_finite()) else {
+                return f64::NAN;
+            };
+            let (i, j) = ((k % nu) as f64, (k / nu) as f64);
+            let step = cl.steps_per_mm * ds;
+            let sample = |m: f64| {
+                let v = super::base::bilinear(&hp, nu, nv, (i + step.x * m, j + step.y * m));
+                if v.is_finite() { v } else { 0.0 }
+            };
+            // ∫ ∂_d h = −∫ ln A / tan i: forward minus backward, the light ahead.
+            let acc: f64 = kernel
+                .iter()
+                .enumerate()
+                .map(|(m, w)| {
+                    let m = (m + 1) as f64;
+                    w * (sample(m) - sample(-m))
+                })
+                .sum();
+            acc / cl.tan_i.max(MIN_TAN_INCIDENCE)
+        })
+        .collect()
+}
+
+/// How two ridge signals were fused.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct Fusion {
+    /// Share of the signal's cells where the texture outweighs the height.
+    pub texture_share: f64,
+    /// Mean quality (share of ridge power) of each over the cells both cover.
+    pub height_quality: f64,
+    pub texture_quality: f64,
+}
+
+/// A signal's quality per cell (see the module doc) and its normalised value; `light` gives the
+/// cos² factor for the texture.
+fn quality(
+    map: &[f64],
+    base: &BaseSurface,
+    fine: &FineGrid,
+    light: Option<&[Option<CellLight>]>,
+) -> (Vec<f64>, Vec<f64>) {
+    let (nu, nv, cell) = (fine.nu, fine.nv, fine.cell_mm);
+    let valid: Vec<f64> = map.iter().map(|v| v.is_finite() as u8 as f64).collect();
+    let vals: Vec<f64> = map.iter().map(|v| if v.is_finite() { *v } else { 0.0 }).collect();
+    let smooth = |s: &[f64], sigma_mm: f64| fine.smooth(s, &valid, base, sigma_mm / cell, 0.05);
+    // Unit local contrast.
+    let mean = smooth(&vals, 0.5);
+    let sq: Vec<f64> = (0..map.len())
+        .map(|k| if map[k].is_finite() { (map[k] - mean[k]).powi(2) } else { 0.0 })
+        .collect();
+    let var = smooth(&sq, 0.5);
+    let norm: Vec<f64> = (0..map.len())
+        .map(|k| (map[k] - mean[k]) / var[k].sqrt().max(1e-12))
+        .collect();
+    // Gradients (per mm of arc) of the signal smoothed at 0.07 mm, and their tensor over 1 mm.
+    let normz: Vec<f64> = norm.iter().map(|v| if v.is_finite() { *v } else { 0.0 }).collect();
+    let s = smooth(&normz, 0.07);
+    let at = |i: isize, j: isize| {
+        if i < 0 || j < 0 || i as usize >= nu || j as usize >= nv {
+            return f64::NAN;
+        }
+        s[j as usize * nu + i as usize]
+    };
+    let mut txx = vec![0.0; nu * nv];
+    let mut tyy = vec![0.0; nu * nv];
+    let mut txy = vec![0.0; nu * nv];
+    let y0 = base.grid.y0;
+    for k in 0..nu * nv {
+        let (i, j) = ((k % nu) as isize, (k / nu) as isize);
+        let stretch = base.frame.theta_stretch(y0 + j as f64 * cell);
+        let gx = (at(i + 1, j) - at(i - 1, j)) * 0.5 / cell * stretch;
+        let gy = (at(i, j + 1) - at(i, j - 1)) * 0.5 / cell;
+        if gx.is_finite() && gy.is_finite() {
+            txx[k] = gx * gx;
+            tyy[k] = gy * gy;
+            txy[k] = gx * gy;
+        }
+    }
+    let (txx, tyy, txy) = (smooth(&txx, 1.0), smooth(&tyy, 1.0), smooth(&txy, 1.0));
+    let q = (0..nu * nv)
+        .map(|k| {
+            let (a, b, c) = (txx[k], tyy[k], txy[k]);
+            let tr = a + b;
+            if !(tr > 0.0) || !norm[k].is_finite() {
+                return f64::NAN;
+            }
+            let coherence = ((a - b).powi(2) + 4.0 * c * c).sqrt() / tr;
+            let crossing = match light {
+                None => 1.0,
+                Some(l) => match l[k] {
+                    None => 0.0,
+                    Some(cl) => {
+                        // The dominant gradient (ridge normal): the tensor's major eigenvector.
+                        let ang = 0.5 * (2.0 * c).atan2(a - b);
+                        let g = Vector2::new(ang.cos(), ang.sin());
+                        g.dot(&cl.dir).powi(2)
+                    }
+                },
+            };
+            (coherence * crossing).clamp(0.0, 0.99)
+        })
+        .collect();
+    (q, norm)
+}
+
+/// Fuses the height and the texture maps (both on `fine`) into one signal, each region weighted
+/// by its measured quality (module doc). The result has unit local contrast.
+pub fn fuse(
+    height: &[f64],
+    texture: &[f64],
+    light_mm: [f64; 3],
+    base: &BaseSurface,
+    fine: &FineGrid,
+) -> (Vec<f64>, Fusion) {
+    let lights = cell_lights(fine, base, &Vector3::from(light_mm));
+    let (qh, nh) = quality(height, base, fine, None);
+    let (qt, nt) = quality(texture, base, fine, Some(&lights));
+    let weight = |q: f64| if q.is_finite() { q.sqrt() / (1.0 - q) } else { 0.0 };
+    let (mut both, mut texture_wins, mut sum_qh, mut sum_qt) = (0usize, 0usize, 0.0, 0.0);
+    let fused = (0..height.len())
+        .map(|k| {
+            let (wh, wt) = (weight(qh[k]), weight(qt[k]));
+            let (h, t) = (nh[k], nt[k]);
+            match (h.is_finite() && wh > 0.0, t.is_finite() && wt > 0.0) {
+                (true, true) => {
+                    both += 1;
+                    sum_qh += qh[k];
+                    sum_qt += qt[k];
+                    texture_wins += (wt > wh) as usize;
+                    (wh * h + wt * t) / (wh + wt)
+                }
+                (true, false) => h,
+                (false, true) => t,
+                (false, false) => {
+                    if h.is_finite() {
+                        h
+                    } else {
+                        t
+                    }
+                }
+            }
+        })
+        .collect();
+    let n = both.max(1) as f64;
+    (
+        fused,
+        Fusion {
+            texture_share: texture_wins as f64 / n,
+            height_quality: sum_qh / n,
+            texture_quality: sum_qt / n,
+        },
+    )
+}
