@@ -12,7 +12,7 @@ use crate::algo::unwrap::{
     FineGrid, Method, Print, RidgeSignal, StretchMap, UnwrapParams, Unwrapped, curvature_signal,
     render_map, render_print, render_stretch, unwrap_cloud,
 };
-use crate::algo::texture::{Fusion, fuse, texture_map};
+use crate::algo::texture::{Fusion, Lighting, fuse, texture_map};
 use crate::config::Config;
 use crate::hw::replay::{self, CameraTruthRef, TruthFiles};
 use crate::hw::sim::SimRig;
@@ -228,7 +228,8 @@ pub fn unwrap_and_render(
             let fine = FineGrid::of(points.len(), &unwrapped.base).context("rendering the print")?;
             let t0 = Instant::now();
             let gray: Vec<u8> = sh.colors.iter().map(|c| c[0]).collect();
-            let texture = texture_map(points, &gray, sh.light_mm, &unwrapped.base, &fine);
+            let lighting = Lighting::new(&fine, &unwrapped.base, sh.light_mm);
+            let texture = texture_map(points, &gray, &lighting, &unwrapped.base, &fine);
             stages.push(StageTime {
                 stage: "texture".into(),
                 wall_ms: t0.elapsed().as_secs_f64() * 1e3,
@@ -240,7 +241,7 @@ pub fn unwrap_and_render(
                 let height = fine.bin(points, &unwrapped.base, |k| {
                     Some(unwrapped.ridge_mm[k] as f64)
                 });
-                let (map, fusion) = fuse(&height, &texture, sh.light_mm, &unwrapped.base, &fine);
+                let (map, fusion) = fuse(&height, &texture, &lighting, &unwrapped.base, &fine);
                 stages.push(StageTime {
                     stage: "fusion".into(),
                     wall_ms: t0.elapsed().as_secs_f64() * 1e3,

@@ -36,8 +36,23 @@ pub const MIN_COS_INCIDENCE: f64 = 0.05;
 /// Below this tan i the light falls too squarely to shade the ridges: the division is capped.
 pub const MIN_TAN_INCIDENCE: f64 = 0.1;
 
+/// The light over a fine grid: per cell, its direction on the skin and its incidence (`None`
+/// off the base or where the skin is unlit).
+pub struct Lighting {
+    cells: Vec<Option<CellLight>>,
+}
+
+impl Lighting {
+    /// The light from `light_mm` (world) at every cell of `fine` over the base surface.
+    pub fn new(fine: &FineGrid, base: &BaseSurface, light_mm: [f64; 3]) -> Lighting {
+        Lighting {
+            cells: cell_lights(fine, base, &Vector3::from(light_mm)),
+        }
+    }
+}
+
 /// The light at a fine-grid cell: the direction d on the skin in index steps per mm of arc,
-/// d as a unit vector in (θ-arc, v) mm, and tan i. `None` off the base or unlit.
+/// d as a unit vector in (θ-arc, v) mm, and tan i.
 #[derive(Clone, Copy, Debug)]
 struct CellLight {
     steps_per_mm: Vector2<f64>,
@@ -65,9 +80,7 @@ fn cell_lights(fine: &FineGrid, base: &BaseSurface, light_mm: &Vector3<f64>) -> 
             let ti = (at(fine.dtheta, 0.0) - at(-fine.dtheta, 0.0)) * 0.5;
             let tj = (at(0.0, fine.cell_mm) - at(0.0, -fine.cell_mm)) * 0.5;
             let mut n = ti.cross(&tj);
-            let (ray_o, ray_d) = frame.base_ray(th, v);
-            let _ = ray_o;
-            if n.dot(&ray_d) < 0.0 {
+            if n.dot(&frame.base_ray(th, v).1) < 0.0 {
                 n = -n;
             }
             let n = n.try_normalize(1e-12)?;
@@ -101,11 +114,11 @@ fn cell_lights(fine: &FineGrid, base: &BaseSurface, light_mm: &Vector3<f64>) -> 
 
 /// The texture's ridge signal on the fine grid, as a height in mm (NaN where the skin is not
 /// lit or has no texture): `gray[k]` is point k's mean image level (0 and 255 — black and
-/// saturated — carry no shading), `light_mm` the light's position.
+/// saturated — carry no shading).
 pub fn texture_map(
     points: &[[f32; 3]],
     gray: &[u8],
-    light_mm: [f64; 3],
+    lighting: &Lighting,
     base: &BaseSurface,
     fine: &FineGrid,
 ) -> Vec<f64> {
@@ -117,10 +130,11 @@ pub fn texture_map(
     // High-pass: the shape's shading out, the ridge band kept.
     let valid: Vec<f64> = log.iter().map(|v| v.is_finite() as u8 as f64).collect();
     let vals: Vec<f64> = log.iter().map(|v| if v.is_finite() { *v } else { 0.0 }).collect();
-    let mean = fine.smooth(&vals, &valid, base, HIGH_PASS_MM / fine.cell_mm, 0.05);
+    let mean = fine.smooth_wide(&vals, &valid, base, HIGH_PASS_MM / fine.cell_mm, 0.05);
     let hp: Vec<f64> = log.iter().zip(&mean).map(|(v, m)| v - m).collect();
-    let lights = cell_lights(fine, base, &Vector3::from(light_mm));
-    let ds = fine.cell_mm;
+    let lights = &lighting.cells;
+    // Two cells a step: ridges 0.45 mm apart are still sampled 7 times a period at 0.03 mm cells.
+    let ds = 2.0 * fine.cell_mm;
     let steps = ((3.0 * INTEGRATION_MM / ds).ceil() as usize).clamp(1, 400);
     let kernel: Vec<f64> = (1..=steps)
         .map(|m| 0.5 * ds * (-(m as f64) * ds / INTEGRATION_MM).exp())
@@ -167,12 +181,12 @@ fn quality(
     map: &[f64],
     base: &BaseSurface,
     fine: &FineGrid,
-    light: Option<&[Option<CellLight>]>,
+    light: Option<&Lighting>,
 ) -> (Vec<f64>, Vec<f64>) {
     let (nu, nv, cell) = (fine.nu, fine.nv, fine.cell_mm);
     let valid: Vec<f64> = map.iter().map(|v| v.is_finite() as u8 as f64).collect();
     let vals: Vec<f64> = map.iter().map(|v| if v.is_finite() { *v } else { 0.0 }).collect();
-    let smooth = |s: &[f64], sigma_mm: f64| fine.smooth(s, &valid, base, sigma_mm / cell, 0.05);
+    let smooth = |s: &[f64], sigma_mm: f64| fine.smooth_wide(s, &valid, base, sigma_mm / cell, 0.05);
     // Unit local contrast.
     let mean = smooth(&vals, 0.5);
     let sq: Vec<f64> = (0..map.len())
@@ -191,21 +205,24 @@ fn quality(
         }
         s[j as usize * nu + i as usize]
     };
-    let mut txx = vec![0.0; nu * nv];
-    let mut tyy = vec![0.0; nu * nv];
-    let mut txy = vec![0.0; nu * nv];
-    let y0 = base.grid.y0;
-    for k in 0..nu * nv {
-        let (i, j) = ((k % nu) as isize, (k / nu) as isize);
-        let stretch = base.frame.theta_stretch(y0 + j as f64 * cell);
-        let gx = (at(i + 1, j) - at(i - 1, j)) * 0.5 / cell * stretch;
-        let gy = (at(i, j + 1) - at(i, j - 1)) * 0.5 / cell;
-        if gx.is_finite() && gy.is_finite() {
-            txx[k] = gx * gx;
-            tyy[k] = gy * gy;
-            txy[k] = gx * gy;
-        }
-    }
+    let stretch: Vec<f64> = (0..nv)
+        .map(|j| base.frame.theta_stretch(base.grid.y0 + j as f64 * cell))
+        .collect();
+    let grads: Vec<[f64; 3]> = (0..nu * nv)
+        .into_par_iter()
+        .map(|k| {
+            let (i, j) = ((k % nu) as isize, (k / nu) as isize);
+            let gx = (at(i + 1, j) - at(i - 1, j)) * 0.5 / cell * stretch[j as usize];
+            let gy = (at(i, j + 1) - at(i, j - 1)) * 0.5 / cell;
+            if gx.is_finite() && gy.is_finite() {
+                [gx * gx, gy * gy, gx * gy]
+            } else {
+                [0.0; 3]
+            }
+        })
+        .collect();
+    let comp = |c: usize| -> Vec<f64> { grads.iter().map(|g| g[c]).collect() };
+    let (txx, tyy, txy) = (comp(0), comp(1), comp(2));
     let (txx, tyy, txy) = (smooth(&txx, 1.0), smooth(&tyy, 1.0), smooth(&txy, 1.0));
     let q = (0..nu * nv)
         .map(|k| {
@@ -217,7 +234,7 @@ fn quality(
             let coherence = ((a - b).powi(2) + 4.0 * c * c).sqrt() / tr;
             let crossing = match light {
                 None => 1.0,
-                Some(l) => match l[k] {
+                Some(l) => match l.cells[k] {
                     None => 0.0,
                     Some(cl) => {
                         // The dominant gradient (ridge normal): the tensor's major eigenvector.
@@ -238,13 +255,12 @@ fn quality(
 pub fn fuse(
     height: &[f64],
     texture: &[f64],
-    light_mm: [f64; 3],
+    lighting: &Lighting,
     base: &BaseSurface,
     fine: &FineGrid,
 ) -> (Vec<f64>, Fusion) {
-    let lights = cell_lights(fine, base, &Vector3::from(light_mm));
     let (qh, nh) = quality(height, base, fine, None);
-    let (qt, nt) = quality(texture, base, fine, Some(&lights));
+    let (qt, nt) = quality(texture, base, fine, Some(lighting));
     let weight = |q: f64| if q.is_finite() { q.sqrt() / (1.0 - q) } else { 0.0 };
     let (mut both, mut texture_wins, mut sum_qh, mut sum_qt) = (0usize, 0usize, 0.0, 0.0);
     let fused = (0..height.len())

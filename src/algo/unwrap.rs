@@ -485,6 +485,72 @@ impl FineGrid {
         self.smooth(&sum, &cnt, base, 0.7, 0.05)
     }
 
+    /// [`FineGrid::smooth`] for wide kernels (σ of many cells): the sums are pooled into blocks
+    /// of about σ/4 cells, smoothed there and interpolated back, which changes the kernel's
+    /// variance by a block's (1/12 of a block², under 1% of σ²) and costs a block's area less.
+    /// The weight threshold is the same as the fine smoothing's.
+    pub fn smooth_wide(
+        &self,
+        sum: &[f64],
+        weight: &[f64],
+        base: &BaseSurface,
+        sigma_cells: f64,
+        min_weight: f64,
+    ) -> Vec<f64> {
+        let f = (sigma_cells / 4.0).floor() as usize;
+        if f < 2 {
+            return self.smooth(sum, weight, base, sigma_cells, min_weight);
+        }
+        let (cu, cv) = (self.nu.div_ceil(f), self.nv.div_ceil(f));
+        let (mut cs, mut cw) = (vec![0.0; cu * cv], vec![0.0; cu * cv]);
+        let area = (f * f) as f64;
+        for j in 0..self.nv {
+            for i in 0..self.nu {
+                let (k, c) = (j * self.nu + i, (j / f) * cu + i / f);
+                cs[c] += sum[k] / area;
+                cw[c] += weight[k] / area;
+            }
+        }
+        let (frame, y0, step) = (&base.frame, base.grid.y0, self.cell_mm * f as f64);
+        let coarse = normalised_smooth_rows(
+            &cs,
+            &cw,
+            cu,
+            cv,
+            sigma_cells / f as f64,
+            min_weight,
+            |j| frame.theta_stretch(y0 + (j as f64 + 0.5) * step),
+        );
+        // Back to the fine cells: bilinear over the finite block centres around each.
+        (0..self.nu * self.nv)
+            .into_par_iter()
+            .map(|k| {
+                let (x, y) = (
+                    ((k % self.nu) as f64 + 0.5) / f as f64 - 0.5,
+                    ((k / self.nu) as f64 + 0.5) / f as f64 - 0.5,
+                );
+                let (x0, y0) = (x.floor(), y.floor());
+                let (fx, fy) = (x - x0, y - y0);
+                let (mut acc, mut wsum) = (0.0, 0.0);
+                for (dx, dy, w) in [
+                    (0, 0, (1.0 - fx) * (1.0 - fy)),
+                    (1, 0, fx * (1.0 - fy)),
+                    (0, 1, (1.0 - fx) * fy),
+                    (1, 1, fx * fy),
+                ] {
+                    let (a, b) = (x0 as isize + dx, y0 as isize + dy);
+                    let (a, b) = (a.clamp(0, cu as isize - 1) as usize, b.clamp(0, cv as isize - 1) as usize);
+                    let v = coarse[b * cu + a];
+                    if v.is_finite() && w > 0.0 {
+                        acc += w * v;
+                        wsum += w;
+                    }
+                }
+                if wsum > 0.0 { acc / wsum } else { f64::NAN }
+            })
+            .collect()
+    }
+
     /// [`normalised_smooth_rows`] on this grid, σ in cells (stretched on the tip).
     pub fn smooth(
         &self,
