@@ -297,3 +297,120 @@ pub fn fuse(
         },
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algo::metrics::ncc;
+    use crate::algo::unwrap::{UnwrapParams, render_map, unwrap_cloud};
+
+    const R: f64 = 8.0;
+    const PERIOD: f64 = 0.5;
+    const AMPLITUDE: f64 = 0.02;
+    /// A distant light 31° to the +x side, level with the patch (so its direction has no
+    /// component along the axis): skin at θ ≈ 0.54 is lit head-on (no shading), at θ = −0.9 at
+    /// 82° (strong shading).
+    const LIGHT: [f64; 3] = [6.0e4, 10.0, 1.0e5];
+
+    /// Deterministic noise in [−1, 1).
+    fn noise(k: usize) -> f64 {
+        let mut x = (k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03;
+        x ^= x >> 31;
+        x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        x ^= x >> 29;
+        (x >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+    }
+
+    /// A ridged cylinder patch (R 8 mm about Y, θ ∈ [−0.9, 1.1], y ∈ [0, 20] mm, a point every
+    /// 0.045 mm), ridges of 20 µm amplitude 0.5 mm apart running along the axis (`axial`: the
+    /// light crosses them) or around it (the light runs along them). Returns the points (heights
+    /// with noise of σ `noise_mm` where θ < 0.1), their gray levels under `LIGHT` (Lambertian,
+    /// ±2 DN noise, 8 bits) and their true ridge signal cos φ.
+    fn ridged_patch(axial: bool, noise_mm: f64) -> (Vec<[f32; 3]>, Vec<u8>, Vec<f64>, Vec<f64>) {
+        let step = 0.045;
+        let (nt, ny) = ((2.0 * R / step) as usize, (20.0 / step) as usize);
+        let light = Vector3::from(LIGHT);
+        let (mut pts, mut gray, mut truth, mut theta) = (vec![], vec![], vec![], vec![]);
+        for j in 0..=ny {
+            for i in 0..=nt {
+                let (th, y) = (-0.9 + 2.0 * i as f64 / nt as f64, 20.0 * j as f64 / ny as f64);
+                let w = 2.0 * std::f64::consts::PI / PERIOD;
+                let (phase, dphase_th, dphase_y) = if axial {
+                    (w * R * th, w * R, 0.0)
+                } else {
+                    (w * y, 0.0, w)
+                };
+                let h = AMPLITUDE * phase.cos();
+                let (dh_th, dh_y) = (-AMPLITUDE * phase.sin() * dphase_th, -AMPLITUDE * phase.sin() * dphase_y);
+                let radial = Vector3::new(th.sin(), 0.0, th.cos());
+                let e_th = Vector3::new(th.cos(), 0.0, -th.sin());
+                let n = (radial - e_th * (dh_th / R) - Vector3::y() * dh_y).normalize();
+                let r = R + h;
+                let p = Vector3::new(r * th.sin(), y, r * th.cos());
+                let k = pts.len();
+                let lit = n.dot(&(light - p).normalize()).max(0.0);
+                gray.push((30.0 + 200.0 * lit + 2.0 * noise(2 * k)).round().clamp(0.0, 255.0) as u8);
+                let rn = if th < 0.1 { r + noise_mm * 3f64.sqrt() * noise(2 * k + 1) } else { r };
+                pts.push([(rn * th.sin()) as f32, y as f32, (rn * th.cos()) as f32]);
+                truth.push(phase.cos());
+                theta.push(th);
+            }
+        }
+        (pts, gray, truth, theta)
+    }
+
+    /// Print correlation with the truth of the height, texture and fused signals, over the
+    /// points `keep` selects (by θ).
+    fn signals(axial: bool, noise_mm: f64, keep: impl Fn(f64) -> bool) -> [f64; 3] {
+        let (pts, gray, truth, theta) = ridged_patch(axial, noise_mm);
+        let un = unwrap_cloud(&pts, &UnwrapParams::default()).unwrap();
+        let fine = FineGrid::of(pts.len(), &un.base).unwrap();
+        let lighting = Lighting::new(&fine, &un.base, LIGHT);
+        let height = fine.bin(&pts, &un.base, |k| Some(un.ridge_mm[k] as f64));
+        let texture = texture_map(&pts, &gray, &lighting, &un.base, &fine);
+        let (fused, _) = fuse(&height, &texture, &lighting, &un.base, &fine);
+        [height, texture, fused].map(|map| {
+            let print = render_map(&un, &fine, &map, 500.0).unwrap();
+            let (mut got, mut want) = (vec![], vec![]);
+            for k in (0..pts.len()).filter(|&k| keep(theta[k])) {
+                let p = un.point_uw[k];
+                got.push(print.sample(p[0] as f64, p[1] as f64));
+                want.push(truth[k]);
+            }
+            ncc(&got, &want)
+        })
+    }
+
+    /// Ridges the light crosses: the texture alone, converted, prints them where the light is
+    /// oblique (read raw, a quarter period off, it would correlate ~0; with the integration's
+    /// sign wrong, negatively); and where noise buries the height, the fusion takes the
+    /// texture, while keeping the height where that is clean.
+    #[test]
+    fn the_texture_prints_ridges_the_light_crosses_and_the_fusion_takes_the_better() {
+        let oblique = |th: f64| th < 0.1;
+        let [_, texture, _] = signals(true, 0.0, oblique);
+        assert!(texture >= 0.9, "texture alone, obliquely lit half: NCC {texture:.3}");
+        let [height, texture, fused] = signals(true, 0.04, oblique);
+        assert!(
+            fused >= height + 0.25 && fused >= texture - 0.02,
+            "noisy heights: fused {fused:.3}, height {height:.3}, texture {texture:.3}"
+        );
+        let [height, _, fused] = signals(true, 0.04, |th| th > 0.3);
+        assert!(
+            fused >= height - 0.01,
+            "clean heights, head-on light: fused {fused:.3}, height {height:.3}"
+        );
+    }
+
+    /// Ridges along the light: the texture cannot see them, and the fusion must not let its
+    /// streaks in.
+    #[test]
+    fn ridges_along_the_light_keep_the_height() {
+        let [height, texture, fused] = signals(false, 0.0, |_| true);
+        assert!(texture < 0.3, "texture should be blind: NCC {texture:.3}");
+        assert!(
+            height >= 0.9 && fused >= height - 0.01,
+            "fused {fused:.3}, height {height:.3}"
+        );
+    }
+}
