@@ -53,12 +53,13 @@ cases=(
 )
 fi
 
-echo "| case | outcome | decoded | fringe-order errors | coord RMS px | depth RMS µm | ridge amplitude | motion px (max) | print NCC |"
+echo "| case | outcome | decoded | fringe-order errors | coord RMS px | depth RMS µm | ridge amplitude | motion px (max) | print NCC: height / texture / fused |"
 echo "|---|---|---|---|---|---|---|---|---|"
 for c in "${cases[@]}"; do
   name="${c%%|*}"
   cfg="$work/case.toml"
-  { [ -n "$base" ] && cat "$base"; printf '\n'; printf "${c#*|}"; } > "$cfg"
+  # Every case prints the fused signal, so one scan gives all three signals' NCC.
+  { [ -n "$base" ] && cat "$base"; printf '\n'; printf "${c#*|}"; printf '\n[unwrap]\nridge_signal = "fused"\n'; } > "$cfg"
   spool="$work/spool"
   rm -rf "$spool"
   set +e
@@ -76,8 +77,9 @@ if not report:
 r = json.load(open(report))
 a = r["decode"]["all"]
 motion = max((abs(m) for c in r["cameras"] for m in c["decode"].get("motion_px", [])), default=0.0)
-ncc = r.get("unwrap", {}).get("print_ncc")
-ncc = f"{ncc:.3f}" if ncc is not None else "–"
+u = r.get("unwrap", {})
+ncc = " / ".join(f"{u[k]:.3f}" if u.get(k) is not None else "–"
+                 for k in ("print_ncc_height", "print_ncc_texture", "print_ncc"))
 print(f"| {name} | ok | {a['decoded_fraction'] * 100:.2f}% | {a['fringe_order_errors']} | "
       f"{a['proj_coord_rms_px']:.3f} | {a['depth_rms_um']:.1f} | ×{a['ridge_amplitude_ratio']:.3f} | "
       f"{motion:.2f} | {ncc} |")

@@ -8,11 +8,11 @@ use crate::algo::finger_check::{FingerCheck, check_finger};
 use crate::algo::metrics::{
     DecodeMetrics, DistortionMetrics, PixelTruth, decode_metrics, grid_distortion, ncc, pool,
 };
+use crate::algo::texture::{Fusion, Lighting, fuse, texture_map};
 use crate::algo::unwrap::{
     FineGrid, Method, Print, RidgeSignal, StretchMap, UnwrapParams, Unwrapped, curvature_signal,
     render_map, render_print, render_stretch, unwrap_cloud,
 };
-use crate::algo::texture::{Fusion, Lighting, fuse, texture_map};
 use crate::config::Config;
 use crate::hw::replay::{self, CameraTruthRef, TruthFiles};
 use crate::hw::sim::SimRig;
@@ -225,7 +225,8 @@ pub fn unwrap_and_render(
     let mut fused = None;
     let print = match (p.ridge_signal, shading) {
         (RidgeSignal::Texture | RidgeSignal::Fused, Some(sh)) => {
-            let fine = FineGrid::of(points.len(), &unwrapped.base).context("rendering the print")?;
+            let fine =
+                FineGrid::of(points.len(), &unwrapped.base).context("rendering the print")?;
             let t0 = Instant::now();
             let gray: Vec<u8> = sh.colors.iter().map(|c| c[0]).collect();
             let lighting = Lighting::new(&fine, &unwrapped.base, sh.light_mm);

@@ -535,6 +535,26 @@ fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
     let mut want: Vec<String> = methods.iter().map(|m| m.to_string()).collect();
     want.sort();
     assert_eq!(seen, want);
+    // The texture and fused signals need the light a file's cloud does not have: refused by
+    // name, nothing written.
+    let fused = t.path().join("fused.toml");
+    std::fs::write(&fused, "[unwrap]\nridge_signal = \"fused\"\n").unwrap();
+    let refused = t.path().join("refused");
+    let o = rollscan(&[
+        "--config",
+        fused.to_str().unwrap(),
+        "unwrap",
+        ascii.to_str().unwrap(),
+        "--out",
+        refused.to_str().unwrap(),
+    ]);
+    let e = stderr(&o);
+    assert!(!o.status.success(), "fused on a .ply succeeded");
+    assert!(
+        e.contains("cloud-ascii.ply") && e.contains("ridge_signal") && e.contains("no light"),
+        "{e}"
+    );
+    assert!(entries(&refused).is_empty(), "{:?}", entries(&refused));
     let bad = t.path().join("bad.ply");
     let failed = t.path().join("failed");
     let cases: Vec<(&str, Vec<u8>, &str)> = vec![

@@ -530,13 +530,16 @@ fn defocus_lowers_modulation_by_the_blur_at_each_depth() {
 /// "typical" skin, light and lens on the default rig (1280 × 1024 cameras, where the print is
 /// made; the small rig's ridges are 4 px apart), the finger held still — its 0.3 mm/s drift and
 /// 10 µm tremor are the small rig's tests above (rendering every frame at its pose takes ~75 s
-/// here); on this rig they take the print NCC from 0.899 to 0.865 and the decoded share from
-/// 95.8% to 94.1% (docs/algorithms.md, "Fidelity"): no wrong fringe order, ≥ 90% decoded, and a
-/// print that correlates with the true ridge pattern at ≥ 0.8 (and not with its mirror image).
+/// here); on this rig they take the height print's NCC from 0.899 to 0.865 and the decoded share
+/// from 95.8% to 94.1% (docs/algorithms.md, "Fidelity"): no wrong fringe order, ≥ 90% decoded, and
+/// a print that correlates with the true ridge pattern at ≥ 0.8 (and not with its mirror image).
+/// The print is the `fused` signal, and each of its parts is measured too: the height alone and
+/// the texture alone must print the ridges (≥ 0.8 and ≥ 0.7), and their fusion must beat both.
 #[test]
 fn typical_skin_on_the_default_rig_prints_above_0_8() {
     let cfg = Config::parse(
-        "[sim]\npreset = \"typical\"\n[sim.motion]\ndrift_mm_s = [0.0, 0.0, 0.0]\ntremor_um = 0.0\n",
+        "[sim]\npreset = \"typical\"\n[sim.motion]\ndrift_mm_s = [0.0, 0.0, 0.0]\ntremor_um = 0.0\n\
+         [unwrap]\nridge_signal = \"fused\"\n",
         "typical-still.toml",
     )
     .unwrap();
@@ -545,13 +548,19 @@ fn typical_skin_on_the_default_rig_prints_above_0_8() {
     let d = &report.decode.as_ref().unwrap().all;
     let u = report.unwrap.as_ref().expect("a print");
     let (ncc, mirrored) = (u.print_ncc.unwrap(), u.print_ncc_mirrored.unwrap());
+    let (height, texture) = (u.print_ncc_height.unwrap(), u.print_ncc_texture.unwrap());
     eprintln!(
         "typical, still, default rig: decoded {:.4}, order errors {}, depth RMS {:.1} µm, \
-         print NCC {ncc:.3} (mirrored {mirrored:.3})",
-        d.decoded_fraction, d.fringe_order_errors, d.depth_rms_um
+         print NCC fused {ncc:.3} (mirrored {mirrored:.3}), height {height:.3}, texture \
+         {texture:.3}, {:?}",
+        d.decoded_fraction, d.fringe_order_errors, d.depth_rms_um, u.fusion
     );
     assert_eq!(d.fringe_order_errors, 0);
     assert!(d.decoded_fraction >= 0.9, "{}", d.decoded_fraction);
-    assert!(ncc >= 0.8, "{ncc}");
+    assert!(
+        height >= 0.8 && texture >= 0.7,
+        "height {height}, texture {texture}"
+    );
+    assert!(ncc >= 0.8 && ncc > height && ncc > texture, "{ncc}");
     assert!(mirrored < 0.3, "{mirrored}");
 }

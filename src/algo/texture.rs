@@ -61,7 +61,11 @@ struct CellLight {
 }
 
 /// The light's direction and incidence at every fine cell over the base surface.
-fn cell_lights(fine: &FineGrid, base: &BaseSurface, light_mm: &Vector3<f64>) -> Vec<Option<CellLight>> {
+fn cell_lights(
+    fine: &FineGrid,
+    base: &BaseSurface,
+    light_mm: &Vector3<f64>,
+) -> Vec<Option<CellLight>> {
     let frame = &base.frame;
     (0..fine.nu * fine.nv)
         .into_par_iter()
@@ -129,7 +133,10 @@ pub fn texture_map(
     });
     // High-pass: the shape's shading out, the ridge band kept.
     let valid: Vec<f64> = log.iter().map(|v| v.is_finite() as u8 as f64).collect();
-    let vals: Vec<f64> = log.iter().map(|v| if v.is_finite() { *v } else { 0.0 }).collect();
+    let vals: Vec<f64> = log
+        .iter()
+        .map(|v| if v.is_finite() { *v } else { 0.0 })
+        .collect();
     let mean = fine.smooth_wide(&vals, &valid, base, HIGH_PASS_MM / fine.cell_mm, 0.05);
     let hp: Vec<f64> = log.iter().zip(&mean).map(|(v, m)| v - m).collect();
     let lights = &lighting.cells;
@@ -185,19 +192,32 @@ fn quality(
 ) -> (Vec<f64>, Vec<f64>) {
     let (nu, nv, cell) = (fine.nu, fine.nv, fine.cell_mm);
     let valid: Vec<f64> = map.iter().map(|v| v.is_finite() as u8 as f64).collect();
-    let vals: Vec<f64> = map.iter().map(|v| if v.is_finite() { *v } else { 0.0 }).collect();
-    let smooth = |s: &[f64], sigma_mm: f64| fine.smooth_wide(s, &valid, base, sigma_mm / cell, 0.05);
+    let vals: Vec<f64> = map
+        .iter()
+        .map(|v| if v.is_finite() { *v } else { 0.0 })
+        .collect();
+    let smooth =
+        |s: &[f64], sigma_mm: f64| fine.smooth_wide(s, &valid, base, sigma_mm / cell, 0.05);
     // Unit local contrast.
     let mean = smooth(&vals, 0.5);
     let sq: Vec<f64> = (0..map.len())
-        .map(|k| if map[k].is_finite() { (map[k] - mean[k]).powi(2) } else { 0.0 })
+        .map(|k| {
+            if map[k].is_finite() {
+                (map[k] - mean[k]).powi(2)
+            } else {
+                0.0
+            }
+        })
         .collect();
     let var = smooth(&sq, 0.5);
     let norm: Vec<f64> = (0..map.len())
         .map(|k| (map[k] - mean[k]) / var[k].sqrt().max(1e-12))
         .collect();
     // Gradients (per mm of arc) of the signal smoothed at 0.07 mm, and their tensor over 1 mm.
-    let normz: Vec<f64> = norm.iter().map(|v| if v.is_finite() { *v } else { 0.0 }).collect();
+    let normz: Vec<f64> = norm
+        .iter()
+        .map(|v| if v.is_finite() { *v } else { 0.0 })
+        .collect();
     let s = smooth(&normz, 0.07);
     let at = |i: isize, j: isize| {
         if i < 0 || j < 0 || i as usize >= nu || j as usize >= nv {
@@ -228,7 +248,7 @@ fn quality(
         .map(|k| {
             let (a, b, c) = (txx[k], tyy[k], txy[k]);
             let tr = a + b;
-            if !(tr > 0.0) || !norm[k].is_finite() {
+            if tr.is_nan() || tr <= 0.0 || !norm[k].is_finite() {
                 return f64::NAN;
             }
             let coherence = ((a - b).powi(2) + 4.0 * c * c).sqrt() / tr;
@@ -261,7 +281,13 @@ pub fn fuse(
 ) -> (Vec<f64>, Fusion) {
     let (qh, nh) = quality(height, base, fine, None);
     let (qt, nt) = quality(texture, base, fine, Some(lighting));
-    let weight = |q: f64| if q.is_finite() { q.sqrt() / (1.0 - q) } else { 0.0 };
+    let weight = |q: f64| {
+        if q.is_finite() {
+            q.sqrt() / (1.0 - q)
+        } else {
+            0.0
+        }
+    };
     let (mut both, mut texture_wins, mut sum_qh, mut sum_qt) = (0usize, 0usize, 0.0, 0.0);
     let fused = (0..height.len())
         .map(|k| {
@@ -333,7 +359,10 @@ mod tests {
         let (mut pts, mut gray, mut truth, mut theta) = (vec![], vec![], vec![], vec![]);
         for j in 0..=ny {
             for i in 0..=nt {
-                let (th, y) = (-0.9 + 2.0 * i as f64 / nt as f64, 20.0 * j as f64 / ny as f64);
+                let (th, y) = (
+                    -0.9 + 2.0 * i as f64 / nt as f64,
+                    20.0 * j as f64 / ny as f64,
+                );
                 let w = 2.0 * std::f64::consts::PI / PERIOD;
                 let (phase, dphase_th, dphase_y) = if axial {
                     (w * R * th, w * R, 0.0)
@@ -341,7 +370,10 @@ mod tests {
                     (w * y, 0.0, w)
                 };
                 let h = AMPLITUDE * phase.cos();
-                let (dh_th, dh_y) = (-AMPLITUDE * phase.sin() * dphase_th, -AMPLITUDE * phase.sin() * dphase_y);
+                let (dh_th, dh_y) = (
+                    -AMPLITUDE * phase.sin() * dphase_th,
+                    -AMPLITUDE * phase.sin() * dphase_y,
+                );
                 let radial = Vector3::new(th.sin(), 0.0, th.cos());
                 let e_th = Vector3::new(th.cos(), 0.0, -th.sin());
                 let n = (radial - e_th * (dh_th / R) - Vector3::y() * dh_y).normalize();
@@ -349,8 +381,16 @@ mod tests {
                 let p = Vector3::new(r * th.sin(), y, r * th.cos());
                 let k = pts.len();
                 let lit = n.dot(&(light - p).normalize()).max(0.0);
-                gray.push((30.0 + 200.0 * lit + 2.0 * noise(2 * k)).round().clamp(0.0, 255.0) as u8);
-                let rn = if th < 0.1 { r + noise_mm * 3f64.sqrt() * noise(2 * k + 1) } else { r };
+                gray.push(
+                    (30.0 + 200.0 * lit + 2.0 * noise(2 * k))
+                        .round()
+                        .clamp(0.0, 255.0) as u8,
+                );
+                let rn = if th < 0.1 {
+                    r + noise_mm * 3f64.sqrt() * noise(2 * k + 1)
+                } else {
+                    r
+                };
                 pts.push([(rn * th.sin()) as f32, y as f32, (rn * th.cos()) as f32]);
                 truth.push(phase.cos());
                 theta.push(th);
@@ -389,7 +429,10 @@ mod tests {
     fn the_texture_prints_ridges_the_light_crosses_and_the_fusion_takes_the_better() {
         let oblique = |th: f64| th < 0.1;
         let [_, texture, _] = signals(true, 0.0, oblique);
-        assert!(texture >= 0.9, "texture alone, obliquely lit half: NCC {texture:.3}");
+        assert!(
+            texture >= 0.9,
+            "texture alone, obliquely lit half: NCC {texture:.3}"
+        );
         let [height, texture, fused] = signals(true, 0.04, oblique);
         assert!(
             fused >= height + 0.25 && fused >= texture - 0.02,

@@ -512,15 +512,10 @@ impl FineGrid {
             }
         }
         let (frame, y0, step) = (&base.frame, base.grid.y0, self.cell_mm * f as f64);
-        let coarse = normalised_smooth_rows(
-            &cs,
-            &cw,
-            cu,
-            cv,
-            sigma_cells / f as f64,
-            min_weight,
-            |j| frame.theta_stretch(y0 + (j as f64 + 0.5) * step),
-        );
+        let coarse =
+            normalised_smooth_rows(&cs, &cw, cu, cv, sigma_cells / f as f64, min_weight, |j| {
+                frame.theta_stretch(y0 + (j as f64 + 0.5) * step)
+            });
         // Back to the fine cells: bilinear over the finite block centres around each.
         (0..self.nu * self.nv)
             .into_par_iter()
@@ -539,7 +534,10 @@ impl FineGrid {
                     (1, 1, fx * fy),
                 ] {
                     let (a, b) = (x0 as isize + dx, y0 as isize + dy);
-                    let (a, b) = (a.clamp(0, cu as isize - 1) as usize, b.clamp(0, cv as isize - 1) as usize);
+                    let (a, b) = (
+                        a.clamp(0, cu as isize - 1) as usize,
+                        b.clamp(0, cv as isize - 1) as usize,
+                    );
                     let v = coarse[b * cu + a];
                     if v.is_finite() && w > 0.0 {
                         acc += w * v;
