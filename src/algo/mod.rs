@@ -2,6 +2,7 @@
 //! Each takes plain data and its own `Params` struct and returns plain data.
 
 pub mod base;
+pub mod calibrate;
 pub mod camera;
 pub mod classic;
 pub mod curvature;
@@ -22,6 +23,7 @@ pub mod order_growth;
 pub mod phase;
 pub mod plausibility;
 pub mod subsurface;
+pub mod target;
 pub mod texture;
 pub mod triangulate;
 pub mod unwrap;

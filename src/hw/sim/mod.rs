@@ -13,6 +13,7 @@ pub mod ridges;
 pub mod rng;
 pub mod scatter;
 pub mod shooting;
+pub mod target;
 pub mod truth;
 
 use crate::algo::camera::Pinhole;
@@ -105,6 +106,46 @@ fn pinhole(
     Ok(p)
 }
 
+/// The simulated rig's true calibration: its devices as `[sim.projector]` and `[[sim.cameras]]`
+/// place them, without building the finger.
+pub fn rig_calibration(params: &SimParams) -> Result<RigCalibration, SimError> {
+    let p = &params.projector;
+    let projector = pinhole(
+        "projector",
+        p.width,
+        p.height,
+        (p.fx, p.fy, p.cx, p.cy),
+        p.distortion,
+        p.position_mm,
+        p.look_at_mm,
+        p.up,
+    )?;
+    let mut cameras = Vec::new();
+    for (i, c) in params.cameras.iter().enumerate() {
+        let model = pinhole(
+            &format!("cameras[{i}]"),
+            c.width,
+            c.height,
+            (c.fx, c.fy, c.cx, c.cy),
+            c.distortion,
+            c.position_mm,
+            c.look_at_mm,
+            c.up,
+        )?;
+        cameras.push(Device {
+            id: c.id.clone(),
+            model,
+        });
+    }
+    Ok(RigCalibration {
+        projector: Device {
+            id: p.id.clone(),
+            model: projector,
+        },
+        cameras,
+    })
+}
+
 impl SimRig {
     /// Builds the finger and the devices, and casts every camera's rays.
     pub fn new(params: &SimParams, schedule: &PatternSchedule) -> Result<SimRig, SimError> {
@@ -150,34 +191,9 @@ impl SimRig {
         };
         let albedo = Albedo::new(f.albedo_min, f.albedo_max, seed);
 
+        let RigCalibration { projector, cameras } = rig_calibration(params)?;
+        let projector = projector.model;
         let p = &params.projector;
-        let projector = pinhole(
-            "projector",
-            p.width,
-            p.height,
-            (p.fx, p.fy, p.cx, p.cy),
-            p.distortion,
-            p.position_mm,
-            p.look_at_mm,
-            p.up,
-        )?;
-        let mut cameras = Vec::new();
-        for (i, c) in params.cameras.iter().enumerate() {
-            let model = pinhole(
-                &format!("cameras[{i}]"),
-                c.width,
-                c.height,
-                (c.fx, c.fy, c.cx, c.cy),
-                c.distortion,
-                c.position_mm,
-                c.look_at_mm,
-                c.up,
-            )?;
-            cameras.push(Device {
-                id: c.id.clone(),
-                model,
-            });
-        }
         let casts: Vec<CameraCast> = cameras
             .iter()
             .map(|c| CameraCast::new(&c.model, &projector, &finger, &albedo, &params.skin))

@@ -1,0 +1,570 @@
+//! Camera calibration from views of a planar target: Zhang's method (2000) for a first guess,
+//! then every parameter refined together by Levenberg–Marquardt on the reprojection error, with
+//! robust rejection of bad views.
+//!
+//! Per view, the homography from the board plane to the image (normalised DLT); from three or
+//! more, the intrinsics in closed form (the image of the absolute conic, B = K⁻ᵀK⁻¹, from
+//! h₁ᵀBh₂ = 0 and h₁ᵀBh₁ = h₂ᵀBh₂; zero skew assumed afterwards); each view's pose from
+//! K⁻¹H, made a rotation by SVD. The refinement minimises Σ ‖π(K, d, Rᵥ, tᵥ; X) − x‖² over
+//! fx, fy, cx, cy, Brown–Conrady k1, k2, p1, p2, k3 and every view's rotation vector and
+//! translation, with forward-difference derivatives (the problem has 9 + 6·views parameters
+//! and a few thousand residuals: a dense normal matrix is small). A view whose RMS exceeds
+//! `max(3 × the median view's, 0.3 px)` is dropped and the rest refined again, at most until
+//! `min_views` remain. Parameter uncertainties are σ·√diag((JᵀJ)⁻¹), σ² the residual variance.
+//!
+//! Written here rather than taken from the `levenberg-marquardt` crate: its 0.15 is built on
+//! nalgebra 0.34, this crate on 0.35, and the dense problem needs ~80 lines.
+
+use super::camera::{Distortion, Pinhole};
+use super::target::{Board, Gray, detect, edge_width_px};
+use nalgebra::{DMatrix, DVector, Matrix3, Rotation3, SVD, Vector3};
+
+/// One view: board points (mm, z = 0) and where the camera saw them (pixels).
+#[derive(Clone, Debug)]
+pub struct View {
+    pub name: String,
+    pub board_mm: Vec<[f64; 2]>,
+    pub pixels: Vec<[f64; 2]>,
+}
+
+/// Why calibration failed.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum CalibrateError {
+    #[error(
+        "{usable} usable views of the target, at least {needed} needed (move the target to more \
+         poses, tilted differently){}", if rejected.is_empty() { String::new() } else { format!("; rejected: {}", rejected.join(", ")) }
+    )]
+    TooFewViews {
+        usable: usize,
+        needed: usize,
+        rejected: Vec<String>,
+    },
+    #[error("the views do not determine the intrinsics: {0}")]
+    Degenerate(String),
+}
+
+/// A calibrated camera and how well it fits.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct CameraCalibration {
+    #[serde(skip)]
+    pub intrinsics: Intrinsics,
+    /// Per used view: its name, pose (board → camera) and reprojection RMS, px.
+    pub views: Vec<ViewFit>,
+    /// Views dropped, with why.
+    pub rejected: Vec<Rejected>,
+    /// RMS over every used corner, px.
+    pub rms_px: f64,
+    /// One standard deviation of fx, fy, cx, cy (px) and k1, k2, p1, p2, k3.
+    pub sigma: [f64; 9],
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Intrinsics {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub distortion: Distortion,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ViewFit {
+    pub name: String,
+    #[serde(skip)]
+    pub rotation: Matrix3<f64>,
+    #[serde(skip)]
+    pub translation_mm: Vector3<f64>,
+    pub rms_px: f64,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Rejected {
+    pub name: String,
+    pub why: String,
+}
+
+/// The homography (board plane → pixels) of a view by the normalised DLT.
+pub fn homography(board: &[[f64; 2]], px: &[[f64; 2]]) -> Option<Matrix3<f64>> {
+    let norm = |p: &[[f64; 2]]| {
+        let n = p.len() as f64;
+        let (mx, my) = p
+            .iter()
+            .fold((0.0, 0.0), |(a, b), q| (a + q[0] / n, b + q[1] / n));
+        let d = p.iter().map(|q| (q[0] - mx).hypot(q[1] - my)).sum::<f64>() / n;
+        let s = std::f64::consts::SQRT_2 / d.max(1e-12);
+        Matrix3::new(s, 0.0, -s * mx, 0.0, s, -s * my, 0.0, 0.0, 1.0)
+    };
+    let (ta, tb) = (norm(board), norm(px));
+    let mut a = DMatrix::zeros(2 * board.len(), 9);
+    for (k, (b, p)) in board.iter().zip(px).enumerate() {
+        let x = ta * Vector3::new(b[0], b[1], 1.0);
+        let u = tb * Vector3::new(p[0], p[1], 1.0);
+        let (x, y, u, v) = (x.x, x.y, u.x, u.y);
+        let r0 = [-x, -y, -1.0, 0.0, 0.0, 0.0, u * x, u * y, u];
+        let r1 = [0.0, 0.0, 0.0, -x, -y, -1.0, v * x, v * y, v];
+        for c in 0..9 {
+            a[(2 * k, c)] = r0[c];
+            a[(2 * k + 1, c)] = r1[c];
+        }
+    }
+    let svd = SVD::new(a.transpose() * &a, true, true);
+    let vt = svd.v_t?;
+    let (i, _) = svd
+        .singular_values
+        .iter()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(b.1))?;
+    let h = vt.row(i);
+    let hn = Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]);
+    let hm = tb.try_inverse()? * hn * ta;
+    Some(hm / hm[(2, 2)])
+}
+
+/// Zhang's closed-form intrinsics (zero skew) from three or more homographies.
+pub fn zhang_intrinsics(hs: &[Matrix3<f64>]) -> Result<Matrix3<f64>, CalibrateError> {
+    let v = |h: &Matrix3<f64>, i: usize, j: usize| {
+        let (a, b) = (h.column(i), h.column(j));
+        [
+            a[0] * b[0],
+            a[0] * b[1] + a[1] * b[0],
+            a[1] * b[1],
+            a[2] * b[0] + a[0] * b[2],
+            a[2] * b[1] + a[1] * b[2],
+            a[2] * b[2],
+        ]
+    };
+    let mut m = DMatrix::zeros(2 * hs.len() + 1, 6);
+    for (k, h) in hs.iter().enumerate() {
+        let (v12, v11, v22) = (v(h, 0, 1), v(h, 0, 0), v(h, 1, 1));
+        for c in 0..6 {
+            m[(2 * k, c)] = v12[c];
+            m[(2 * k + 1, c)] = v11[c] - v22[c];
+        }
+    }
+    // Zero skew: B12 = 0.
+    m[(2 * hs.len(), 1)] = 1.0;
+    let svd = SVD::new(m.transpose() * &m, true, true);
+    let vt = svd
+        .v_t
+        .ok_or(CalibrateError::Degenerate("SVD failed".into()))?;
+    let (i, _) = svd
+        .singular_values
+        .iter()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(b.1))
+        .unwrap();
+    let b: Vec<f64> = vt.row(i).iter().copied().collect();
+    let (b11, b12, b22, b13, b23, b33) = (b[0], b[1], b[2], b[3], b[4], b[5]);
+    let den = b11 * b22 - b12 * b12;
+    let v0 = (b12 * b13 - b11 * b23) / den;
+    let lambda = b33 - (b13 * b13 + v0 * (b12 * b13 - b11 * b23)) / b11;
+    let alpha = (lambda / b11).sqrt();
+    let beta = (lambda * b11 / den).sqrt();
+    let u0 = -b13 * alpha * alpha / lambda;
+    if !(alpha.is_finite() && beta.is_finite() && u0.is_finite() && v0.is_finite()) {
+        return Err(CalibrateError::Degenerate(
+            "the target's poses are too alike (tilt it more between views)".into(),
+        ));
+    }
+    Ok(Matrix3::new(alpha, 0.0, u0, 0.0, beta, v0, 0.0, 0.0, 1.0))
+}
+
+/// A view's pose from its homography and K.
+fn pose_from_homography(
+    k: &Matrix3<f64>,
+    h: &Matrix3<f64>,
+) -> Option<(Matrix3<f64>, Vector3<f64>)> {
+    let ki = k.try_inverse()?;
+    let (h1, h2, h3) = (ki * h.column(0), ki * h.column(1), ki * h.column(2));
+    let mut s = 1.0 / h1.norm();
+    // The board is in front of the camera.
+    if (h3 * s).z < 0.0 {
+        s = -s;
+    }
+    let (r1, r2) = (h1 * s, h2 * s);
+    let r = Matrix3::from_columns(&[r1, r2, r1.cross(&r2)]);
+    let svd = r.svd(true, true);
+    let mut q = svd.u? * svd.v_t?;
+    if q.determinant() < 0.0 {
+        q = -q;
+    }
+    Some((q, h3 * s))
+}
+
+fn project(p: &[f64], pose: &[f64], b: [f64; 2]) -> [f64; 2] {
+    let r = Rotation3::new(Vector3::new(pose[0], pose[1], pose[2]));
+    let c = r * Vector3::new(b[0], b[1], 0.0) + Vector3::new(pose[3], pose[4], pose[5]);
+    let d = Distortion {
+        k1: p[4],
+        k2: p[5],
+        p1: p[6],
+        p2: p[7],
+        k3: p[8],
+        ..Distortion::default()
+    };
+    let (x, y) = d.apply(c.x / c.z, c.y / c.z);
+    [p[0] * x + p[2], p[1] * y + p[3]]
+}
+
+fn residuals(params: &DVector<f64>, views: &[&View]) -> DVector<f64> {
+    let n: usize = views.iter().map(|v| v.pixels.len()).sum();
+    let mut r = DVector::zeros(2 * n);
+    let mut k = 0;
+    for (vi, v) in views.iter().enumerate() {
+        let pose = &params.as_slice()[9 + 6 * vi..15 + 6 * vi];
+        for (b, px) in v.board_mm.iter().zip(&v.pixels) {
+            let q = project(&params.as_slice()[..9], pose, *b);
+            r[k] = q[0] - px[0];
+            r[k + 1] = q[1] - px[1];
+            k += 2;
+        }
+    }
+    r
+}
+
+/// Levenberg–Marquardt on `residuals` over the parameters `free` indexes (the rest held),
+/// forward-difference Jacobian; returns the parameters and the final Jacobian (free columns).
+fn levenberg_marquardt(
+    mut p: DVector<f64>,
+    free: &[usize],
+    views: &[&View],
+) -> (DVector<f64>, DMatrix<f64>) {
+    let mut r = residuals(&p, views);
+    let mut cost = r.norm_squared();
+    let mut mu = 1e-3;
+    let jacobian = |p: &DVector<f64>, r: &DVector<f64>| {
+        let mut j = DMatrix::zeros(r.len(), free.len());
+        for (col, &c) in free.iter().enumerate() {
+            let h = 1e-7 * p[c].abs().max(1e-2);
+            let mut q = p.clone();
+            q[c] += h;
+            let rq = residuals(&q, views);
+            j.set_column(col, &((rq - r) / h));
+        }
+        j
+    };
+    let mut j = jacobian(&p, &r);
+    for _ in 0..100 {
+        let jtj = j.transpose() * &j;
+        let g = j.transpose() * &r;
+        let mut improved = false;
+        for _ in 0..12 {
+            let mut a = jtj.clone();
+            for d in 0..a.nrows() {
+                a[(d, d)] += mu * jtj[(d, d)].max(1e-12);
+            }
+            let Some(step) = a.cholesky().map(|c| c.solve(&(-&g))) else {
+                mu *= 10.0;
+                continue;
+            };
+            let mut q = p.clone();
+            for (col, &c) in free.iter().enumerate() {
+                q[c] += step[col];
+            }
+            let rq = residuals(&q, views);
+            let cq = rq.norm_squared();
+            if cq < cost {
+                let rel = (cost - cq) / cost.max(1e-300);
+                p = q;
+                r = rq;
+                cost = cq;
+                mu = (mu * 0.3).max(1e-12);
+                improved = true;
+                if rel < 1e-12 {
+                    let j = jacobian(&p, &r);
+                    return (p, j);
+                }
+                break;
+            }
+            mu *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+        j = jacobian(&p, &r);
+    }
+    (p, j)
+}
+
+/// What [`calibrate_camera`] may do.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CalibrateParams {
+    /// Fewest views that must survive rejection: [3, 1000].
+    pub min_views: usize,
+    /// Estimate the sixth-order radial term k3 (off: held at 0, as for the mild distortion of
+    /// machine-vision lenses, where a target that does not reach the image's corners cannot
+    /// tell k3 from k2).
+    pub estimate_k3: bool,
+    /// A view whose board edges rise over more than this (10–90%, pixels) is refused as
+    /// blurred: (0, 50]. A sharp view on the default rig measures ~1.8 px.
+    pub max_edge_width_px: f64,
+}
+
+impl Default for CalibrateParams {
+    fn default() -> Self {
+        CalibrateParams {
+            min_views: 6,
+            estimate_k3: false,
+            max_edge_width_px: 4.0,
+        }
+    }
+}
+
+impl CalibrateParams {
+    /// Checks every bound, naming the key.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(3..=1000).contains(&self.min_views) {
+            return Err(format!(
+                "min_views = {}: must be in [3, 1000]",
+                self.min_views
+            ));
+        }
+        if !(self.max_edge_width_px > 0.0 && self.max_edge_width_px <= 50.0) {
+            return Err(format!(
+                "max_edge_width_px = {}: must be in (0, 50]",
+                self.max_edge_width_px
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// A camera's image of the target, named for the report.
+pub struct NamedImage<'a> {
+    pub name: String,
+    pub gray: Gray<'a>,
+}
+
+/// Finds the board in every image: the views it is found in whole and sharp, and the others
+/// with why.
+pub fn views_from_images(
+    images: &[NamedImage],
+    board: &Board,
+    params: &CalibrateParams,
+) -> (Vec<View>, Vec<Rejected>) {
+    use rayon::prelude::*;
+    let found: Vec<Result<View, Rejected>> = images
+        .par_iter()
+        .map(|im| {
+            let reject = |why: String| Rejected {
+                name: im.name.clone(),
+                why,
+            };
+            let corners = detect(&im.gray, board).map_err(|e| reject(e.to_string()))?;
+            let width = edge_width_px(&im.gray, board, &corners);
+            if width > params.max_edge_width_px {
+                return Err(reject(format!(
+                    "blurred: its edges rise over {width:.1} px (10–90%), more than \
+                     calibrate.max_edge_width_px = {}",
+                    params.max_edge_width_px
+                )));
+            }
+            Ok(View {
+                name: im.name.clone(),
+                board_mm: (0..board.len()).map(|k| board.corner_mm(k)).collect(),
+                pixels: corners,
+            })
+        })
+        .collect();
+    let (mut views, mut rejected) = (Vec::new(), Vec::new());
+    for f in found {
+        match f {
+            Ok(v) => views.push(v),
+            Err(r) => rejected.push(r),
+        }
+    }
+    (views, rejected)
+}
+
+/// Detects the board in every image and calibrates the camera from the views that pass.
+pub fn calibrate_images(
+    images: &[NamedImage],
+    board: &Board,
+    params: &CalibrateParams,
+) -> Result<CameraCalibration, CalibrateError> {
+    let (views, rejected) = views_from_images(images, board, params);
+    calibrate_views(&views, params, rejected)
+}
+
+/// Calibrates one camera from its views of the target; at least `min_views` (≥ 3) must survive.
+pub fn calibrate_camera(
+    views: &[View],
+    params: &CalibrateParams,
+) -> Result<CameraCalibration, CalibrateError> {
+    calibrate_views(views, params, Vec::new())
+}
+
+fn calibrate_views(
+    views: &[View],
+    params: &CalibrateParams,
+    mut rejected: Vec<Rejected>,
+) -> Result<CameraCalibration, CalibrateError> {
+    let min_views = params.min_views.max(3);
+    let mut used: Vec<&View> = Vec::new();
+    let mut hs = Vec::new();
+    for v in views {
+        match homography(&v.board_mm, &v.pixels) {
+            Some(h) if v.pixels.len() >= 8 => {
+                used.push(v);
+                hs.push(h);
+            }
+            _ => rejected.push(Rejected {
+                name: v.name.clone(),
+                why: "no homography from its corners".into(),
+            }),
+        }
+    }
+    let too_few = |usable: usize, rejected: &[Rejected]| CalibrateError::TooFewViews {
+        usable,
+        needed: min_views,
+        rejected: rejected
+            .iter()
+            .map(|r| format!("{} ({})", r.name, r.why))
+            .collect(),
+    };
+    if used.len() < min_views {
+        return Err(too_few(used.len(), &rejected));
+    }
+    let k = zhang_intrinsics(&hs)?;
+    let mut poses = Vec::new();
+    for h in &hs {
+        let (r, t) = pose_from_homography(&k, h)
+            .ok_or(CalibrateError::Degenerate("a view's pose".into()))?;
+        let rv = Rotation3::from_matrix_unchecked(r).scaled_axis();
+        poses.push([rv.x, rv.y, rv.z, t.x, t.y, t.z]);
+    }
+    let mut init: Vec<f64> = vec![
+        k[(0, 0)],
+        k[(1, 1)],
+        k[(0, 2)],
+        k[(1, 2)],
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    ];
+    for p in &poses {
+        init.extend_from_slice(p);
+    }
+    let mut p = DVector::from_vec(init);
+    loop {
+        let free: Vec<usize> = (0..p.len())
+            .filter(|&c| c != 8 || params.estimate_k3)
+            .collect();
+        let (q, j) = levenberg_marquardt(p.clone(), &free, &used);
+        let r = residuals(&q, &used);
+        let mut per_view = Vec::new();
+        let mut k0 = 0;
+        for v in &used {
+            let n = v.pixels.len();
+            let ss: f64 = (0..2 * n).map(|i| r[k0 + i] * r[k0 + i]).sum();
+            per_view.push((ss / n as f64).sqrt());
+            k0 += 2 * n;
+        }
+        let mut sorted = per_view.clone();
+        sorted.sort_by(f64::total_cmp);
+        let median = sorted[sorted.len() / 2];
+        let limit = (3.0 * median).max(0.3);
+        let worst = (0..used.len())
+            .max_by(|&a, &b| per_view[a].total_cmp(&per_view[b]))
+            .unwrap();
+        if per_view[worst] > limit {
+            if used.len() <= min_views {
+                rejected.push(Rejected {
+                    name: used[worst].name.clone(),
+                    why: format!("reprojection RMS {:.2} px > {limit:.2} px", per_view[worst]),
+                });
+                return Err(too_few(used.len() - 1, &rejected));
+            }
+            rejected.push(Rejected {
+                name: used[worst].name.clone(),
+                why: format!(
+                    "reprojection RMS {:.2} px, more than 3 × the median view's {median:.3} px",
+                    per_view[worst]
+                ),
+            });
+            used.remove(worst);
+            let mut keep: Vec<f64> = q.as_slice()[..9].to_vec();
+            for vi in 0..=used.len() {
+                if vi == worst {
+                    continue;
+                }
+                keep.extend_from_slice(&q.as_slice()[9 + 6 * vi..15 + 6 * vi]);
+            }
+            p = DVector::from_vec(keep);
+            continue;
+        }
+        let n_res = r.len();
+        let dof = (n_res as f64 - q.len() as f64).max(1.0);
+        let var = r.norm_squared() / dof;
+        let cov = (j.transpose() * &j).try_inverse();
+        let mut sigma = [0.0; 9];
+        if let Some(c) = cov {
+            for (col, &i) in free.iter().enumerate().take_while(|(_, i)| **i < 9) {
+                sigma[i] = (var * c[(col, col)]).sqrt();
+            }
+        } else {
+            sigma = [f64::NAN; 9];
+        }
+        let intrinsics = Intrinsics {
+            fx: q[0],
+            fy: q[1],
+            cx: q[2],
+            cy: q[3],
+            distortion: Distortion {
+                k1: q[4],
+                k2: q[5],
+                p1: q[6],
+                p2: q[7],
+                k3: q[8],
+                ..Distortion::default()
+            },
+        };
+        let views = used
+            .iter()
+            .enumerate()
+            .map(|(vi, v)| {
+                let s = &q.as_slice()[9 + 6 * vi..15 + 6 * vi];
+                ViewFit {
+                    name: v.name.clone(),
+                    rotation: Rotation3::new(Vector3::new(s[0], s[1], s[2])).into_inner(),
+                    translation_mm: Vector3::new(s[3], s[4], s[5]),
+                    rms_px: per_view[vi],
+                }
+            })
+            .collect();
+        let total = (r.norm_squared() / (n_res / 2) as f64).sqrt();
+        return Ok(CameraCalibration {
+            intrinsics,
+            views,
+            rejected,
+            rms_px: total,
+            sigma,
+        });
+    }
+}
+
+impl Intrinsics {
+    /// A pinhole with these intrinsics at pose (R, t) (world → camera).
+    pub fn pinhole(
+        &self,
+        width: u32,
+        height: u32,
+        rotation: Matrix3<f64>,
+        translation_mm: Vector3<f64>,
+    ) -> Pinhole {
+        Pinhole {
+            width,
+            height,
+            fx: self.fx,
+            fy: self.fy,
+            cx: self.cx,
+            cy: self.cy,
+            distortion: self.distortion,
+            rotation,
+            translation_mm,
+        }
+    }
+}

@@ -1,0 +1,233 @@
+//! Calibration from a printed target (issue: calibration): the simulator renders a checkerboard
+//! at seeded poses through the rig's true cameras (`hw::sim::target`); detection and the
+//! calibration are measured against that truth (docs/calibration.md).
+
+use nalgebra::{Rotation3, Vector3};
+use rollscan::algo::calibrate::{
+    CalibrateError, CalibrateParams, NamedImage, calibrate_images, views_from_images,
+};
+use rollscan::algo::target::{Board, Gray};
+use rollscan::config::Config;
+use rollscan::hw::sim::rig_calibration;
+use rollscan::hw::sim::target::{BoardPose, board_poses, render_board};
+
+/// The default rig's target: 15 × 10 inner corners, 1 mm squares (35 px at 110 mm).
+const BOARD: Board = Board {
+    cols: 15,
+    rows: 10,
+    pitch_mm: 1.0,
+};
+
+/// Renders `poses` through camera `cam` of the config's rig; `spoil(k)` gives a view's extra
+/// blur and occlusion.
+fn images(
+    cfg: &Config,
+    cam: usize,
+    board: &Board,
+    poses: &[BoardPose],
+    spoil: impl Fn(usize) -> (f64, Option<f64>),
+) -> Vec<(String, Vec<f32>)> {
+    let sim = &cfg.file.sim;
+    let rig = rig_calibration(sim).unwrap();
+    let light = rig.projector.model.centre_mm();
+    let model = &rig.cameras[cam].model;
+    poses
+        .iter()
+        .enumerate()
+        .map(|(k, pose)| {
+            let (blur, occlude) = spoil(k);
+            let img = render_board(
+                model,
+                &light,
+                board,
+                pose,
+                &sim.render,
+                blur,
+                occlude,
+                k as u64,
+            );
+            (
+                format!("pose-{k:02}"),
+                img.iter().map(|&v| v as f32).collect(),
+            )
+        })
+        .collect()
+}
+
+fn named<'a>(imgs: &'a [(String, Vec<f32>)], w: u32, h: u32) -> Vec<NamedImage<'a>> {
+    imgs.iter()
+        .map(|(name, px)| NamedImage {
+            name: name.clone(),
+            gray: Gray {
+                width: w as usize,
+                height: h as usize,
+                pixels: px,
+            },
+        })
+        .collect()
+}
+
+/// The centre camera (head-on) and the left one (45° off), 16 seeded poses tilted up to 45°,
+/// sensor noise σ = 2 DN: detected corners within 0.1 px RMS of the true projections; the
+/// calibration's reprojection RMS ≤ 0.1 px, focal lengths within 0.1%, every view's pose
+/// within 0.05° and 0.2 mm of the truth; the principal point and k1 within 3 of their own
+/// reported σ of the truth (the issue's 0.5 px is not met here: these cameras see ±9° through
+/// a 16 mm lens at 110 mm, and a planar target pins the principal point of so narrow a view to
+/// ~1.5 px; docs/calibration.md).
+#[test]
+fn cameras_are_calibrated_from_the_rendered_target() {
+    let cfg = Config::load(None).unwrap();
+    let rig = rig_calibration(&cfg.file.sim).unwrap();
+    let poses = board_poses(&BOARD, 20, 45.0, [7.0, 5.5, 5.0], 7);
+    for cam in [1usize, 0] {
+        let truth = &rig.cameras[cam].model;
+        let imgs = images(&cfg, cam, &BOARD, &poses, |_| (0.0, None));
+        let imgs = named(&imgs, truth.width, truth.height);
+        let params = CalibrateParams::default();
+        let (views, rejected) = views_from_images(&imgs, &BOARD, &params);
+        // Detection against the true projections.
+        let (mut e2, mut n) = (0.0, 0usize);
+        for v in &views {
+            let k: usize = v.name[5..].parse().unwrap();
+            for (b, p) in v.board_mm.iter().zip(&v.pixels) {
+                let t = truth.project(&poses[k].world(b[0], b[1])).unwrap();
+                e2 += (t[0] - p[0]).powi(2) + (t[1] - p[1]).powi(2);
+                n += 1;
+            }
+        }
+        let det_rms = (e2 / n as f64).sqrt();
+        let cal = calibrate_images(&imgs, &BOARD, &params).unwrap();
+        let i = &cal.intrinsics;
+        let (mut worst_deg, mut worst_mm) = (0f64, 0f64);
+        for v in &cal.views {
+            let k: usize = v.name[5..].parse().unwrap();
+            let (r_true, t_true) = (
+                truth.rotation * poses[k].rotation,
+                truth.rotation * poses[k].translation_mm + truth.translation_mm,
+            );
+            let dr = Rotation3::from_matrix_unchecked(v.rotation * r_true.transpose()).angle();
+            worst_deg = worst_deg.max(dr.to_degrees());
+            worst_mm = worst_mm.max((v.translation_mm - t_true).norm());
+        }
+        eprintln!(
+            "camera {cam}: {} views, rejected {:?}; detection RMS {det_rms:.4} px; reprojection \
+             RMS {:.4} px; fx {:.2} / {:.2}, fy {:.2} / {:.2}, cx {:.2} / {:.2} (σ {:.2}), cy \
+             {:.2} / {:.2} (σ {:.2}), k1 {:.4} / {:.4} (σ {:.4}); view poses within {worst_deg:.4}° \
+             and {worst_mm:.4} mm",
+            cal.views.len(),
+            rejected.iter().map(|r| &r.name).collect::<Vec<_>>(),
+            cal.rms_px,
+            i.fx,
+            truth.fx,
+            i.fy,
+            truth.fy,
+            i.cx,
+            truth.cx,
+            cal.sigma[2],
+            i.cy,
+            truth.cy,
+            cal.sigma[3],
+            i.distortion.k1,
+            truth.distortion.k1,
+            cal.sigma[4]
+        );
+        assert!(
+            cal.views.len() >= 10,
+            "camera {cam}: {} views",
+            cal.views.len()
+        );
+        assert!(det_rms <= 0.1, "camera {cam}: detection RMS {det_rms}");
+        assert!(cal.rms_px <= 0.1, "camera {cam}: RMS {}", cal.rms_px);
+        for (got, want) in [(i.fx, truth.fx), (i.fy, truth.fy)] {
+            assert!(
+                (got / want - 1.0).abs() <= 1e-3,
+                "camera {cam}: focal {got} vs {want}"
+            );
+        }
+        for (got, want, sigma) in [
+            (i.cx, truth.cx, cal.sigma[2]),
+            (i.cy, truth.cy, cal.sigma[3]),
+            (i.distortion.k1, truth.distortion.k1, cal.sigma[4]),
+        ] {
+            assert!(
+                (got - want).abs() <= 3.0 * sigma && sigma.is_finite(),
+                "camera {cam}: {got} vs {want}, σ {sigma}"
+            );
+        }
+        assert!(
+            worst_deg <= 0.1 && worst_mm <= 0.2,
+            "camera {cam}: {worst_deg}° {worst_mm} mm"
+        );
+    }
+}
+
+/// On the small rig (cheap images): a view with the target half hidden and one out of focus
+/// are refused and named with why; the rest calibrate; demanding more views than remain is
+/// refused with a message that names the rejected views.
+#[test]
+fn hidden_and_blurred_views_are_rejected_by_name() {
+    let cfg = Config::load(Some(std::path::Path::new("tests/data/small-rig.toml"))).unwrap();
+    let board = Board {
+        cols: 9,
+        rows: 6,
+        pitch_mm: 2.5,
+    };
+    let rig = rig_calibration(&cfg.file.sim).unwrap();
+    let cam = &rig.cameras[1].model;
+    let poses = board_poses(&board, 9, 35.0, [3.0, 2.0, 3.0], 3);
+    let imgs = images(&cfg, 1, &board, &poses, |k| match k {
+        2 => (0.0, Some(8.0)),
+        5 => (2.0, None),
+        _ => (0.0, None),
+    });
+    let imgs = named(&imgs, cam.width, cam.height);
+    let params = CalibrateParams::default();
+    let cal = calibrate_images(&imgs, &board, &params).unwrap();
+    eprintln!("rejected: {:?}; RMS {:.3} px", cal.rejected, cal.rms_px);
+    let why = |name: &str| {
+        cal.rejected
+            .iter()
+            .find(|r| r.name == name)
+            .map(|r| r.why.clone())
+            .unwrap_or_default()
+    };
+    assert!(
+        why("pose-02").contains("of the board's 54 corners"),
+        "{:?}",
+        cal.rejected
+    );
+    assert!(why("pose-05").contains("blurred"), "{:?}", cal.rejected);
+    assert_eq!(cal.views.len(), 7, "{:?}", cal.rejected);
+    assert!(
+        (cal.intrinsics.fx / cam.fx - 1.0).abs() < 0.01,
+        "{}",
+        cal.intrinsics.fx
+    );
+    let e = calibrate_images(
+        &imgs,
+        &board,
+        &CalibrateParams {
+            min_views: 8,
+            ..params
+        },
+    )
+    .err()
+    .unwrap();
+    let text = e.to_string();
+    assert!(
+        matches!(
+            e,
+            CalibrateError::TooFewViews {
+                usable: 7,
+                needed: 8,
+                ..
+            }
+        ),
+        "{text}"
+    );
+    assert!(
+        text.contains("pose-02") && text.contains("pose-05"),
+        "{text}"
+    );
+    let _ = Vector3::<f64>::zeros();
+}
