@@ -29,7 +29,7 @@ fn images(
 ) -> Vec<(String, Vec<f32>)> {
     let sim = &cfg.file.sim;
     let rig = rig_calibration(sim).unwrap();
-    let light = rig.projector.model.centre_mm();
+    let projector = &rig.projector.model;
     let model = &rig.cameras[cam].model;
     poses
         .iter()
@@ -38,7 +38,7 @@ fn images(
             let (blur, occlude) = spoil(k);
             let img = render_board(
                 model,
-                &light,
+                projector,
                 board,
                 pose,
                 &sim.render,
@@ -230,4 +230,153 @@ fn hidden_and_blurred_views_are_rejected_by_name() {
         "{text}"
     );
     let _ = Vector3::<f64>::zeros();
+}
+
+/// The projector as an inverse camera: at each pose the board is also shown the schedule's
+/// fringes in both orientations, decoded per pixel, and every detected corner gets its
+/// projector coordinate from a local homography over the decoded pixels around it. The
+/// projector is then calibrated like a camera, and its pose relative to the camera recovered.
+/// Centre camera, 12 poses, noise σ = 2 DN.
+#[test]
+fn the_projector_is_calibrated_through_the_decoded_phase() {
+    use rollscan::algo::calibrate::{View, calibrate_camera, projector_corners, relative_pose};
+    use rollscan::algo::decode::decode_phase;
+    use rollscan::algo::phase::{DecodeParams, FringeOrientation};
+    use rollscan::algo::target::{detect, edge_width_px};
+    use rollscan::hw::sim::render::PatternLight;
+    use rollscan::hw::sim::target::BoardCast;
+    let cfg = Config::load(None).unwrap();
+    let sim = &cfg.file.sim;
+    let rig = rig_calibration(sim).unwrap();
+    let (cam, proj) = (&rig.cameras[1].model, &rig.projector.model);
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let poses = board_poses(&BOARD, 12, 40.0, [6.0, 5.0, 5.0], 11);
+    let (mut cam_views, mut proj_views) = (Vec::new(), Vec::new());
+    let mut coord_err = (0.0, 0usize);
+    for (k, pose) in poses.iter().enumerate() {
+        let cast = BoardCast::new(cam, proj, &BOARD, pose, None);
+        let white: Vec<f32> = cast
+            .frame(&sim.render, None, 0.0, 1000 + k as u64)
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        let gray = Gray {
+            width: w,
+            height: h,
+            pixels: &white,
+        };
+        let Ok(corners) = detect(&gray, &BOARD) else {
+            continue;
+        };
+        assert!(edge_width_px(&gray, &BOARD, &corners) < 4.0);
+        let mut coords = Vec::new();
+        for (axis, orientation) in [FringeOrientation::Vertical, FringeOrientation::Horizontal]
+            .into_iter()
+            .enumerate()
+        {
+            let mut schedule = cfg.file.patterns.clone();
+            schedule.orientation = orientation;
+            let extent = schedule.extent(proj.width, proj.height);
+            let frames: Vec<Vec<u8>> = schedule
+                .patterns()
+                .iter()
+                .enumerate()
+                .map(|(f, pat)| {
+                    let light = PatternLight::new(pat, extent as u32, &sim.projector);
+                    cast.frame(
+                        &sim.render,
+                        Some((&light, axis)),
+                        0.0,
+                        (k * 100 + axis * 50 + f) as u64,
+                    )
+                })
+                .collect();
+            let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
+            let map = decode_phase(
+                &refs,
+                cam.width,
+                cam.height,
+                255.0,
+                &schedule,
+                extent,
+                &DecodeParams::default(),
+            )
+            .unwrap();
+            coords.push(map.coord);
+        }
+        let spacing = (corners[1][0] - corners[0][0]).hypot(corners[1][1] - corners[0][1]);
+        let pc = projector_corners(&corners, &coords[0], &coords[1], w, 0.45 * spacing);
+        let name = format!("pose-{k:02}");
+        let (mut board_mm, mut pixels) = (Vec::new(), Vec::new());
+        for (q, p) in pc.iter().enumerate() {
+            if let Some(p) = p {
+                let b = BOARD.corner_mm(q);
+                let t = proj.project(&pose.world(b[0], b[1])).unwrap();
+                coord_err.0 += (t[0] - p[0]).powi(2) + (t[1] - p[1]).powi(2);
+                coord_err.1 += 1;
+                board_mm.push(b);
+                pixels.push(*p);
+            }
+        }
+        cam_views.push(View {
+            name: name.clone(),
+            board_mm: (0..BOARD.len()).map(|q| BOARD.corner_mm(q)).collect(),
+            pixels: corners,
+        });
+        if board_mm.len() >= BOARD.len() * 8 / 10 {
+            proj_views.push(View {
+                name,
+                board_mm,
+                pixels,
+            });
+        }
+    }
+    let coord_rms = (coord_err.0 / coord_err.1.max(1) as f64).sqrt();
+    let params = CalibrateParams::default();
+    let c = calibrate_camera(&cam_views, &params).unwrap();
+    let p = calibrate_camera(&proj_views, &params).unwrap();
+    let (r, t) = relative_pose(&c.views, &p.views).unwrap();
+    let r_true = proj.rotation * cam.rotation.transpose();
+    let t_true = proj.translation_mm - r_true * cam.translation_mm;
+    let dr = Rotation3::from_matrix_unchecked(r * r_true.transpose())
+        .angle()
+        .to_degrees();
+    let dt = (t - t_true).norm();
+    let i = &p.intrinsics;
+    eprintln!(
+        "projector: {} views ({} camera views), corner coordinates {coord_rms:.4} px RMS against \
+         truth; reprojection RMS {:.4} px; fx {:.2} / {:.2}, fy {:.2} / {:.2}, cx {:.2} / {:.2} \
+         (σ {:.2}), cy {:.2} / {:.2} (σ {:.2}); camera → projector within {dr:.4}° and {dt:.4} mm",
+        p.views.len(),
+        c.views.len(),
+        p.rms_px,
+        i.fx,
+        proj.fx,
+        i.fy,
+        proj.fy,
+        i.cx,
+        proj.cx,
+        p.sigma[2],
+        i.cy,
+        proj.cy,
+        p.sigma[3]
+    );
+    assert!(p.views.len() >= 10, "{} projector views", p.views.len());
+    assert!(
+        coord_rms <= 0.1 && p.rms_px <= 0.1,
+        "{coord_rms} {}",
+        p.rms_px
+    );
+    for (got, want) in [(i.fx, proj.fx), (i.fy, proj.fy)] {
+        assert!(
+            (got / want - 1.0).abs() <= 1e-3,
+            "projector focal {got} vs {want}"
+        );
+    }
+    for (got, want, sigma) in [(i.cx, proj.cx, p.sigma[2]), (i.cy, proj.cy, p.sigma[3])] {
+        assert!(
+            (got - want).abs() <= 3.0 * sigma,
+            "projector {got} vs {want}, σ {sigma}"
+        );
+    }
 }

@@ -568,3 +568,74 @@ impl Intrinsics {
         }
     }
 }
+
+/// Projector coordinates of target corners by local homographies (Moreno & Taubin 2012): around
+/// each corner (camera pixels), every pixel within `radius_px` whose projector (u, v) both
+/// decoded (`u`, `v` row-major over a `width`-wide image, NaN where not) feeds a homography from
+/// the camera to the projector, fitted by the normalised DLT and evaluated at the corner. The
+/// black squares decode less (low modulation), so the white ones carry the fit; a corner with
+/// fewer than 24 decoded pixels around it gets `None`.
+pub fn projector_corners(
+    corners: &[[f64; 2]],
+    u: &[f32],
+    v: &[f32],
+    width: usize,
+    radius_px: f64,
+) -> Vec<Option<[f64; 2]>> {
+    use rayon::prelude::*;
+    let height = u.len() / width.max(1);
+    corners
+        .par_iter()
+        .map(|c| {
+            let r = radius_px.ceil() as isize;
+            let (cx, cy) = (c[0].round() as isize, c[1].round() as isize);
+            let (mut cam, mut proj) = (Vec::new(), Vec::new());
+            for y in (cy - r).max(0)..=(cy + r).min(height as isize - 1) {
+                for x in (cx - r).max(0)..=(cx + r).min(width as isize - 1) {
+                    if ((x as f64 - c[0]).powi(2) + (y as f64 - c[1]).powi(2)).sqrt() > radius_px {
+                        continue;
+                    }
+                    let i = y as usize * width + x as usize;
+                    if u[i].is_finite() && v[i].is_finite() {
+                        cam.push([x as f64, y as f64]);
+                        proj.push([u[i] as f64, v[i] as f64]);
+                    }
+                }
+            }
+            if cam.len() < 24 {
+                return None;
+            }
+            let h = homography(&cam, &proj)?;
+            let p = h * Vector3::new(c[0], c[1], 1.0);
+            (p.z.abs() > 1e-12).then(|| [p.x / p.z, p.y / p.z])
+        })
+        .collect()
+}
+
+/// The pose of device b relative to device a (x_b = R·x_a + t) from both devices' poses of
+/// the same boards (board → device), averaged over the views: rotations by the chordal mean
+/// (SVD of their sum), translations by the mean of tᵥ_b − R·tᵥ_a.
+pub fn relative_pose(a: &[ViewFit], b: &[ViewFit]) -> Option<(Matrix3<f64>, Vector3<f64>)> {
+    let pairs: Vec<(&ViewFit, &ViewFit)> = a
+        .iter()
+        .filter_map(|va| b.iter().find(|vb| vb.name == va.name).map(|vb| (va, vb)))
+        .collect();
+    if pairs.is_empty() {
+        return None;
+    }
+    let sum: Matrix3<f64> = pairs
+        .iter()
+        .map(|(va, vb)| vb.rotation * va.rotation.transpose())
+        .sum();
+    let svd = sum.svd(true, true);
+    let mut r = svd.u? * svd.v_t?;
+    if r.determinant() < 0.0 {
+        r = -r;
+    }
+    let t = pairs
+        .iter()
+        .map(|(va, vb)| vb.translation_mm - r * va.translation_mm)
+        .sum::<Vector3<f64>>()
+        / pairs.len() as f64;
+    Some((r, t))
+}
