@@ -227,9 +227,9 @@ fn residuals(params: &DVector<f64>, views: &[&View]) -> DVector<f64> {
 fn levenberg_marquardt(
     mut p: DVector<f64>,
     free: &[usize],
-    views: &[&View],
+    residuals: impl Fn(&DVector<f64>) -> DVector<f64>,
 ) -> (DVector<f64>, DMatrix<f64>) {
-    let mut r = residuals(&p, views);
+    let mut r = residuals(&p);
     let mut cost = r.norm_squared();
     let mut mu = 1e-3;
     let jacobian = |p: &DVector<f64>, r: &DVector<f64>| {
@@ -238,7 +238,7 @@ fn levenberg_marquardt(
             let h = 1e-7 * p[c].abs().max(1e-2);
             let mut q = p.clone();
             q[c] += h;
-            let rq = residuals(&q, views);
+            let rq = residuals(&q);
             j.set_column(col, &((rq - r) / h));
         }
         j
@@ -261,7 +261,7 @@ fn levenberg_marquardt(
             for (col, &c) in free.iter().enumerate() {
                 q[c] += step[col];
             }
-            let rq = residuals(&q, views);
+            let rq = residuals(&q);
             let cq = rq.norm_squared();
             if cq < cost {
                 let rel = (cost - cq) / cost.max(1e-300);
@@ -453,7 +453,7 @@ fn calibrate_views(
         let free: Vec<usize> = (0..p.len())
             .filter(|&c| c != 8 || params.estimate_k3)
             .collect();
-        let (q, j) = levenberg_marquardt(p.clone(), &free, &used);
+        let (q, j) = levenberg_marquardt(p.clone(), &free, |p| residuals(p, &used));
         let r = residuals(&q, &used);
         let mut per_view = Vec::new();
         let mut k0 = 0;
@@ -638,4 +638,155 @@ pub fn relative_pose(a: &[ViewFit], b: &[ViewFit]) -> Option<(Matrix3<f64>, Vect
         .sum::<Vector3<f64>>()
         / pairs.len() as f64;
     Some((r, t))
+}
+
+/// One observation for [`refine_rig`]: device `device` saw board point `board_mm` of view
+/// `view` at `pixel`.
+#[derive(Clone, Copy, Debug)]
+pub struct Observation {
+    pub device: usize,
+    pub view: usize,
+    pub board_mm: [f64; 2],
+    pub pixel: [f64; 2],
+}
+
+/// A rig refined as one: every device's intrinsics, every device's pose relative to device 0
+/// (x_d = R·x₀ + t; device 0's is the identity) and every view's board pose in device 0.
+#[derive(Clone, Debug)]
+pub struct RigFit {
+    pub intrinsics: Vec<Intrinsics>,
+    pub device_poses: Vec<(Matrix3<f64>, Vector3<f64>)>,
+    pub view_poses: Vec<(Matrix3<f64>, Vector3<f64>)>,
+    /// Reprojection RMS per device, px.
+    pub rms_px: Vec<f64>,
+    /// One σ of each device's rotation (rad, rotation vector components) and translation (mm)
+    /// relative to device 0.
+    pub pose_sigma: Vec<[f64; 6]>,
+}
+
+fn rvec(r: &Matrix3<f64>) -> Vector3<f64> {
+    Rotation3::from_matrix_unchecked(*r).scaled_axis()
+}
+
+/// Bundle adjustment of a rig (Levenberg–Marquardt over all parameters at once, k3 held at its
+/// start unless `estimate_k3`), from starting values such as per-device [`calibrate_camera`]
+/// results and [`relative_pose`].
+pub fn refine_rig(
+    intrinsics: &[Intrinsics],
+    device_poses: &[(Matrix3<f64>, Vector3<f64>)],
+    view_poses: &[(Matrix3<f64>, Vector3<f64>)],
+    obs: &[Observation],
+    estimate_k3: bool,
+) -> RigFit {
+    let nd = intrinsics.len();
+    let nv = view_poses.len();
+    let dev_at = |d: usize| 9 * nd + 6 * (d - 1);
+    let view_at = |v: usize| 9 * nd + 6 * (nd - 1) + 6 * v;
+    let mut init = Vec::new();
+    for i in intrinsics {
+        let d = &i.distortion;
+        init.extend_from_slice(&[i.fx, i.fy, i.cx, i.cy, d.k1, d.k2, d.p1, d.p2, d.k3]);
+    }
+    for (r, t) in &device_poses[1..] {
+        let v = rvec(r);
+        init.extend_from_slice(&[v.x, v.y, v.z, t.x, t.y, t.z]);
+    }
+    for (r, t) in view_poses {
+        let v = rvec(r);
+        init.extend_from_slice(&[v.x, v.y, v.z, t.x, t.y, t.z]);
+    }
+    let p0 = DVector::from_vec(init);
+    let free: Vec<usize> = (0..p0.len())
+        .filter(|&c| estimate_k3 || c >= 9 * nd || c % 9 != 8)
+        .collect();
+    let residuals = |p: &DVector<f64>| {
+        let s = p.as_slice();
+        let mut r = DVector::zeros(2 * obs.len());
+        for (k, o) in obs.iter().enumerate() {
+            let vp = &s[view_at(o.view)..view_at(o.view) + 6];
+            let pose = if o.device == 0 {
+                vp.to_vec()
+            } else {
+                // Board → device 0 → device d.
+                let dp = &s[dev_at(o.device)..dev_at(o.device) + 6];
+                let (rd, td) = (
+                    Rotation3::new(Vector3::new(dp[0], dp[1], dp[2])),
+                    Vector3::new(dp[3], dp[4], dp[5]),
+                );
+                let (rv, tv) = (
+                    Rotation3::new(Vector3::new(vp[0], vp[1], vp[2])),
+                    Vector3::new(vp[3], vp[4], vp[5]),
+                );
+                let rr = (rd * rv).scaled_axis();
+                let tt = rd * tv + td;
+                vec![rr.x, rr.y, rr.z, tt.x, tt.y, tt.z]
+            };
+            let q = project(&s[9 * o.device..9 * o.device + 9], &pose, o.board_mm);
+            r[2 * k] = q[0] - o.pixel[0];
+            r[2 * k + 1] = q[1] - o.pixel[1];
+        }
+        r
+    };
+    let (q, j) = levenberg_marquardt(p0, &free, residuals);
+    let r = residuals(&q);
+    let s = q.as_slice();
+    let intrinsics = (0..nd)
+        .map(|d| {
+            let x = &s[9 * d..9 * d + 9];
+            Intrinsics {
+                fx: x[0],
+                fy: x[1],
+                cx: x[2],
+                cy: x[3],
+                distortion: Distortion {
+                    k1: x[4],
+                    k2: x[5],
+                    p1: x[6],
+                    p2: x[7],
+                    k3: x[8],
+                    ..Distortion::default()
+                },
+            }
+        })
+        .collect();
+    let pose_of = |x: &[f64]| {
+        (
+            Rotation3::new(Vector3::new(x[0], x[1], x[2])).into_inner(),
+            Vector3::new(x[3], x[4], x[5]),
+        )
+    };
+    let mut device_poses = vec![(Matrix3::identity(), Vector3::zeros())];
+    device_poses.extend((1..nd).map(|d| pose_of(&s[dev_at(d)..dev_at(d) + 6])));
+    let view_poses = (0..nv)
+        .map(|v| pose_of(&s[view_at(v)..view_at(v) + 6]))
+        .collect();
+    let mut rms_px = vec![0.0; nd];
+    let mut count = vec![0usize; nd];
+    for (k, o) in obs.iter().enumerate() {
+        rms_px[o.device] += r[2 * k].powi(2) + r[2 * k + 1].powi(2);
+        count[o.device] += 1;
+    }
+    for d in 0..nd {
+        rms_px[d] = (rms_px[d] / count[d].max(1) as f64).sqrt();
+    }
+    let dof = (r.len() as f64 - free.len() as f64).max(1.0);
+    let var = r.norm_squared() / dof;
+    let cov = (j.transpose() * &j).try_inverse();
+    let mut pose_sigma = vec![[0.0; 6]; nd];
+    for (d, sig) in pose_sigma.iter_mut().enumerate().skip(1) {
+        for (c, s) in sig.iter_mut().enumerate() {
+            let col = free.iter().position(|&f| f == dev_at(d) + c);
+            *s = match (&cov, col) {
+                (Some(cv), Some(col)) => (var * cv[(col, col)]).sqrt(),
+                _ => f64::NAN,
+            };
+        }
+    }
+    RigFit {
+        intrinsics,
+        device_poses,
+        view_poses,
+        rms_px,
+        pose_sigma,
+    }
 }

@@ -148,9 +148,12 @@ impl BoardCast {
                         };
                     }
                 }
-                let Some(centre) = board_hit(cam, pose, x as f64, y as f64) else {
-                    return (0.0, 0.0, [f32::NAN; 2]);
-                };
+                // The pixel centre's board point: its corners' mean (the map is smooth at
+                // the pixel's scale).
+                let centre = [
+                    0.25 * (a[0] + b[0] + cc[0] + d[0]),
+                    0.25 * (a[1] + b[1] + cc[1] + d[1]),
+                ];
                 let p = pose.world(centre[0], centre[1]);
                 let to_light = light - p;
                 let dist = to_light.norm();
