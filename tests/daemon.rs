@@ -841,7 +841,9 @@ fn the_watchdog_is_not_pinged_for_a_wedged_stage() {
     let rx = std::os::unix::net::UnixDatagram::bind(&path).unwrap();
     let mut d = Daemon::start_env(
         "wedged",
-        "processing_budget_ms = 1000",
+        // 3 s, not 1: the healthy scan at the end must fit in it on a loaded 2-core host
+        // (1.4 s measured under a parallel test run).
+        "processing_budget_ms = 3000",
         "",
         &[
             ("NOTIFY_SOCKET", path.to_str().unwrap()),
@@ -867,8 +869,8 @@ fn the_watchdog_is_not_pinged_for_a_wedged_stage() {
         count_watchdog(Duration::from_millis(2500)) >= 2,
         "no pings at first"
     );
-    // 8 s: the worker sleeps on after its scan has failed at 1 s.
-    d.inject(&["stall", "unwrap", "8000"]);
+    // 12 s: the worker sleeps on after its scan has failed at 3 s.
+    d.inject(&["stall", "unwrap", "12000"]);
     let v = d.scan();
     assert!(v["ok"] == false, "{v}");
     // What was sent before the failure (counted overdue before the reply) is in the buffer.
@@ -877,7 +879,7 @@ fn the_watchdog_is_not_pinged_for_a_wedged_stage() {
     rx.set_nonblocking(false).unwrap();
     let silent = count_watchdog(Duration::from_millis(2500));
     assert_eq!(silent, 0, "pinged {silent} times with a wedged stage");
-    // The stall ends (8 s after it began); the worker returns and the pings come back.
+    // The stall ends (12 s after it began); the worker returns and the pings come back.
     d.inject(&["clear"]);
     let t0 = Instant::now();
     let mut back = 0;
