@@ -41,6 +41,8 @@ pub enum CalibrateError {
     },
     #[error("the views do not determine the intrinsics: {0}")]
     Degenerate(String),
+    #[error("calibrate.{0}")]
+    Params(String),
 }
 
 /// A calibrated camera and how well it fits.
@@ -400,7 +402,8 @@ fn calibrate_views(
     params: &CalibrateParams,
     mut rejected: Vec<Rejected>,
 ) -> Result<CameraCalibration, CalibrateError> {
-    let min_views = params.min_views.max(3);
+    params.validate().map_err(CalibrateError::Params)?;
+    let min_views = params.min_views;
     let mut used: Vec<&View> = Vec::new();
     let mut hs = Vec::new();
     for v in views {

@@ -509,3 +509,131 @@ pub fn edge_width_px(img: &Gray, board: &Board, corners: &[[f64; 2]]) -> f64 {
     widths.sort_by(f64::total_cmp);
     widths[widths.len() / 2]
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BOARD: Board = Board {
+        cols: 7,
+        rows: 4,
+        pitch_mm: 1.0,
+    };
+
+    /// An ideal board image (16 × 16 samples per pixel, no blur or noise): 20 px squares,
+    /// corner (0, 0) at (50.3, 40.7), turned by 0.1 rad. The refinement's own error here is up
+    /// to 0.061 px, depending on where a corner falls within its pixel (the gradient method's
+    /// bias with an interpolated window; 0.08 asserted, and 0 when a corner sits on a pixel
+    /// centre). Saddle fits and integer-pixel windows were tried: better here (0.008–0.03 px)
+    /// but worse on rendered views or failing on blurred ones.
+    fn ideal(w: usize, h: usize) -> (Vec<f32>, Vec<[f64; 2]>) {
+        let (ox, oy, s, a) = (50.3, 40.7, 20.0, 0.1f64);
+        let (c, sn) = (a.cos(), a.sin());
+        let to_board = |x: f64, y: f64| {
+            let (dx, dy) = (x - ox, y - oy);
+            ((c * dx + sn * dy) / s, (-sn * dx + c * dy) / s)
+        };
+        let mut img = vec![0f32; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                // 16 × 16 samples per pixel.
+                let mut acc = 0.0;
+                for k in 0..256 {
+                    let (sx, sy) = (
+                        (k % 16) as f64 / 16.0 - 0.46875,
+                        (k / 16) as f64 / 16.0 - 0.46875,
+                    );
+                    let (bx, by) = to_board(x as f64 + sx, y as f64 + sy);
+                    acc += BOARD.albedo(bx, by).unwrap_or(0.0);
+                }
+                img[y * w + x] = (200.0 * acc / 256.0) as f32;
+            }
+        }
+        let truth = (0..BOARD.len())
+            .map(|k| {
+                let [bx, by] = BOARD.corner_mm(k);
+                let (u, v) = (bx * s, by * s);
+                [ox + c * u - sn * v, oy + sn * u + c * v]
+            })
+            .collect();
+        (img, truth)
+    }
+
+    #[test]
+    fn an_ideal_board_is_found_in_order_within_0_08_px() {
+        let (w, h) = (240, 160);
+        let (img, truth) = ideal(w, h);
+        let gray = Gray {
+            width: w,
+            height: h,
+            pixels: &img,
+        };
+        let got = detect(&gray, &BOARD).unwrap();
+        for (k, (g, t)) in got.iter().zip(&truth).enumerate() {
+            let e = (g[0] - t[0]).hypot(g[1] - t[1]);
+            assert!(e < 0.08, "corner {k}: {g:?} vs {t:?}");
+        }
+        // Turned by 180°, the labels follow the board, not the image.
+        let turned: Vec<f32> = img.iter().rev().copied().collect();
+        let gray = Gray {
+            width: w,
+            height: h,
+            pixels: &turned,
+        };
+        let got = detect(&gray, &BOARD).unwrap();
+        let (tw, th) = ((w - 1) as f64, (h - 1) as f64);
+        for (g, t) in got.iter().zip(&truth) {
+            assert!((g[0] - (tw - t[0])).hypot(g[1] - (th - t[1])) < 0.08);
+        }
+    }
+
+    #[test]
+    fn images_without_a_board_are_refused_not_panicked_on() {
+        let cases: Vec<(usize, usize, Vec<f32>)> = vec![
+            (64, 48, vec![0.0; 64 * 48]),
+            (64, 48, vec![255.0; 64 * 48]),
+            (
+                200,
+                100,
+                (0..20_000)
+                    .map(|i| ((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 56) as f32)
+                    .collect(),
+            ),
+            (8, 8, vec![0.0; 64]),
+        ];
+        for (w, h, px) in &cases {
+            let g = Gray {
+                width: *w,
+                height: *h,
+                pixels: px,
+            };
+            assert!(detect(&g, &BOARD).is_err(), "{w} × {h}");
+        }
+        // A cut-off board: its corners counted.
+        let (w, h) = (240, 160);
+        let (mut img, _) = ideal(w, h);
+        for y in 0..h {
+            for x in 150..w {
+                img[y * w + x] = 0.0;
+            }
+        }
+        let g = Gray {
+            width: w,
+            height: h,
+            pixels: &img,
+        };
+        match detect(&g, &BOARD) {
+            Err(TargetError::Incomplete {
+                found,
+                expected: 28,
+            }) => assert!(found < 28),
+            other => panic!("{other:?}"),
+        }
+        let bad = Board {
+            cols: 6,
+            rows: 4,
+            pitch_mm: 1.0,
+        };
+        assert!(matches!(detect(&g, &bad), Err(TargetError::Board(_))));
+    }
+}
