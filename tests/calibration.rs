@@ -429,6 +429,45 @@ fn the_projector_is_calibrated_through_the_decoded_phase() {
         );
     }
     assert!(p.views.len() >= 9, "{} projector views", p.views.len());
+    // Written as OpenCV FileStorage YAML and read back by the import path: the same numbers.
+    let rig = rollscan::algo::calibrate::rig_of_fit(
+        &fit,
+        &[
+            ("cam-centre".into(), cam.width, cam.height),
+            ("projector".into(), proj.width, proj.height),
+        ],
+        1,
+    );
+    let yaml = rollscan::import::filestorage::to_yaml(
+        &rollscan::import::calibration::rig_to_filestorage(&rig),
+    );
+    let back = rollscan::import::calibration::rig_from_filestorage(
+        &rollscan::import::filestorage::parse(&yaml).unwrap(),
+        "cam-centre",
+    )
+    .unwrap();
+    for (a, b) in [
+        (&rig.projector.model, &back.projector.model),
+        (&rig.cameras[0].model, &back.cameras[0].model),
+    ] {
+        for (x, y) in [
+            (a.fx, b.fx),
+            (a.fy, b.fy),
+            (a.cx, b.cx),
+            (a.cy, b.cy),
+            (a.distortion.k1, b.distortion.k1),
+            (a.distortion.p2, b.distortion.p2),
+        ] {
+            assert!(
+                (x - y).abs() <= 1e-9 * x.abs().max(1.0),
+                "{x} vs {y}\n{yaml}"
+            );
+        }
+        assert!(
+            (a.rotation - b.rotation).norm() < 1e-9
+                && (a.translation_mm - b.translation_mm).norm() < 1e-9
+        );
+    }
     assert!(
         coord_rms <= 0.1 && p.rms_px <= 0.1,
         "{coord_rms} {}",

@@ -793,3 +793,27 @@ pub fn refine_rig(
         pose_sigma,
     }
 }
+
+/// A refined rig as rollscan's calibration, in device 0's frame (device 0 at the origin looking
+/// along +z): `devices` names each fitted device and gives its image size, `projector` says
+/// which one is the projector.
+pub fn rig_of_fit(
+    fit: &RigFit,
+    devices: &[(String, u32, u32)],
+    projector: usize,
+) -> crate::types::RigCalibration {
+    let device = |d: usize| {
+        let (r, t) = fit.device_poses[d];
+        crate::types::Device {
+            id: devices[d].0.clone(),
+            model: fit.intrinsics[d].pinhole(devices[d].1, devices[d].2, r, t),
+        }
+    };
+    crate::types::RigCalibration {
+        projector: device(projector),
+        cameras: (0..devices.len())
+            .filter(|&d| d != projector)
+            .map(device)
+            .collect(),
+    }
+}
