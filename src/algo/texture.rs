@@ -175,7 +175,8 @@ pub fn texture_map(
 /// How two ridge signals were fused.
 #[derive(Clone, Copy, Debug, Default, serde::Serialize)]
 pub struct Fusion {
-    /// Share of the signal's cells where the texture outweighs the height.
+    /// Share of the cells both signals cover (with a weight above 0) where the texture
+    /// outweighs the height.
     pub texture_share: f64,
     /// Mean quality (share of ridge power) of each over the cells both cover.
     pub height_quality: f64,
