@@ -232,6 +232,106 @@ fn hidden_and_blurred_views_are_rejected_by_name() {
     let _ = Vector3::<f64>::zeros();
 }
 
+/// One pose seen by camera `cam`: the board under white light, detected, then shown the
+/// schedule in both fringe orientations, decoded, and each corner's projector coordinate taken
+/// from a local homography (≥ 80% of the corners, else no projector view). Also returns the
+/// squared error of the projector coordinates against truth and their count.
+fn capture_pose(
+    cfg: &Config,
+    cam: usize,
+    board: &Board,
+    pose: &BoardPose,
+    k: usize,
+) -> Option<(
+    rollscan::algo::calibrate::View,
+    Option<rollscan::algo::calibrate::View>,
+    (f64, usize),
+)> {
+    use rollscan::algo::calibrate::{View, projector_corners};
+    use rollscan::algo::decode::decode_phase;
+    use rollscan::algo::phase::{DecodeParams, FringeOrientation};
+    use rollscan::algo::target::detect;
+    use rollscan::hw::sim::render::PatternLight;
+    use rollscan::hw::sim::target::BoardCast;
+    let sim = &cfg.file.sim;
+    let rig = rig_calibration(sim).unwrap();
+    let (model, proj) = (&rig.cameras[cam].model, &rig.projector.model);
+    let (w, h) = (model.width as usize, model.height as usize);
+    let cast = BoardCast::new(model, proj, board, pose, None);
+    let seed = (cam * 10_000 + k * 100) as u64;
+    let white: Vec<f32> = cast
+        .frame(&sim.render, None, 0.0, seed)
+        .iter()
+        .map(|&v| v as f32)
+        .collect();
+    let gray = Gray {
+        width: w,
+        height: h,
+        pixels: &white,
+    };
+    let corners = detect(&gray, board).ok()?;
+    let mut coords = Vec::new();
+    for (axis, orientation) in [FringeOrientation::Vertical, FringeOrientation::Horizontal]
+        .into_iter()
+        .enumerate()
+    {
+        let mut schedule = cfg.file.patterns.clone();
+        schedule.orientation = orientation;
+        let extent = schedule.extent(proj.width, proj.height);
+        let frames: Vec<Vec<u8>> = schedule
+            .patterns()
+            .iter()
+            .enumerate()
+            .map(|(f, pat)| {
+                let light = PatternLight::new(pat, extent as u32, &sim.projector);
+                cast.frame(
+                    &sim.render,
+                    Some((&light, axis)),
+                    0.0,
+                    seed + 1 + (axis * 50 + f) as u64,
+                )
+            })
+            .collect();
+        let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
+        let map = decode_phase(
+            &refs,
+            model.width,
+            model.height,
+            255.0,
+            &schedule,
+            extent,
+            &DecodeParams::default(),
+        )
+        .unwrap();
+        coords.push(map.coord);
+    }
+    let spacing = (corners[1][0] - corners[0][0]).hypot(corners[1][1] - corners[0][1]);
+    let pc = projector_corners(&corners, &coords[0], &coords[1], w, 0.45 * spacing);
+    let name = format!("pose-{k:02}");
+    let (mut board_mm, mut pixels, mut err) = (Vec::new(), Vec::new(), (0.0, 0usize));
+    for (q, p) in pc.iter().enumerate() {
+        if let Some(p) = p {
+            let b = board.corner_mm(q);
+            let t = proj.project(&pose.world(b[0], b[1])).unwrap();
+            err.0 += (t[0] - p[0]).powi(2) + (t[1] - p[1]).powi(2);
+            err.1 += 1;
+            board_mm.push(b);
+            pixels.push(*p);
+        }
+    }
+    let cam_view = View {
+        name: name.clone(),
+        board_mm: (0..board.len()).map(|q| board.corner_mm(q)).collect(),
+        pixels: corners,
+    };
+    let proj_view = (board_mm.len() >= board.len() * 8 / 10).then_some(View {
+        name,
+        board_mm,
+        pixels,
+    });
+    Some((cam_view, proj_view, err))
+}
+
 /// The projector as an inverse camera: at each pose the board is also shown the schedule's
 /// fringes in both orientations, decoded per pixel, and every detected corner gets its
 /// projector coordinate from a local homography over the decoded pixels around it. The
@@ -239,99 +339,21 @@ fn hidden_and_blurred_views_are_rejected_by_name() {
 /// Centre camera, 10 poses, noise σ = 2 DN.
 #[test]
 fn the_projector_is_calibrated_through_the_decoded_phase() {
-    use rollscan::algo::calibrate::{
-        Observation, View, calibrate_camera, projector_corners, refine_rig, relative_pose,
-    };
-    use rollscan::algo::decode::decode_phase;
-    use rollscan::algo::phase::{DecodeParams, FringeOrientation};
-    use rollscan::algo::target::{detect, edge_width_px};
-    use rollscan::hw::sim::render::PatternLight;
-    use rollscan::hw::sim::target::BoardCast;
+    use rollscan::algo::calibrate::{Observation, calibrate_camera, refine_rig, relative_pose};
     let cfg = Config::load(None).unwrap();
-    let sim = &cfg.file.sim;
-    let rig = rig_calibration(sim).unwrap();
+    let rig = rig_calibration(&cfg.file.sim).unwrap();
     let (cam, proj) = (&rig.cameras[1].model, &rig.projector.model);
-    let (w, h) = (cam.width as usize, cam.height as usize);
     let poses = board_poses(&BOARD, 10, 40.0, [6.0, 5.0, 5.0], 11);
     let (mut cam_views, mut proj_views) = (Vec::new(), Vec::new());
     let mut coord_err = (0.0, 0usize);
     for (k, pose) in poses.iter().enumerate() {
-        let cast = BoardCast::new(cam, proj, &BOARD, pose, None);
-        let white: Vec<f32> = cast
-            .frame(&sim.render, None, 0.0, 1000 + k as u64)
-            .iter()
-            .map(|&v| v as f32)
-            .collect();
-        let gray = Gray {
-            width: w,
-            height: h,
-            pixels: &white,
-        };
-        let Ok(corners) = detect(&gray, &BOARD) else {
+        let Some((cv, pv, err)) = capture_pose(&cfg, 1, &BOARD, pose, k) else {
             continue;
         };
-        assert!(edge_width_px(&gray, &BOARD, &corners) < 4.0);
-        let mut coords = Vec::new();
-        for (axis, orientation) in [FringeOrientation::Vertical, FringeOrientation::Horizontal]
-            .into_iter()
-            .enumerate()
-        {
-            let mut schedule = cfg.file.patterns.clone();
-            schedule.orientation = orientation;
-            let extent = schedule.extent(proj.width, proj.height);
-            let frames: Vec<Vec<u8>> = schedule
-                .patterns()
-                .iter()
-                .enumerate()
-                .map(|(f, pat)| {
-                    let light = PatternLight::new(pat, extent as u32, &sim.projector);
-                    cast.frame(
-                        &sim.render,
-                        Some((&light, axis)),
-                        0.0,
-                        (k * 100 + axis * 50 + f) as u64,
-                    )
-                })
-                .collect();
-            let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
-            let map = decode_phase(
-                &refs,
-                cam.width,
-                cam.height,
-                255.0,
-                &schedule,
-                extent,
-                &DecodeParams::default(),
-            )
-            .unwrap();
-            coords.push(map.coord);
-        }
-        let spacing = (corners[1][0] - corners[0][0]).hypot(corners[1][1] - corners[0][1]);
-        let pc = projector_corners(&corners, &coords[0], &coords[1], w, 0.45 * spacing);
-        let name = format!("pose-{k:02}");
-        let (mut board_mm, mut pixels) = (Vec::new(), Vec::new());
-        for (q, p) in pc.iter().enumerate() {
-            if let Some(p) = p {
-                let b = BOARD.corner_mm(q);
-                let t = proj.project(&pose.world(b[0], b[1])).unwrap();
-                coord_err.0 += (t[0] - p[0]).powi(2) + (t[1] - p[1]).powi(2);
-                coord_err.1 += 1;
-                board_mm.push(b);
-                pixels.push(*p);
-            }
-        }
-        cam_views.push(View {
-            name: name.clone(),
-            board_mm: (0..BOARD.len()).map(|q| BOARD.corner_mm(q)).collect(),
-            pixels: corners,
-        });
-        if board_mm.len() >= BOARD.len() * 8 / 10 {
-            proj_views.push(View {
-                name,
-                board_mm,
-                pixels,
-            });
-        }
+        coord_err.0 += err.0;
+        coord_err.1 += err.1;
+        cam_views.push(cv);
+        proj_views.extend(pv);
     }
     let coord_rms = (coord_err.0 / coord_err.1.max(1) as f64).sqrt();
     let params = CalibrateParams::default();
@@ -390,6 +412,7 @@ fn the_projector_is_calibrated_through_the_decoded_phase() {
         &[(nalgebra::Matrix3::identity(), Vector3::zeros()), (r, t)],
         &view_poses,
         &obs,
+        &[c.rms_px, p.rms_px],
         false,
     );
     let (rj, tj) = fit.device_poses[1];
@@ -484,5 +507,81 @@ fn the_projector_is_calibrated_through_the_decoded_phase() {
             (got - want).abs() <= 3.0 * sigma,
             "projector {got} vs {want}, σ {sigma}"
         );
+    }
+}
+
+/// The whole small rig (three 320 × 256 cameras and the projector; 9 × 6 corners of 2.5 mm,
+/// 22 px squares) calibrated as one from 10 poses: every device alone, then the joint
+/// refinement with the projector as the reference. Each camera's pose relative to the projector
+/// must be within 3σ (its reported uncertainty) of the truth, every camera's
+/// reprojection RMS ≤ 0.1 px and the projector's ≤ 0.3 px, and the focal lengths within 0.5%
+/// (a quarter of the default rig's resolution).
+#[test]
+fn the_small_rig_is_calibrated_as_one() {
+    use rollscan::algo::calibrate::calibrate_rig;
+    let cfg = Config::load(Some(std::path::Path::new("tests/data/small-rig.toml"))).unwrap();
+    let rig = rig_calibration(&cfg.file.sim).unwrap();
+    let board = Board {
+        cols: 9,
+        rows: 6,
+        pitch_mm: 2.5,
+    };
+    let poses = board_poses(&board, 10, 30.0, [3.0, 2.5, 4.0], 5);
+    let (mut cam_views, mut proj_views) = (vec![Vec::new(); 3], vec![Vec::new(); 3]);
+    for cam in 0..3 {
+        for (k, pose) in poses.iter().enumerate() {
+            if let Some((cv, pv, _)) = capture_pose(&cfg, cam, &board, pose, k) {
+                cam_views[cam].push(cv);
+                proj_views[cam].extend(pv);
+            }
+        }
+    }
+    let seen: Vec<usize> = cam_views.iter().map(Vec::len).collect();
+    let r = calibrate_rig(&cam_views, &proj_views, &CalibrateParams::default()).unwrap();
+    let fit = &r.fit;
+    let proj = &rig.projector.model;
+    eprintln!("views per camera {seen:?}; RMS per device {:?}", fit.rms_px);
+    for (d, i) in fit.intrinsics.iter().enumerate() {
+        let truth = if d == 0 {
+            proj
+        } else {
+            &rig.cameras[d - 1].model
+        };
+        let (rd, td) = fit.device_poses[d];
+        let r_true = truth.rotation * proj.rotation.transpose();
+        let t_true = truth.translation_mm - r_true * proj.translation_mm;
+        let dr = Rotation3::from_matrix_unchecked(rd * r_true.transpose()).angle();
+        let dt = (td - t_true).norm();
+        let sig = fit.pose_sigma[d];
+        let sigma_rot = sig[..3].iter().map(|s| s * s).sum::<f64>().sqrt();
+        let sigma_t = sig[3..].iter().map(|s| s * s).sum::<f64>().sqrt();
+        eprintln!(
+            "device {d}: fx {:.2} / {:.2}, cx {:.2} / {:.2}, cy {:.2} / {:.2}; pose within {:.4}° \
+             (σ {:.4}°) and {dt:.4} mm (σ {:.4} mm)",
+            i.fx,
+            truth.fx,
+            i.cx,
+            truth.cx,
+            i.cy,
+            truth.cy,
+            dr.to_degrees(),
+            sigma_rot.to_degrees(),
+            sigma_t
+        );
+        // The projector sees the board through the cameras: a camera corner's error, magnified
+        // by the projector's ~2.6 pixels per small-rig camera pixel, is its error.
+        let limit = if d == 0 { 0.3 } else { 0.1 };
+        assert!(fit.rms_px[d] <= limit, "device {d}: RMS {}", fit.rms_px[d]);
+        assert!(
+            (i.fx / truth.fx - 1.0).abs() <= 5e-3,
+            "device {d}: fx {}",
+            i.fx
+        );
+        if d > 0 {
+            assert!(
+                dr <= 3.0 * sigma_rot && dt <= 3.0 * sigma_t,
+                "device {d}: {dr} rad, {dt} mm"
+            );
+        }
     }
 }

@@ -673,12 +673,15 @@ fn rvec(r: &Matrix3<f64>) -> Vector3<f64> {
 
 /// Bundle adjustment of a rig (Levenberg–Marquardt over all parameters at once, k3 held at its
 /// start unless `estimate_k3`), from starting values such as per-device [`calibrate_camera`]
-/// results and [`relative_pose`].
+/// results and [`relative_pose`]. Each device's residuals are weighted by 1/`sigma_px[d]`, its
+/// expected reprojection noise (a projector measured through cameras is noisier than they are),
+/// so the fit is the maximum-likelihood one and the reported σ are in those units.
 pub fn refine_rig(
     intrinsics: &[Intrinsics],
     device_poses: &[(Matrix3<f64>, Vector3<f64>)],
     view_poses: &[(Matrix3<f64>, Vector3<f64>)],
     obs: &[Observation],
+    sigma_px: &[f64],
     estimate_k3: bool,
 ) -> RigFit {
     let nd = intrinsics.len();
@@ -725,13 +728,16 @@ pub fn refine_rig(
                 vec![rr.x, rr.y, rr.z, tt.x, tt.y, tt.z]
             };
             let q = project(&s[9 * o.device..9 * o.device + 9], &pose, o.board_mm);
-            r[2 * k] = q[0] - o.pixel[0];
-            r[2 * k + 1] = q[1] - o.pixel[1];
+            let wgt = 1.0 / sigma_px.get(o.device).copied().unwrap_or(1.0).max(1e-6);
+            r[2 * k] = (q[0] - o.pixel[0]) * wgt;
+            r[2 * k + 1] = (q[1] - o.pixel[1]) * wgt;
         }
         r
     };
     let (q, j) = levenberg_marquardt(p0, &free, residuals);
     let r = residuals(&q);
+    let unweight =
+        |k: usize, o: &Observation| r[k] * sigma_px.get(o.device).copied().unwrap_or(1.0).max(1e-6);
     let s = q.as_slice();
     let intrinsics = (0..nd)
         .map(|d| {
@@ -766,7 +772,7 @@ pub fn refine_rig(
     let mut rms_px = vec![0.0; nd];
     let mut count = vec![0usize; nd];
     for (k, o) in obs.iter().enumerate() {
-        rms_px[o.device] += r[2 * k].powi(2) + r[2 * k + 1].powi(2);
+        rms_px[o.device] += unweight(2 * k, o).powi(2) + unweight(2 * k + 1, o).powi(2);
         count[o.device] += 1;
     }
     for d in 0..nd {
@@ -816,4 +822,114 @@ pub fn rig_of_fit(
             .map(device)
             .collect(),
     }
+}
+
+/// A whole rig calibrated: each device alone, then all together with the projector as the
+/// reference (device 0 of the fit; cameras 1…n in their order).
+#[derive(Clone, Debug)]
+pub struct RigCalibrationResult {
+    pub projector: CameraCalibration,
+    pub cameras: Vec<CameraCalibration>,
+    pub fit: RigFit,
+}
+
+/// Calibrates a projector and its cameras from views of the target: `camera_views[c]` are
+/// camera c's corner views, `projector_views[c]` the projector coordinates of the corners that
+/// camera c decoded (both named by pose). Each device is calibrated alone; the projector from,
+/// per pose, the camera view that decoded the most corners; the cameras placed relative to the
+/// projector by [`relative_pose`]; then everything refined together by [`refine_rig`] over every
+/// observation (a pose's projector corners from each camera that decoded them count once per
+/// camera).
+pub fn calibrate_rig(
+    camera_views: &[Vec<View>],
+    projector_views: &[Vec<View>],
+    params: &CalibrateParams,
+) -> Result<RigCalibrationResult, CalibrateError> {
+    let cameras: Vec<CameraCalibration> = camera_views
+        .iter()
+        .map(|v| calibrate_camera(v, params))
+        .collect::<Result<_, _>>()?;
+    let mut best: Vec<&View> = Vec::new();
+    for views in projector_views {
+        for v in views {
+            match best.iter_mut().find(|b| b.name == v.name) {
+                Some(b) if b.pixels.len() < v.pixels.len() => *b = v,
+                Some(_) => {}
+                None => best.push(v),
+            }
+        }
+    }
+    let best: Vec<View> = best.into_iter().cloned().collect();
+    let projector = calibrate_camera(&best, params)?;
+    let mut intrinsics = vec![projector.intrinsics];
+    let mut device_poses = vec![(Matrix3::identity(), Vector3::zeros())];
+    for c in &cameras {
+        intrinsics.push(c.intrinsics);
+        device_poses.push(relative_pose(&projector.views, &c.views).ok_or_else(|| {
+            CalibrateError::Degenerate("a camera shares no pose with the projector".into())
+        })?);
+    }
+    // Views: the projector's, then any pose only cameras saw (placed through that camera).
+    let mut names: Vec<String> = projector.views.iter().map(|v| v.name.clone()).collect();
+    let mut view_poses: Vec<(Matrix3<f64>, Vector3<f64>)> = projector
+        .views
+        .iter()
+        .map(|v| (v.rotation, v.translation_mm))
+        .collect();
+    for (ci, c) in cameras.iter().enumerate() {
+        let (r, t) = device_poses[ci + 1];
+        for v in &c.views {
+            if !names.contains(&v.name) {
+                names.push(v.name.clone());
+                // board → camera → projector: x_p = Rᵀ(x_c − t).
+                view_poses.push((
+                    r.transpose() * v.rotation,
+                    r.transpose() * (v.translation_mm - t),
+                ));
+            }
+        }
+    }
+    let mut obs = Vec::new();
+    let mut add = |device: usize, v: &View, used: &[ViewFit]| {
+        if !used.iter().any(|f| f.name == v.name) {
+            return;
+        }
+        if let Some(view) = names.iter().position(|n| *n == v.name) {
+            for (b, px) in v.board_mm.iter().zip(&v.pixels) {
+                obs.push(Observation {
+                    device,
+                    view,
+                    board_mm: *b,
+                    pixel: *px,
+                });
+            }
+        }
+    };
+    for (ci, views) in camera_views.iter().enumerate() {
+        for v in views {
+            add(ci + 1, v, &cameras[ci].views);
+        }
+    }
+    for views in projector_views {
+        for v in views {
+            add(0, v, &projector.views);
+        }
+    }
+    // Each device weighted by its own fit's reprojection RMS.
+    let sigma: Vec<f64> = std::iter::once(projector.rms_px)
+        .chain(cameras.iter().map(|c| c.rms_px))
+        .collect();
+    let fit = refine_rig(
+        &intrinsics,
+        &device_poses,
+        &view_poses,
+        &obs,
+        &sigma,
+        params.estimate_k3,
+    );
+    Ok(RigCalibrationResult {
+        projector,
+        cameras,
+        fit,
+    })
 }
