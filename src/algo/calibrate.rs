@@ -1,6 +1,8 @@
-//! Camera calibration from views of a planar target: Zhang's method (2000) for a first guess,
-//! then every parameter refined together by Levenberg–Marquardt on the reprojection error, with
-//! robust rejection of bad views.
+//! Camera and projector calibration from views of a planar target (docs/calibration.md):
+//! Zhang's method (2000) for a first guess, then every parameter refined together by
+//! Levenberg–Marquardt on the reprojection error, with robust rejection of bad views; the
+//! projector as an inverse camera through the decoded phase ([`projector_corners`]); a whole
+//! rig refined as one ([`refine_rig`], [`calibrate_rig`]).
 //!
 //! Per view, the homography from the board plane to the image (normalised DLT); from three or
 //! more, the intrinsics in closed form (the image of the absolute conic, B = K⁻ᵀK⁻¹, from
@@ -11,6 +13,7 @@
 //! and a few thousand residuals: a dense normal matrix is small). A view whose RMS exceeds
 //! `max(3 × the median view's, 0.3 px)` is dropped and the rest refined again, at most until
 //! `min_views` remain. Parameter uncertainties are σ·√diag((JᵀJ)⁻¹), σ² the residual variance.
+//! k3 is held at 0 unless asked for ([`CalibrateParams::estimate_k3`]).
 //!
 //! Written here rather than taken from the `levenberg-marquardt` crate: its 0.15 is built on
 //! nalgebra 0.34, this crate on 0.35, and the dense problem needs ~80 lines.
