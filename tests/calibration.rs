@@ -229,7 +229,19 @@ fn hidden_and_blurred_views_are_rejected_by_name() {
         text.contains("pose-02") && text.contains("pose-05"),
         "{text}"
     );
-    let _ = Vector3::<f64>::zeros();
+    // Bounds are checked before anything is used, naming the key.
+    let e = calibrate_images(
+        &imgs,
+        &board,
+        &CalibrateParams {
+            min_views: 2,
+            ..params
+        },
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("calibrate.min_views"), "{e}");
 }
 
 /// One pose seen by camera `cam`: the board under white light, detected, then shown the

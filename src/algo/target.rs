@@ -20,6 +20,9 @@
 use nalgebra::{Matrix2, Vector2};
 use std::collections::HashMap;
 
+/// Most corner candidates a view may have: the board's own at most 64 × 64, and clutter.
+pub const MAX_CANDIDATES: usize = 10_000;
+
 /// A checkerboard's inner-corner grid and its pitch.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -284,6 +287,18 @@ pub fn detect(img: &Gray, board: &Board) -> Result<Vec<[f64; 2]>, TargetError> {
         return Err(TargetError::NoCorners);
     }
     let expected = board.len();
+    // The lattice search is quadratic in the candidates: an image of X-like clutter (a
+    // textured background, noise) is refused before it, not searched for seconds.
+    if cands.len() > MAX_CANDIDATES {
+        return Err(TargetError::NotAGrid {
+            cols: board.cols,
+            rows: board.rows,
+            why: format!(
+                "{} corner-like points, more than {MAX_CANDIDATES} (a cluttered or noisy image)",
+                cands.len()
+            ),
+        });
+    }
     // Grow the lattice from the candidate nearest the candidates' centroid.
     let n = cands.len();
     let (mx, my) = cands.iter().fold((0.0, 0.0), |(a, b), c| {
@@ -442,9 +457,7 @@ pub fn detect(img: &Gray, board: &Board) -> Result<Vec<[f64; 2]>, TargetError> {
     pts.iter()
         .enumerate()
         .map(|(k, p)| {
-            let (i, j) = (k % c, k / c);
-            let nb = if i + 1 < c { k + 1 } else { k - 1 };
-            let _ = j;
+            let nb = if k % c + 1 < c { k + 1 } else { k - 1 };
             let spacing = dist(pts[nb], *p);
             let r = (0.25 * spacing).clamp(3.0, 12.0) as usize;
             refine(&sub, img.width, img.height, *p, r).ok_or(TargetError::NotAGrid {
@@ -627,6 +640,20 @@ mod tests {
                 found,
                 expected: 28,
             }) => assert!(found < 28),
+            other => panic!("{other:?}"),
+        }
+        // Clutter: a fine checker of 6 px squares, far more X-junctions than any board has.
+        let (cw, ch) = (720, 720);
+        let clutter: Vec<f32> = (0..cw * ch)
+            .map(|i| (((i % cw) / 6 + (i / cw) / 6) % 2) as f32 * 200.0)
+            .collect();
+        let g2 = Gray {
+            width: cw,
+            height: ch,
+            pixels: &clutter,
+        };
+        match detect(&g2, &BOARD) {
+            Err(TargetError::NotAGrid { why, .. }) => assert!(why.contains("corner-like"), "{why}"),
             other => panic!("{other:?}"),
         }
         let bad = Board {
