@@ -348,7 +348,9 @@ fn capture_pose(
 /// fringes in both orientations, decoded per pixel, and every detected corner gets its
 /// projector coordinate from a local homography over the decoded pixels around it. The
 /// projector is then calibrated like a camera, and its pose relative to the camera recovered.
-/// Centre camera, 10 poses, noise σ = 2 DN.
+/// Centre camera, 10 poses, noise σ = 2 DN. The recovered pair then scans the VDI/VDE 2634-2
+/// artefacts (sphere, ball bar, plate) as a one-camera scanner, against the same scans decoded
+/// with the true calibration.
 #[test]
 fn the_projector_is_calibrated_through_the_decoded_phase() {
     use rollscan::algo::calibrate::{Observation, calibrate_camera, refine_rig, relative_pose};
@@ -464,6 +466,44 @@ fn the_projector_is_calibrated_through_the_decoded_phase() {
         );
     }
     assert!(p.views.len() >= 9, "{} projector views", p.views.len());
+    {
+        let mut one = cfg.clone();
+        one.file.sim.cameras = vec![cfg.file.sim.cameras[1].clone()];
+        let truth = rig_calibration(&one.file.sim).unwrap();
+        let recovered = rollscan::algo::calibrate::rig_of_fit(
+            &fit,
+            &[
+                ("cam-centre".into(), cam.width, cam.height),
+                ("sim-projector".into(), proj.width, proj.height),
+            ],
+            1,
+        );
+        let t = scan_artefacts(&one, &truth, 1);
+        let g = scan_artefacts(&one, &recovered, 1);
+        eprintln!("artefacts, true calibration: {t:?}\nartefacts, recovered: {g:?}");
+        // Form and flatness are ranges of noisy deviations: within 1.5× of the true
+        // calibration's. Size and spacing errors with the true calibration sit at the noise floor
+        // (≲ 0.3 µm, far below what any target or ball bar is certified to), so "1.5× of it"
+        // would ask for a perfect calibration: they must be within 1.5× of it or within 0.01% of
+        // the artefact's size (1 µm on the sphere, 2.5 µm on the bar), whichever is larger.
+        assert!(g.form_mm <= 1.5 * t.form_mm, "PF {g:?} vs {t:?}");
+        assert!(g.flatness_mm <= 1.5 * t.flatness_mm, "F {g:?} vs {t:?}");
+        assert!(
+            g.size_mm.abs() <= (1.5 * t.size_mm.abs()).max(1e-4 * 10.0),
+            "PS {g:?} vs {t:?}"
+        );
+        assert!(
+            g.spacing_mm.abs() <= (1.5 * t.spacing_mm.abs()).max(1e-4 * 25.0),
+            "SD {g:?} vs {t:?}"
+        );
+        // And the true calibration's own figures against the geometry (the pipeline, not the
+        // calibration, under test): 2 µm on size and spacing, 60 / 40 µm form / flatness.
+        assert!(
+            t.size_mm.abs() <= 2e-3 && t.spacing_mm.abs() <= 2e-3,
+            "{t:?}"
+        );
+        assert!(t.form_mm <= 0.06 && t.flatness_mm <= 0.04, "{t:?}");
+    }
     // Written as OpenCV FileStorage YAML and read back by the import path: the same numbers.
     let rig = rollscan::algo::calibrate::rig_of_fit(
         &fit,
@@ -595,5 +635,68 @@ fn the_small_rig_is_calibrated_as_one() {
                 "device {d}: {dr} rad, {dt} mm"
             );
         }
+    }
+}
+
+/// The VDI/VDE 2634-2 artefacts scanned through the whole decode pipeline (decode, triangulate,
+/// merge) by the rig of `cfg`, decoded with `calibration`: sphere Ø 10 mm, ball bar 25 mm
+/// (Ø 8 mm spheres), plate 30 × 30 mm tilted 15°.
+fn scan_artefacts(
+    cfg: &Config,
+    calibration: &rollscan::types::RigCalibration,
+    seed: u64,
+) -> rollscan::algo::vdi::Acceptance {
+    use rollscan::algo::vdi::{Acceptance, fit_plane, fit_sphere, split_ball_bar};
+    use rollscan::hw::sim::artefact::{Artefact, capture};
+    use rollscan::pipeline::{Prepared, process};
+    let prepared = Prepared::new(calibration, cfg.file.patterns.orientation);
+    let scan = |a: &Artefact, k: u64| -> Vec<Vector3<f64>> {
+        let fs = capture(
+            &cfg.file.sim,
+            &cfg.file.patterns,
+            a,
+            calibration,
+            seed * 10 + k,
+        )
+        .unwrap();
+        let r = process(&fs, &prepared, &cfg.process_params()).unwrap();
+        r.cloud
+            .points
+            .iter()
+            .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+            .collect()
+    };
+    let sphere = fit_sphere(&scan(&Artefact::sphere([0.0, 0.0, 0.0], 10.0), 0)).unwrap();
+    let bar = scan(
+        &Artefact::ball_bar([0.0, 0.0, 0.0], [0.0, 1.0, 0.0], 25.0, 8.0),
+        1,
+    );
+    let (a, b) = split_ball_bar(&bar);
+    let (a, b) = (fit_sphere(&a).unwrap(), fit_sphere(&b).unwrap());
+    let plate = fit_plane(&scan(
+        &Artefact::plate([0.0, 0.0, 0.0], [30.0, 30.0], 15.0),
+        2,
+    ))
+    .unwrap();
+    eprintln!(
+        "sphere: {} points, r {:.4}, rms {:.4}, form {:.4}; bar: {} + {} points, d {:.4}, r {:.4} {:.4}; plate: {} points, rms {:.4}, flatness {:.4}",
+        sphere.points,
+        sphere.radius,
+        sphere.rms_mm,
+        sphere.form_mm,
+        a.points,
+        b.points,
+        (a.centre - b.centre).norm(),
+        a.radius,
+        b.radius,
+        plate.points,
+        plate.rms_mm,
+        plate.flatness_mm
+    );
+    Acceptance {
+        form_mm: sphere.form_mm,
+        size_mm: 2.0 * sphere.radius - 10.0,
+        spacing_mm: (a.centre - b.centre).norm() - 25.0,
+        flatness_mm: plate.flatness_mm,
     }
 }

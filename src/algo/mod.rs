@@ -27,6 +27,7 @@ pub mod target;
 pub mod texture;
 pub mod triangulate;
 pub mod unwrap;
+pub mod vdi;
 
 /// Analytic test shapes shared by the algorithms' unit tests.
 #[cfg(test)]

@@ -4,6 +4,7 @@
 //! [`SimParams`], casts every camera's rays once, and then renders any number of captures of the
 //! configured pattern schedule with exact per-pixel ground truth ([`truth`]).
 
+pub mod artefact;
 pub mod camera;
 pub mod finger;
 pub mod params;
