@@ -481,8 +481,15 @@ pub fn build_sim(cfg: &Config, seed: Option<u64>) -> Result<SimRig> {
     if let Some(s) = seed {
         params.seed = s;
     }
-    SimRig::new(&params, &cfg.file.patterns)
-        .with_context(|| format!("{}: cannot build the simulated rig", cfg.source))
+    let mut rig = SimRig::new(&params, &cfg.file.patterns)
+        .with_context(|| format!("{}: cannot build the simulated rig", cfg.source))?;
+    let file = &cfg.file.calibration;
+    if !file.as_os_str().is_empty() {
+        let cal = crate::hw::rig::read_calibration(file)?;
+        rig.set_decode_calibration(cal)
+            .map_err(|e| anyhow::anyhow!("calibration {}: {e}", file.display()))?;
+    }
+    Ok(rig)
 }
 
 /// The truth of a simulated rig's cameras, borrowed.
@@ -721,7 +728,7 @@ impl SimScanner {
     pub fn new(cfg: &Config, seed: Option<u64>) -> Result<SimScanner> {
         let t0 = Instant::now();
         let rig = build_sim(cfg, seed)?;
-        let prepared = Prepared::new(&rig.calibration, rig.schedule.orientation);
+        let prepared = Prepared::new(&rig.decode_calibration, rig.schedule.orientation);
         let truth = rig.unwrap_truth();
         let ridges = &rig.finger.ridges;
         let truth_signal = rig

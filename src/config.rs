@@ -158,6 +158,7 @@ pub struct FileConfig {
     pub unwrap: UnwrapParams,
     pub finger: crate::algo::finger_check::FingerParams,
     pub checks: crate::algo::plausibility::CheckParams,
+    pub calibrate: crate::algo::calibrate::CalibrateParams,
     pub sim: SimParams,
 }
 
@@ -287,6 +288,13 @@ impl Config {
         f.checks.validate().map_err(|e| {
             let (key, why) = e.split_once(": ").unwrap_or(("", &e));
             self.invalid(&format!("checks.{key}"), why)
+        })?;
+        f.calibrate.validate().map_err(|e| {
+            let key = e.split([' ', ':']).next().unwrap_or("");
+            self.invalid(
+                &format!("calibrate.{key}"),
+                e.trim_start_matches(key).trim_start_matches([':', ' ']),
+            )
         })?;
         let m = &f.merge;
         if !(m.overlap_tolerance_mm > 0.0 && m.overlap_tolerance_mm.is_finite()) {
@@ -481,6 +489,11 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("merge.overlap_tolerance_mm", 1e-3, 10.0),
     ("merge.normal_span_px", 1.0, 100.0),
     ("merge.stride", 1.0, 64.0),
+    ("calibrate.min_views", 3.0, 1000.0),
+    ("calibrate.max_edge_width_px", 0.0, 50.0),
+    ("calibrate.target.cols", 3.0, 64.0),
+    ("calibrate.target.rows", 3.0, 64.0),
+    ("calibrate.target.pitch_mm", 0.0, 100.0),
     ("checks.volume_radius_mm", 0.0, 10_000.0),
     ("checks.volume_centre_mm[]", -10_000.0, 10_000.0),
     ("checks.min_inside_fraction", 0.0, 1.0),

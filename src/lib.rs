@@ -11,6 +11,7 @@ pub mod acquire;
 pub mod algo;
 pub mod app;
 pub mod bench;
+pub mod calibration;
 pub mod config;
 pub mod ctl;
 pub mod daemon;

@@ -43,13 +43,34 @@ enum Mode {
         #[arg(long, default_value_t = 1)]
         count: u64,
     },
-    /// Record one capture of the simulated rig, with ground truth, as a frame set folder.
+    /// Record one capture of the simulated rig, with ground truth, as a frame set folder; with
+    /// --target, captures of the printed target for `calibrate` instead.
     Simulate {
-        /// The frame set folder to create (must not exist).
+        /// The folder to create (must not exist).
         #[arg(long)]
         out: PathBuf,
         #[arg(long)]
         seed: Option<u64>,
+        /// Render the `[calibrate] target` checkerboard at seeded poses (white light and the
+        /// schedule along u and v at each) instead of the finger.
+        #[arg(long)]
+        target: bool,
+        /// Number of target poses (with --target).
+        #[arg(long, default_value_t = 12, requires = "target")]
+        poses: usize,
+    },
+    /// Calibrate the projector and cameras from target captures (docs/calibration.md): writes
+    /// calibration.toml, calibration.yml (OpenCV) and report.json into a new folder.
+    Calibrate {
+        /// The capture folder (captures.toml; `simulate --target` or `ctl calibrate-capture`).
+        captures: PathBuf,
+        /// The folder to create (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+        /// Put the world frame where the projector has the pose it has in this calibration file
+        /// (a previous calibration of the scanner); default: the projector's own frame.
+        #[arg(long)]
+        align: Option<PathBuf>,
     },
     /// Decode recorded frame sets into scan folders.
     Replay {
@@ -191,8 +212,50 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 }
             }
         }
-        Mode::Simulate { out, seed } => {
-            let dir = rollscan::app::simulate(&cfg, seed, &out)?;
+        Mode::Simulate {
+            out,
+            seed,
+            target,
+            poses,
+        } => {
+            let dir = if target {
+                let seed = seed.unwrap_or(cfg.file.sim.seed);
+                rollscan::calibration::simulate_captures(&cfg, poses, seed, &out)?
+            } else {
+                rollscan::app::simulate(&cfg, seed, &out)?
+            };
+            println!("{}", dir.display());
+        }
+        Mode::Calibrate {
+            captures,
+            out,
+            align,
+        } => {
+            use rollscan::calibration::{WorldFrame, calibrate, write_outcome};
+            let frame = match align {
+                Some(p) => WorldFrame::AlignedTo(Box::new(rollscan::hw::rig::read_calibration(&p)?)),
+                None => WorldFrame::Projector,
+            };
+            let o = calibrate(&captures, &cfg.file.calibrate, &cfg.file.decode, &frame)?;
+            let r = &o.report;
+            tracing::info!(
+                "projector {}: RMS {:.3} px; cameras: {}",
+                r["projector"]["id"],
+                r["projector"]["rms_px"].as_f64().unwrap_or(f64::NAN),
+                r["cameras"]
+                    .as_array()
+                    .map(|c| c
+                        .iter()
+                        .map(|c| format!(
+                            "{} {:.3} px",
+                            c["id"].as_str().unwrap_or("?"),
+                            c["rms_px"].as_f64().unwrap_or(f64::NAN)
+                        ))
+                        .collect::<Vec<_>>()
+                        .join(", "))
+                    .unwrap_or_default()
+            );
+            let dir = write_outcome(&out, &o)?;
             println!("{}", dir.display());
         }
         Mode::Replay {

@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{TempDir, entries, small_rig};
+use common::{TempDir, entries, rollscan, small, small_rig, stderr};
 use serde_json::Value;
 use std::io::Read;
 use std::os::unix::fs::PermissionsExt;
@@ -26,11 +26,21 @@ struct Daemon {
 /// The small rig with the test's own socket and spool; `daemon` and `extra` are more TOML
 /// (`daemon` goes into the `[daemon]` table).
 fn write_config(dir: &Path, daemon: &str, extra: &str) -> (PathBuf, PathBuf, PathBuf) {
+    write_config_top(dir, "", daemon, extra)
+}
+
+/// [`write_config`] with top-level keys `top` first.
+fn write_config_top(
+    dir: &Path,
+    top: &str,
+    daemon: &str,
+    extra: &str,
+) -> (PathBuf, PathBuf, PathBuf) {
     let socket = dir.join("control.sock");
     let spool = dir.join("spool");
     let cfg = dir.join("scanner.toml");
     let text = format!(
-        "[daemon]\nsocket = {:?}\n{daemon}\n[output]\nspool_dir = {:?}\n[projector]\nreply_timeout_ms = 150\n{extra}\n{}",
+        "{top}\n[daemon]\nsocket = {:?}\n{daemon}\n[output]\nspool_dir = {:?}\n[projector]\nreply_timeout_ms = 150\n{extra}\n{}",
         socket.to_str().unwrap(),
         spool.to_str().unwrap(),
         std::fs::read_to_string(small_rig()).unwrap()
@@ -45,8 +55,18 @@ impl Daemon {
     }
 
     fn start_env(tag: &str, daemon: &str, extra: &str, env: &[(&str, &str)]) -> Daemon {
-        let dir = TempDir::new(tag);
-        let (cfg, socket, spool) = write_config(dir.path(), daemon, extra);
+        Daemon::start_in(TempDir::new(tag), "", daemon, extra, env)
+    }
+
+    /// Starts in `dir` with top-level config keys `top`.
+    fn start_in(
+        dir: TempDir,
+        top: &str,
+        daemon: &str,
+        extra: &str,
+        env: &[(&str, &str)],
+    ) -> Daemon {
+        let (cfg, socket, spool) = write_config_top(dir.path(), top, daemon, extra);
         let log = dir.path().join("daemon.log");
         let child = Command::new(env!("CARGO_BIN_EXE_rollscan"))
             .args(["--config", cfg.to_str().unwrap(), "daemon"])
@@ -962,4 +982,112 @@ fn an_idle_projector_that_falls_silent_shows_in_status() {
         s["projector_ok"] == true
     });
     d.scan_ok();
+}
+
+/// Calibration end to end: `rollscan simulate --target` renders the printed target at 10
+/// poses, `rollscan calibrate` recovers the rig (its world frame aligned to the projector of the
+/// capture's truth), and the daemon runs on the simulated rig decoding with that calibration: the
+/// scan's recorded frame set carries it, and its print is as faithful as the same capture's
+/// decoded with the true calibration (`rollscan scan`: capture 0, the same noise). A calibration
+/// naming other devices keeps the daemon from starting, naming the file.
+#[test]
+fn a_calibration_from_calibrate_runs_the_daemon_end_to_end() {
+    let dir = TempDir::new("calibrated");
+    let (caps, cal) = (dir.path().join("captures"), dir.path().join("cal"));
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "simulate",
+        "--target",
+        "--poses",
+        "10",
+        "--out",
+        caps.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let truth = caps.join("truth/calibration.toml");
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "calibrate",
+        caps.to_str().unwrap(),
+        "--out",
+        cal.to_str().unwrap(),
+        "--align",
+        truth.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: Value =
+        serde_json::from_slice(&std::fs::read(cal.join("report.json")).unwrap()).unwrap();
+    for c in report["cameras"].as_array().unwrap() {
+        assert!(c["rms_px"].as_f64().unwrap() <= 0.1, "{c}");
+    }
+    // The true calibration's print of capture 0.
+    let base = dir.path().join("base");
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "scan",
+        "--out",
+        base.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let base_dir = PathBuf::from(String::from_utf8_lossy(&o.stdout).trim());
+    let base_report: Value =
+        serde_json::from_slice(&std::fs::read(base_dir.join("report.json")).unwrap()).unwrap();
+
+    let top = format!(
+        "calibration = {:?}",
+        cal.join("calibration.toml").to_str().unwrap()
+    );
+    let mut d = Daemon::start_in(dir, &top, "record_frames = true", "", &[]);
+    d.scan_ok();
+    let folders = whole_scan_folders(&d.spool);
+    assert_eq!(folders.len(), 1);
+    let r: Value =
+        serde_json::from_slice(&std::fs::read(folders[0].join("report.json")).unwrap()).unwrap();
+    let (ncc, ncc0) = (
+        r["unwrap"]["print_ncc"].as_f64().unwrap(),
+        base_report["unwrap"]["print_ncc"].as_f64().unwrap(),
+    );
+    eprintln!(
+        "print NCC {ncc:.4} (true calibration {ncc0:.4}); depth RMS {} µm (true calibration {} µm)",
+        r["decode"]["all"]["depth_rms_um"], base_report["decode"]["all"]["depth_rms_um"]
+    );
+    assert_eq!(r["decode"]["all"]["fringe_order_errors"], 0, "{r}");
+    assert!((ncc - ncc0).abs() <= 0.01 && ncc > 0.9, "{ncc} vs {ncc0}");
+    // The recorded frame set carries the recovered calibration, number for number.
+    let recorded = std::fs::read_to_string(folders[0].join("frames/frameset.toml")).unwrap();
+    let recorded: toml::Value = toml::from_str(&recorded).unwrap();
+    let ours: toml::Value =
+        toml::from_str(&std::fs::read_to_string(cal.join("calibration.toml")).unwrap()).unwrap();
+    assert_eq!(recorded["cameras"], ours["cameras"]);
+    assert_eq!(recorded["projector"], ours["projector"]);
+    let (code, log) = d.terminate();
+    assert_eq!(code, Some(0), "{log}");
+
+    // Devices that are not the rig's: refused at start, naming the file.
+    let bad = d.dir.path().join("bad.toml");
+    let text = std::fs::read_to_string(cal.join("calibration.toml"))
+        .unwrap()
+        .replace("cam-left", "cam-elsewhere");
+    std::fs::write(&bad, text).unwrap();
+    let o = rollscan(&[
+        "--config",
+        &{
+            let c = d.dir.path().join("bad-config.toml");
+            let body = std::fs::read_to_string(&d.cfg).unwrap().replace(
+                cal.join("calibration.toml").to_str().unwrap(),
+                bad.to_str().unwrap(),
+            );
+            std::fs::write(&c, body).unwrap();
+            c.display().to_string()
+        },
+        "scan",
+    ]);
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("bad.toml") && e.contains("cam-elsewhere"),
+        "{e}"
+    );
 }

@@ -304,6 +304,9 @@ pub struct CalibrateParams {
     /// A view whose board edges rise over more than this (10–90%, pixels) is refused as
     /// blurred: (0, 50]. A sharp view on the default rig measures ~1.8 px.
     pub max_edge_width_px: f64,
+    /// The printed checkerboard that captures show (`rollscan simulate --target`, `ctl
+    /// calibrate-capture`); `calibrate` reads the one a capture folder names.
+    pub target: Board,
 }
 
 impl Default for CalibrateParams {
@@ -312,6 +315,11 @@ impl Default for CalibrateParams {
             min_views: 6,
             estimate_k3: false,
             max_edge_width_px: 4.0,
+            target: Board {
+                cols: 15,
+                rows: 10,
+                pitch_mm: 1.0,
+            },
         }
     }
 }
@@ -331,6 +339,9 @@ impl CalibrateParams {
                 self.max_edge_width_px
             ));
         }
+        self.target
+            .validate()
+            .map_err(|e| format!("target: {}", e.to_string().trim_start_matches("board: ")))?;
         Ok(())
     }
 }

@@ -103,7 +103,7 @@ impl Rig {
                     link,
                     cameras: Vec::new(),
                     info,
-                    calibration: rig.calibration.clone(),
+                    calibration: rig.decode_calibration.clone(),
                     sim: Some(SimDevices { rig, device }),
                     broken: false,
                     link_broken: false,

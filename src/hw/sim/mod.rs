@@ -49,7 +49,12 @@ pub struct SimRig {
     pub schedule: PatternSchedule,
     pub finger: Finger,
     pub albedo: Albedo,
+    /// The true calibration: what the rig is rendered with.
     pub calibration: RigCalibration,
+    /// What the scanner believes (the calibration its captures carry and are decoded with): the
+    /// true one, unless the config names a calibration file (`calibration =`, e.g. one
+    /// `rollscan calibrate` recovered).
+    pub decode_calibration: RigCalibration,
     pub casts: Vec<CameraCast>,
     lights: Vec<PatternLight>,
     /// The finger's offset from its frame-0 pose at each frame of the sequence, world mm
@@ -237,6 +242,13 @@ impl SimRig {
             schedule: schedule.clone(),
             finger,
             albedo,
+            decode_calibration: RigCalibration {
+                projector: Device {
+                    id: p.id.clone(),
+                    model: projector.clone(),
+                },
+                cameras: cameras.clone(),
+            },
             calibration: RigCalibration {
                 projector: Device {
                     id: p.id.clone(),
@@ -263,10 +275,38 @@ impl SimRig {
             })
             .collect();
         FrameSet {
-            calibration: self.calibration.clone(),
+            calibration: self.decode_calibration.clone(),
             schedule: self.schedule.clone(),
             frames,
         }
+    }
+
+    /// Decodes with `cal` instead of the true calibration: it must name the rig's devices, in
+    /// its order, with their image sizes.
+    pub fn set_decode_calibration(&mut self, cal: RigCalibration) -> Result<(), String> {
+        let same = |a: &Device, b: &Device| {
+            a.id == b.id && (a.model.width, a.model.height) == (b.model.width, b.model.height)
+        };
+        let t = &self.calibration;
+        let list = |c: &RigCalibration| {
+            std::iter::once(&c.projector)
+                .chain(&c.cameras)
+                .map(|d| format!("{} {}×{}", d.id, d.model.width, d.model.height))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        if !same(&cal.projector, &t.projector)
+            || cal.cameras.len() != t.cameras.len()
+            || !cal.cameras.iter().zip(&t.cameras).all(|(a, b)| same(a, b))
+        {
+            return Err(format!(
+                "its devices ({}) are not the simulated rig's ({})",
+                list(&cal),
+                list(t)
+            ));
+        }
+        self.decode_calibration = cal;
+        Ok(())
     }
 
     /// One frame of camera `camera` while the projector shows `pattern` (None: blank), with the
