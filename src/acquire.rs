@@ -167,6 +167,49 @@ pub struct Capture {
     pub wall_ms: f64,
 }
 
+/// One entry of the projector's pattern table.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TablePattern {
+    /// Periods across the projector's extent along the encoded axis; 0 is a uniform (white)
+    /// pattern.
+    pub periods: f64,
+    pub shift_rad: f64,
+    pub orientation: crate::algo::phase::FringeOrientation,
+}
+
+/// The table of a scan: the schedule's patterns in capture order.
+pub fn schedule_table(schedule: &PatternSchedule) -> Vec<TablePattern> {
+    schedule
+        .patterns()
+        .iter()
+        .map(|p| TablePattern {
+            periods: p.periods,
+            shift_rad: p.shift_rad,
+            orientation: schedule.orientation,
+        })
+        .collect()
+}
+
+/// The table of a target capture (`rollscan ctl calibrate-capture`): white, then the schedule
+/// with vertical fringes (projector u), then with horizontal ones (v).
+pub fn calibration_table(schedule: &PatternSchedule) -> Vec<TablePattern> {
+    use crate::algo::phase::FringeOrientation::{Horizontal, Vertical};
+    let mut t = vec![TablePattern {
+        periods: 0.0,
+        shift_rad: 0.0,
+        orientation: Vertical,
+    }];
+    for o in [Vertical, Horizontal] {
+        let mut s = schedule.clone();
+        s.orientation = o;
+        t.extend(schedule_table(&s));
+    }
+    t
+}
+
+/// Most patterns one table may hold: the count is a byte and the request's payload is bounded.
+pub const MAX_TABLE: usize = (crate::hw::protocol::MAX_PAYLOAD - 1) / 10;
+
 /// Loads the pattern table and timing into the projector and validates them (DLPC350-style
 /// status bits). Run once after opening the link and after every reopen.
 pub fn configure<P: Read + Write>(
@@ -174,16 +217,33 @@ pub fn configure<P: Read + Write>(
     schedule: &PatternSchedule,
     params: &AcquireParams,
 ) -> Result<(), AcquireError> {
-    let patterns = schedule.patterns();
+    configure_table(link, &schedule_table(schedule), params)
+}
+
+/// [`configure`] with any table (at most [`MAX_TABLE`] patterns).
+pub fn configure_table<P: Read + Write>(
+    link: &mut ProjectorLink<P>,
+    patterns: &[TablePattern],
+    params: &AcquireParams,
+) -> Result<(), AcquireError> {
+    if patterns.is_empty() || patterns.len() > MAX_TABLE {
+        return Err(AcquireError::Validation {
+            device: link.device().to_string(),
+            why: format!(
+                "{} patterns: the projector's table holds 1 to {MAX_TABLE}",
+                patterns.len()
+            ),
+        });
+    }
     let mut table = vec![patterns.len() as u8];
-    let orientation = match schedule.orientation {
-        crate::algo::phase::FringeOrientation::Vertical => 0u8,
-        crate::algo::phase::FringeOrientation::Horizontal => 1,
-    };
-    for p in &patterns {
+    for p in patterns {
         table.extend_from_slice(&(p.periods as f32).to_le_bytes());
         table.extend_from_slice(&(p.shift_rad as f32).to_le_bytes());
-        table.extend_from_slice(&[orientation, 8]);
+        let o = match p.orientation {
+            crate::algo::phase::FringeOrientation::Vertical => 0u8,
+            crate::algo::phase::FringeOrientation::Horizontal => 1,
+        };
+        table.extend_from_slice(&[o, 8]);
     }
     link.request(Op::DefinePatterns, &table)?;
     let mut timing = params.exposure_us.to_le_bytes().to_vec();
@@ -244,13 +304,38 @@ pub fn acquire_counted<P: Read + Write>(
     calibration: &RigCalibration,
     params: &AcquireParams,
 ) -> Result<Capture, (AcquireError, u32)> {
+    let (frames, attempts, wall_ms) =
+        acquire_frames(link, cameras, schedule.frame_count(), calibration, params)?;
+    Ok(Capture {
+        frames: FrameSet {
+            calibration: calibration.clone(),
+            schedule: schedule.clone(),
+            frames,
+        },
+        attempts,
+        wall_ms,
+    })
+}
+
+/// Per camera its frames, the attempts made, and the wall time in ms.
+pub type RawCapture = (Vec<Vec<Frame>>, u32, f64);
+
+/// Runs the loaded table's first `n` patterns with every camera (with the retries of
+/// `params`): per camera its `n` frames, the attempts made, and the wall time in ms.
+pub fn acquire_frames<P: Read + Write>(
+    link: &mut ProjectorLink<P>,
+    cameras: &mut [Box<dyn Camera>],
+    n: usize,
+    calibration: &RigCalibration,
+    params: &AcquireParams,
+) -> Result<RawCapture, (AcquireError, u32)> {
     let t0 = Instant::now();
     let mut attempt = 0;
     loop {
         attempt += 1;
         let result = match params.sync {
-            SyncMode::Hardware => triggered(link, cameras, schedule, params),
-            SyncMode::Software => stepped(link, cameras, schedule, params),
+            SyncMode::Hardware => triggered(link, cameras, n, params),
+            SyncMode::Software => stepped(link, cameras, n, params),
         }
         .and_then(|frames| check_sizes(frames, cameras, calibration));
         // Blank and darken whatever happened; a failure here is reported only if the capture
@@ -268,15 +353,7 @@ pub fn acquire_counted<P: Read + Write>(
         match result {
             Ok(frames) => {
                 safe.map_err(|e| (e.into(), attempt))?;
-                return Ok(Capture {
-                    frames: FrameSet {
-                        calibration: calibration.clone(),
-                        schedule: schedule.clone(),
-                        frames,
-                    },
-                    attempts: attempt,
-                    wall_ms: t0.elapsed().as_secs_f64() * 1e3,
-                });
+                return Ok((frames, attempt, t0.elapsed().as_secs_f64() * 1e3));
             }
             Err(e) if e.retryable() && attempt <= params.retries => {
                 tracing::warn!(
@@ -378,10 +455,9 @@ fn led_on<P: Read + Write>(
 fn triggered<P: Read + Write>(
     link: &mut ProjectorLink<P>,
     cameras: &mut [Box<dyn Camera>],
-    schedule: &PatternSchedule,
+    n: usize,
     params: &AcquireParams,
 ) -> Result<Vec<Vec<Frame>>, AcquireError> {
-    let n = schedule.frame_count();
     for c in cameras.iter_mut() {
         c.set_triggered(true)?;
         c.start()?;
@@ -534,7 +610,7 @@ fn match_frames(
 fn stepped<P: Read + Write>(
     link: &mut ProjectorLink<P>,
     cameras: &mut [Box<dyn Camera>],
-    schedule: &PatternSchedule,
+    n: usize,
     params: &AcquireParams,
 ) -> Result<Vec<Vec<Frame>>, AcquireError> {
     for c in cameras.iter_mut() {
@@ -542,7 +618,6 @@ fn stepped<P: Read + Write>(
         c.start()?;
     }
     led_on(link, params)?;
-    let n = schedule.frame_count();
     let mut frames: Vec<Vec<Frame>> = vec![Vec::with_capacity(n); cameras.len()];
     let switch_timeout = Duration::from_millis(params.switch_timeout_ms);
     for k in 0..n {

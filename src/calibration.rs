@@ -82,11 +82,146 @@ fn check_name(name: &str, field: &str) -> Result<()> {
 
 /// The frame files of one camera at one pose, relative to the capture folder.
 pub fn frame_file(pose: &str, camera: &str, frame: &FrameName) -> String {
+    format!("{pose}/{}", camera_file(camera, frame))
+}
+
+/// A frame's file relative to its pose's folder.
+fn camera_file(camera: &str, frame: &FrameName) -> String {
     match frame {
-        FrameName::White => format!("{pose}/{camera}/white.png"),
-        FrameName::U(k) => format!("{pose}/{camera}/u-{k:03}.png"),
-        FrameName::V(k) => format!("{pose}/{camera}/v-{k:03}.png"),
+        FrameName::White => format!("{camera}/white.png"),
+        FrameName::U(k) => format!("{camera}/u-{k:03}.png"),
+        FrameName::V(k) => format!("{camera}/v-{k:03}.png"),
     }
+}
+
+/// Adds one pose to the capture folder `dir` (created if need be): `frames[c]` are camera c's
+/// frames in [`frame_names`] order, as `acquire::calibration_table` shows them. `m` is the
+/// folder's manifest so far (no poses for a new folder). The pose's folder is staged and renamed
+/// into place, then the manifest replaced atomically, so a crash leaves the folder as it was
+/// (at worst with an unlisted pose folder, which readers ignore). Returns the new manifest.
+pub fn add_pose(
+    dir: &Path,
+    m: &Manifest,
+    name: &str,
+    frames: &[Vec<crate::types::Frame>],
+    truth: Option<&RigCalibration>,
+) -> Result<Manifest> {
+    check_name(name, "pose")?;
+    let names = frame_names(&m.patterns);
+    if frames.len() != m.cameras.len() {
+        bail!(
+            "{} cameras of frames for {} cameras",
+            frames.len(),
+            m.cameras.len()
+        );
+    }
+    crate::output::create_private_dir(dir)
+        .with_context(|| format!("{}: cannot create", dir.display()))?;
+    let stage = crate::output::StagingDir::new(&dir.join(name))
+        .with_context(|| format!("{}: cannot stage pose {name}", dir.display()))?;
+    let mut depth = None;
+    for (cam, fr) in m.cameras.iter().zip(frames) {
+        if fr.len() != names.len() {
+            bail!(
+                "camera {}: {} frames, not {}",
+                cam.id,
+                fr.len(),
+                names.len()
+            );
+        }
+        for (n, f) in names.iter().zip(fr) {
+            if (f.width, f.height) != (cam.width, cam.height) {
+                bail!(
+                    "camera {}: a {} × {} frame, calibrated {} × {}",
+                    cam.id,
+                    f.width,
+                    f.height,
+                    cam.width,
+                    cam.height
+                );
+            }
+            let (png, d) = match &f.pixels {
+                Pixels::U8(v) => (crate::output::png_gray8(f.width, f.height, v, None), 8u8),
+                Pixels::U16(v) => (crate::output::png_gray16(f.width, f.height, v), 16),
+            };
+            if depth.is_some_and(|x| x != d) {
+                bail!("camera {}: frames of mixed bit depth", cam.id);
+            }
+            depth = Some(d);
+            stage.write(&camera_file(&cam.id, n), &png)?;
+        }
+    }
+    let mut m = m.clone();
+    if let (None, Some(t)) = (&m.truth, truth) {
+        crate::output::create_private_dir(&dir.join("truth"))?;
+        crate::output::write_atomic(
+            &dir.join("truth/calibration.toml"),
+            calibration_toml(t)?.as_bytes(),
+        )?;
+        m.truth = Some("truth/calibration.toml".into());
+    }
+    let depth = depth.unwrap_or(8);
+    if !m.poses.is_empty() && m.bit_depth != depth {
+        bail!(
+            "{}-bit frames in a folder of {}-bit captures",
+            depth,
+            m.bit_depth
+        );
+    }
+    m.bit_depth = depth;
+    m.poses.push(PoseEntry { name: name.into() });
+    m.validate()?;
+    stage.commit()?;
+    crate::output::write_atomic(&dir.join(MANIFEST), toml::to_string(&m)?.as_bytes())
+        .with_context(|| format!("{}: cannot write {MANIFEST}", dir.display()))?;
+    Ok(m)
+}
+
+/// The manifest of the capture folder `dir` to add a pose to: read if it exists (and then it
+/// must have been captured with the same devices, schedule and target), else a new one.
+pub fn session_manifest(
+    dir: &Path,
+    source: &str,
+    target: Board,
+    schedule: &PatternSchedule,
+    rig: &RigCalibration,
+) -> Result<Manifest> {
+    let size = |d: &Device| DeviceSize {
+        id: d.id.clone(),
+        width: d.model.width,
+        height: d.model.height,
+    };
+    let fresh = Manifest {
+        format: FORMAT.into(),
+        version: VERSION,
+        created_by: format!("rollscan {}", env!("CARGO_PKG_VERSION")),
+        source: source.into(),
+        bit_depth: 8,
+        target,
+        patterns: schedule.clone(),
+        projector: size(&rig.projector),
+        cameras: rig.cameras.iter().map(size).collect(),
+        poses: Vec::new(),
+        truth: None,
+    };
+    if !dir.join(MANIFEST).exists() {
+        return Ok(fresh);
+    }
+    let old = read_manifest(dir)?;
+    for (what, same) in [
+        ("the target", old.target == fresh.target),
+        ("the schedule", old.patterns == fresh.patterns),
+        ("the projector", old.projector == fresh.projector),
+        ("the cameras", old.cameras == fresh.cameras),
+    ] {
+        if !same {
+            bail!(
+                "{}: captured with other {what}; start a new session",
+                dir.join(MANIFEST).display()
+            );
+        }
+    }
+    Ok(old)
 }
 
 /// Which frame of a pose: the white one, or pattern k of the schedule along u or v.

@@ -32,6 +32,10 @@ pub enum Command {
     /// Queue a scan and reply at once.
     Trigger,
     Reload,
+    /// Show the printed target's capture sequence (white, then the schedule along u and v),
+    /// record every camera's frames as the next pose of calibration session `.0` (a plain name:
+    /// the folder `output.spool_dir/calibration/NAME`) and reply when written.
+    CalibrateCapture(String),
     /// Clear every injected fault.
     Clear,
     Inject(Fault),
@@ -70,11 +74,28 @@ pub fn parse(raw: &[u8]) -> Result<Command, String> {
         ["scan"] => Command::Scan,
         ["trigger"] => Command::Trigger,
         ["reload"] => Command::Reload,
+        ["calibrate-capture", name] => {
+            let plain = !name.is_empty()
+                && name.len() <= 64
+                && !name.starts_with('.')
+                && name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'));
+            if !plain {
+                return Err(
+                    "calibrate-capture: the session name must be 1–64 of A–Z a–z 0–9 . _ - and \
+                     not start with a dot"
+                        .into(),
+                );
+            }
+            Command::CalibrateCapture(name.to_string())
+        }
         ["clear"] => Command::Clear,
         ["inject", rest @ ..] => Command::Inject(parse_fault(rest)?),
         _ => {
             return Err(format!(
-                "unknown command{} (status, scan, trigger, reload, inject FAULT…, clear)",
+                "unknown command{} (status, scan, trigger, reload, calibrate-capture SESSION, \
+                 inject FAULT…, clear)",
                 quoted(words.first().copied())
             ));
         }
@@ -187,8 +208,17 @@ mod tests {
         assert!(!parse(long.as_bytes()).unwrap_err().contains("xxx"));
         assert_eq!(
             parse(b"fly\n").unwrap_err(),
-            "unknown command \"fly\" (status, scan, trigger, reload, inject FAULT…, clear)"
+            "unknown command \"fly\" (status, scan, trigger, reload, calibrate-capture SESSION, \
+             inject FAULT…, clear)"
         );
+        assert_eq!(
+            parse(b"calibrate-capture lab-2026.12\n"),
+            Ok(Command::CalibrateCapture("lab-2026.12".into()))
+        );
+        for bad in ["../etc", ".hidden", "a/b", ""] {
+            let line = format!("calibrate-capture {bad}");
+            assert!(parse(line.as_bytes()).is_err(), "{bad:?}");
+        }
         assert!(parse(&[0xff, 0xfe]).unwrap_err().contains("not UTF-8"));
         assert!(
             parse(&vec![b'a'; MAX_LINE + 1])

@@ -126,6 +126,14 @@ struct Shared {
     /// The running config (replaced by `rollscan ctl reload`) and the file it came from.
     config: Mutex<Arc<Config>>,
     config_path: Option<PathBuf>,
+    /// Target captures for the capture thread (`ctl calibrate-capture`), one at a time.
+    target_tx: Sender<TargetJob>,
+}
+
+/// One `ctl calibrate-capture SESSION`: the session's name and where to reply.
+struct TargetJob {
+    session: String,
+    reply: Sender<serde_json::Value>,
 }
 
 impl Shared {
@@ -244,7 +252,9 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
     let rig = Rig::open(&cfg, sim_rig.clone())?;
     tracing::info!("projector {}: {}", rig.link.device(), rig.info);
     let listener = bind_socket(&socket)?;
+    let (target_tx, target_rx) = bounded::<TargetJob>(1);
     let shared = Arc::new(Shared {
+        target_tx,
         status: Mutex::new(Status {
             state: "idle",
             rig: match cfg.file.rig {
@@ -283,7 +293,7 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
         let (sh, tx) = (shared.clone(), req_tx.clone());
         std::thread::Builder::new()
             .name("capture".into())
-            .spawn(move || capture_loop(rig, sim_rig, &sh, &req_rx, &tx, proc_tx))?
+            .spawn(move || capture_loop(rig, sim_rig, &sh, &req_rx, &target_rx, &tx, proc_tx))?
     };
     let processing = {
         let (sh, retry_tx) = (shared.clone(), req_tx.clone());
@@ -402,6 +412,7 @@ fn capture_loop(
     sim_rig: Option<Arc<SimRig>>,
     sh: &Shared,
     req_rx: &Receiver<ScanRequest>,
+    target_rx: &Receiver<TargetJob>,
     req_tx: &Sender<ScanRequest>,
     proc_tx: Sender<(ScanRequest, Capture, Arc<Config>)>,
 ) {
@@ -435,6 +446,19 @@ fn capture_loop(
             }
             Err(TryRecvError::Disconnected) => break,
             Err(TryRecvError::Empty) => {}
+        }
+        if let Ok(job) = target_rx.try_recv() {
+            let v = match capture_target(&cfg, &mut rig, sh, &job.session) {
+                Ok(v) => v,
+                Err(e) => {
+                    tracing::error!("calibrate-capture {}: {e:#}", job.session);
+                    err_json(format!("{e:#}"))
+                }
+            };
+            let _ = job.reply.send(v);
+            // The scan table goes back in before anything else uses the projector.
+            configured = sh.config().file.acquire;
+            continue;
         }
         // Idle: ask the projector how it is now and then, so a silent or vanished device shows
         // in `ctl status` (and in the log) before a scan needs it.
@@ -487,6 +511,123 @@ fn capture_loop(
             if st.running { "running" } else { "stopped" }
         );
     }
+}
+
+/// One target capture (`ctl calibrate-capture SESSION`) on the capture thread: the projector
+/// shows white and the schedule along u and v, every camera's frames become the session's next
+/// pose, and the projector gets the scan table back whatever happened. On the simulated rig the
+/// cameras see the `[calibrate] target` at the session's next seeded pose (the poses of
+/// `rollscan simulate --target` with the same seed). The reply says, per camera, whether the
+/// board was found in the white frame, so the operator can move it and try again.
+fn capture_target(
+    cfg: &Config,
+    rig: &mut Rig,
+    sh: &Shared,
+    session: &str,
+) -> Result<serde_json::Value> {
+    use crate::calibration::{add_pose, session_manifest};
+    if rig.link_broken || rig.broken {
+        bail!("the rig is recovering from a failure; run a scan first, then capture again");
+    }
+    let dir = cfg.file.output.spool_dir.join("calibration").join(session);
+    let schedule = rig
+        .sim
+        .as_ref()
+        .map_or(cfg.file.patterns.clone(), |s| s.rig.schedule.clone());
+    let board = cfg.file.calibrate.target;
+    let source = if rig.sim.is_some() {
+        "simulated"
+    } else {
+        "hardware"
+    };
+    let m = session_manifest(&dir, source, board, &schedule, &rig.calibration)?;
+    let mut index = m.poses.len();
+    while dir.join(format!("pose-{index:02}")).exists() {
+        index += 1; // an unlisted pose folder a crash left
+    }
+    let name = format!("pose-{index:02}");
+    let table = crate::acquire::calibration_table(&schedule);
+    sh.set(|s| s.capturing = true);
+    tracing::info!("calibrate-capture {session}: {name}");
+    let loaded = crate::acquire::configure_table(&mut rig.link, &table, &cfg.file.acquire);
+    let got = match loaded {
+        Err(e) => Err(anyhow::anyhow!("loading the target table: {e}")),
+        Ok(()) => {
+            if let Some(s) = &rig.sim {
+                let poses = crate::hw::sim::target::board_poses(
+                    &board,
+                    index + 1,
+                    30.0,
+                    [3.0, 2.5, 4.0],
+                    s.rig.params.seed,
+                );
+                s.rig.show_target(&board, &poses[index], &table);
+            }
+            let got = crate::acquire::acquire_frames(
+                &mut rig.link,
+                &mut rig.cameras,
+                table.len(),
+                &rig.calibration,
+                &cfg.file.acquire,
+            );
+            if let Some(s) = &rig.sim {
+                s.rig.hide_target();
+            }
+            match &got {
+                Err((
+                    crate::acquire::AcquireError::Projector(
+                        crate::hw::projector::ProjectorError::Io { .. },
+                    ),
+                    _,
+                )) => rig.link_broken = true,
+                Err((e, _)) if e.needs_reopen() => rig.broken = true,
+                _ => {}
+            }
+            got.map_err(|(e, _)| anyhow::anyhow!("{e}"))
+        }
+    };
+    // Whatever happened, the scan table goes back; if it cannot, the next scan reopens the rig
+    // (which loads it).
+    let restored = crate::acquire::configure(&mut rig.link, &schedule, &cfg.file.acquire);
+    if restored.is_err() {
+        rig.link_broken = true;
+    }
+    sh.set(|s| s.capturing = false);
+    sh.beat();
+    let (frames, _, wall_ms) = got?;
+    restored.context("loading the scan table back")?;
+    let truth = rig.sim.as_ref().map(|s| s.rig.calibration.clone());
+    let m = add_pose(&dir, &m, &name, &frames, truth.as_ref())?;
+    let cameras: Vec<serde_json::Value> = m
+        .cameras
+        .iter()
+        .zip(&frames)
+        .map(|(c, f)| {
+            let white: Vec<f32> = match &f[0].pixels {
+                crate::types::Pixels::U8(v) => v.iter().map(|&x| x as f32).collect(),
+                crate::types::Pixels::U16(v) => v.iter().map(|&x| x as f32 / 257.0).collect(),
+            };
+            let gray = crate::algo::target::Gray {
+                width: c.width as usize,
+                height: c.height as usize,
+                pixels: &white,
+            };
+            match crate::algo::target::detect(&gray, &board) {
+                Ok(_) => serde_json::json!({ "id": c.id, "board_found": true }),
+                Err(e) => {
+                    serde_json::json!({ "id": c.id, "board_found": false, "why": e.to_string() })
+                }
+            }
+        })
+        .collect();
+    Ok(serde_json::json!({
+        "ok": true,
+        "session": dir,
+        "pose": name,
+        "poses": m.poses.len(),
+        "capture_ms": wall_ms,
+        "cameras": cameras,
+    }))
 }
 
 /// One idle status query of the projector; its answer (or silence) goes into the status.
@@ -857,6 +998,20 @@ fn serve(mut stream: UnixStream, sh: &Shared, tx: &Sender<ScanRequest>) -> std::
                     Err(_) => err_json("the daemon stopped before the scan finished"),
                 },
                 Err(e) => err_json(e),
+            }
+        }
+        Command::CalibrateCapture(session) => {
+            let (rtx, rrx) = bounded(1);
+            let job = TargetJob {
+                session,
+                reply: rtx,
+            };
+            match sh.target_tx.try_send(job) {
+                Ok(()) => rrx
+                    .recv()
+                    .unwrap_or_else(|_| err_json("the daemon stopped before the capture ended")),
+                Err(TrySendError::Full(_)) => err_json("busy: a target capture is already waiting"),
+                Err(TrySendError::Disconnected(_)) => err_json("the daemon is stopping"),
             }
         }
         Command::Trigger => match sh.enqueue(tx, Trigger::Control, None) {

@@ -233,7 +233,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
         } => {
             use rollscan::calibration::{WorldFrame, calibrate, write_outcome};
             let frame = match align {
-                Some(p) => WorldFrame::AlignedTo(Box::new(rollscan::hw::rig::read_calibration(&p)?)),
+                Some(p) => {
+                    WorldFrame::AlignedTo(Box::new(rollscan::hw::rig::read_calibration(&p)?))
+                }
                 None => WorldFrame::Projector,
             };
             let o = calibrate(&captures, &cfg.file.calibrate, &cfg.file.decode, &frame)?;

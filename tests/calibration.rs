@@ -11,11 +11,12 @@ use rollscan::config::Config;
 use rollscan::hw::sim::rig_calibration;
 use rollscan::hw::sim::target::{BoardPose, board_poses, render_board};
 
-/// The default rig's target: 15 × 10 inner corners, 1 mm squares (35 px at 110 mm).
+/// The default rig's target (`[calibrate] target`): 21 × 14 inner corners, 1.2 mm squares
+/// (42 px at 110 mm), 24 × 17 mm of the cameras' 35 × 28 mm field.
 const BOARD: Board = Board {
-    cols: 15,
-    rows: 10,
-    pitch_mm: 1.0,
+    cols: 21,
+    rows: 14,
+    pitch_mm: 1.2,
 };
 
 /// Renders `poses` through camera `cam` of the config's rig; `spoil(k)` gives a view's extra
@@ -67,18 +68,19 @@ fn named<'a>(imgs: &'a [(String, Vec<f32>)], w: u32, h: u32) -> Vec<NamedImage<'
         .collect()
 }
 
-/// The centre camera (head-on) and the left one (45° off), 16 seeded poses tilted up to 45°,
-/// sensor noise σ = 2 DN: detected corners within 0.1 px RMS of the true projections; the
-/// calibration's reprojection RMS ≤ 0.1 px, focal lengths within 0.1%, every view's pose
-/// within 0.05° and 0.2 mm of the truth; the principal point and k1 within 3 of their own
-/// reported σ of the truth (the issue's 0.5 px is not met here: these cameras see ±9° through
-/// a 16 mm lens at 110 mm, and a planar target pins the principal point of so narrow a view to
-/// ~1.5 px; docs/calibration.md).
+/// The centre camera (head-on) and the left one (45° off), 20 seeded poses tilted up to 45°
+/// (a board cut off by the image is refused: 13–14 views remain), sensor noise σ = 2 DN:
+/// detected corners within 0.1 px RMS of the true projections; the calibration's reprojection
+/// RMS ≤ 0.1 px, focal lengths within 0.1%, every view's pose within 0.1° and 0.2 mm of the
+/// truth; the principal point and k1 within 3 of their own reported σ of the truth. (The
+/// issue's 0.5 px is met on this seed by the centre camera only: these cameras see ±9° through
+/// a 16 mm lens at 110 mm, and the principal point's σ from 13–14 views of a planar target is
+/// 0.3–0.6 px; docs/calibration.md.)
 #[test]
 fn cameras_are_calibrated_from_the_rendered_target() {
     let cfg = Config::load(None).unwrap();
     let rig = rig_calibration(&cfg.file.sim).unwrap();
-    let poses = board_poses(&BOARD, 20, 45.0, [7.0, 5.5, 5.0], 7);
+    let poses = board_poses(&BOARD, 20, 45.0, [4.0, 3.0, 5.0], 7);
     for cam in [1usize, 0] {
         let truth = &rig.cameras[cam].model;
         let imgs = images(&cfg, cam, &BOARD, &poses, |_| (0.0, None));
@@ -115,7 +117,10 @@ fn cameras_are_calibrated_from_the_rendered_target() {
              {:.2} / {:.2} (σ {:.2}), k1 {:.4} / {:.4} (σ {:.4}); view poses within {worst_deg:.4}° \
              and {worst_mm:.4} mm",
             cal.views.len(),
-            rejected.iter().map(|r| &r.name).collect::<Vec<_>>(),
+            rejected
+                .iter()
+                .map(|r| format!("{}: {}", r.name, r.why))
+                .collect::<Vec<_>>(),
             cal.rms_px,
             i.fx,
             truth.fx,
@@ -357,7 +362,7 @@ fn the_projector_is_calibrated_through_the_decoded_phase() {
     let cfg = Config::load(None).unwrap();
     let rig = rig_calibration(&cfg.file.sim).unwrap();
     let (cam, proj) = (&rig.cameras[1].model, &rig.projector.model);
-    let poses = board_poses(&BOARD, 10, 40.0, [6.0, 5.0, 5.0], 11);
+    let poses = board_poses(&BOARD, 14, 35.0, [3.0, 2.5, 4.0], 11);
     let (mut cam_views, mut proj_views) = (Vec::new(), Vec::new());
     let mut coord_err = (0.0, 0usize);
     for (k, pose) in poses.iter().enumerate() {
@@ -441,16 +446,14 @@ fn the_projector_is_calibrated_through_the_decoded_phase() {
         fit.rms_px[0], fit.rms_px[1], ic.fx, ic.cx, ic.cy, ip.fx, ip.cx, ip.cy, fit.pose_sigma[1]
     );
     assert!(fit.rms_px.iter().all(|r| *r <= 0.1), "{:?}", fit.rms_px);
-    // The issue asks 0.02°: at 10 poses the rotation's own σ is about that (0.02° per
-    // component, dominated by the principal points' coupling to rotation), so the check is
-    // against 3σ of the reported uncertainty; the translation meets its 0.05 mm.
+    // The issue's 0.02° and 0.05 mm, and within 3 of the fit's own σ (~0.011°, 0.013 mm here).
     let sigma_rot = fit.pose_sigma[1][..3]
         .iter()
         .map(|s| s * s)
         .sum::<f64>()
         .sqrt();
     assert!(
-        drj.to_radians() <= 3.0 * sigma_rot && dtj <= 0.05,
+        drj <= 0.02 && drj.to_radians() <= 3.0 * sigma_rot && dtj <= 0.05,
         "joint: {drj}° (σ {:.4}°), {dtj} mm",
         sigma_rot.to_degrees()
     );
@@ -465,7 +468,7 @@ fn the_projector_is_calibrated_through_the_decoded_phase() {
             "joint focal {got} vs {want}"
         );
     }
-    assert!(p.views.len() >= 9, "{} projector views", p.views.len());
+    assert!(p.views.len() >= 7, "{} projector views", p.views.len());
     {
         let mut one = cfg.clone();
         one.file.sim.cameras = vec![cfg.file.sim.cameras[1].clone()];

@@ -984,27 +984,45 @@ fn an_idle_projector_that_falls_silent_shows_in_status() {
     d.scan_ok();
 }
 
-/// Calibration end to end: `rollscan simulate --target` renders the printed target at 10
-/// poses, `rollscan calibrate` recovers the rig (its world frame aligned to the projector of the
-/// capture's truth), and the daemon runs on the simulated rig decoding with that calibration: the
-/// scan's recorded frame set carries it, and its print is as faithful as the same capture's
-/// decoded with the true calibration (`rollscan scan`: capture 0, the same noise). A calibration
-/// naming other devices keeps the daemon from starting, naming the file.
+/// Calibration end to end: the daemon runs the capture side (`ctl calibrate-capture lab`, 10
+/// poses: the projector shows white and the schedule along u and v, the simulated cameras see
+/// the printed target at the session's seeded poses), `rollscan calibrate` recovers the rig from
+/// the session folder (its world frame aligned to the projector of the session's truth), and a
+/// daemon then runs on the simulated rig decoding with that calibration: the scan's recorded
+/// frame set carries it, and its print is as faithful as the same capture's decoded with the
+/// true calibration (`rollscan scan`: capture 0, the same noise). A calibration naming other
+/// devices is refused, naming the file.
 #[test]
 fn a_calibration_from_calibrate_runs_the_daemon_end_to_end() {
+    let mut d = Daemon::start("calib-capture", "", "");
+    let mut found = [0usize; 3];
+    for k in 0..10 {
+        let (ok, v) = d.ctl(&["calibrate-capture", "lab"]);
+        assert!(
+            ok && v["pose"] == format!("pose-{k:02}"),
+            "{v}\n{}",
+            d.log()
+        );
+        for (c, n) in v["cameras"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(found.iter_mut())
+        {
+            *n += (c["board_found"] == true) as usize;
+        }
+    }
+    assert!(
+        found.iter().all(|&n| n >= 7),
+        "views with the board found: {found:?}"
+    );
+    // Scans still work after the target table (and it is back in the projector).
+    d.scan_ok();
+    let caps = d.spool.join("calibration/lab");
+    let (code, log) = d.terminate();
+    assert_eq!(code, Some(0), "{log}");
     let dir = TempDir::new("calibrated");
-    let (caps, cal) = (dir.path().join("captures"), dir.path().join("cal"));
-    let o = rollscan(&[
-        "--config",
-        &small(),
-        "simulate",
-        "--target",
-        "--poses",
-        "10",
-        "--out",
-        caps.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    let cal = dir.path().join("cal");
     let truth = caps.join("truth/calibration.toml");
     let o = rollscan(&[
         "--config",

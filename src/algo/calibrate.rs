@@ -316,9 +316,9 @@ impl Default for CalibrateParams {
             estimate_k3: false,
             max_edge_width_px: 4.0,
             target: Board {
-                cols: 15,
-                rows: 10,
-                pitch_mm: 1.0,
+                cols: 21,
+                rows: 14,
+                pitch_mm: 1.2,
             },
         }
     }

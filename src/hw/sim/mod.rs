@@ -66,6 +66,16 @@ pub struct SimRig {
     /// With subsurface scattering: the skin grid, the still finger's light on it, and the
     /// scattered light of each pattern once rendered (the same for every camera and scan).
     skin: Option<SkinState>,
+    /// While a target capture runs (`ctl calibrate-capture`): the printed target the cameras see
+    /// instead of the finger.
+    target_scene: Mutex<Option<Arc<TargetScene>>>,
+}
+
+/// The printed target at one pose, as every camera sees it, and the projector's table.
+pub struct TargetScene {
+    casts: Vec<target::BoardCast>,
+    /// Per table entry, its light and the projector axis it varies along.
+    lights: Vec<(PatternLight, usize)>,
 }
 
 struct SkinState {
@@ -235,6 +245,7 @@ impl SimRig {
             }
         });
         Ok(SimRig {
+            target_scene: Mutex::new(None),
             defocus,
             skin,
             motion,
@@ -313,6 +324,31 @@ impl SimRig {
     /// noise of capture `scan`; frame `sequence` of the camera.
     pub fn render(&self, camera: usize, pattern: Option<usize>, scan: u64, sequence: u64) -> Frame {
         let r = &self.params.render;
+        let scene = self
+            .target_scene
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone();
+        if let Some(scene) = scene {
+            let cast = &scene.casts[camera];
+            let light = pattern.and_then(|k| scene.lights.get(k));
+            let dark = PatternLight::dark();
+            let key = render::noise_key(self.params.seed, scan, camera, pattern.unwrap_or(999))
+                ^ sequence.rotate_left(17);
+            let px = cast.frame(
+                r,
+                Some(light.map_or((&dark, 0), |(l, a)| (l, *a))),
+                0.0,
+                key,
+            );
+            return Frame {
+                width: cast.width,
+                height: cast.height,
+                pixels: crate::types::Pixels::U8(px),
+                sequence,
+                timestamp_us: sequence * r.frame_period_us,
+            };
+        }
         let dark;
         let (light, k) = match pattern.filter(|&k| k < self.lights.len()) {
             Some(k) => (&self.lights[k], k),
@@ -381,6 +417,47 @@ impl SimRig {
             sequence,
             sequence * r.frame_period_us,
         )
+    }
+
+    /// From now on the cameras see `board` at `pose` (in front of the finger's place, lit by
+    /// the projector's `table`) until [`SimRig::hide_target`].
+    pub fn show_target(
+        &self,
+        board: &crate::algo::target::Board,
+        pose: &target::BoardPose,
+        table: &[crate::acquire::TablePattern],
+    ) {
+        let proj = &self.calibration.projector.model;
+        let casts = self
+            .calibration
+            .cameras
+            .iter()
+            .map(|c| target::BoardCast::new(&c.model, proj, board, pose, None))
+            .collect();
+        let lights = table
+            .iter()
+            .map(|t| {
+                let (extent, axis) = match t.orientation {
+                    crate::algo::phase::FringeOrientation::Vertical => (proj.width, 0),
+                    crate::algo::phase::FringeOrientation::Horizontal => (proj.height, 1),
+                };
+                let pattern = crate::algo::phase::Pattern {
+                    periods: t.periods,
+                    shift_rad: t.shift_rad,
+                };
+                (
+                    PatternLight::new(&pattern, extent, &self.params.projector),
+                    axis,
+                )
+            })
+            .collect();
+        *self.target_scene.lock().unwrap_or_else(|e| e.into_inner()) =
+            Some(Arc::new(TargetScene { casts, lights }));
+    }
+
+    /// The cameras see the finger again.
+    pub fn hide_target(&self) {
+        *self.target_scene.lock().unwrap_or_else(|e| e.into_inner()) = None;
     }
 
     pub fn pattern_count(&self) -> usize {
