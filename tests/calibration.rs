@@ -2,6 +2,8 @@
 //! at seeded poses through the rig's true cameras (`hw::sim::target`); detection and the
 //! calibration are measured against that truth (docs/calibration.md).
 
+mod common;
+
 use nalgebra::{Rotation3, Vector3};
 use rollscan::algo::calibrate::{
     CalibrateError, CalibrateParams, NamedImage, calibrate_images, views_from_images,
@@ -702,4 +704,88 @@ fn scan_artefacts(
         spacing_mm: (a.centre - b.centre).norm() - 25.0,
         flatness_mm: plate.flatness_mm,
     }
+}
+
+/// `rollscan calibrate` on a capture folder from `simulate --target` (small rig, 8 poses), then
+/// on damaged copies of it: each refusal names the file or field, and no output folder appears.
+#[test]
+fn calibrate_refuses_damaged_capture_folders_naming_the_file_or_field() {
+    use common::{TempDir, copy_tree, rollscan, small, stderr};
+    let dir = TempDir::new("captures");
+    let caps = dir.path().join("caps");
+    let o = rollscan(&[
+        "--config",
+        &small(),
+        "simulate",
+        "--target",
+        "--poses",
+        "8",
+        "--out",
+        caps.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let run = |src: &std::path::Path, out: &str| {
+        let out = dir.path().join(out);
+        let o = rollscan(&[
+            "--config",
+            &small(),
+            "calibrate",
+            src.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        (o, out)
+    };
+    let (o, out) = run(&caps, "good");
+    assert!(o.status.success(), "{}", stderr(&o));
+    for f in ["calibration.toml", "calibration.yml", "report.json"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    // The written calibration is one the config can name.
+    rollscan::hw::rig::read_calibration(&out.join("calibration.toml")).unwrap();
+    // An existing output folder is not overwritten.
+    let (o, _) = run(&caps, "good");
+    assert!(!o.status.success() && stderr(&o).contains("exists"), "{}", stderr(&o));
+
+    let damaged = |tag: &str, spoil: &dyn Fn(&std::path::Path)| -> String {
+        let copy = dir.path().join(tag);
+        copy_tree(&caps, &copy);
+        spoil(&copy);
+        let (o, out) = run(&copy, &format!("{tag}-out"));
+        assert!(!o.status.success(), "{tag}: calibrated anyway");
+        assert!(!out.exists(), "{tag}: an output folder was left");
+        stderr(&o)
+    };
+    let manifest = |p: &std::path::Path, from: &str, to: &str| {
+        let m = p.join("captures.toml");
+        let t = std::fs::read_to_string(&m).unwrap();
+        assert!(t.contains(from), "{t}");
+        std::fs::write(&m, t.replacen(from, to, 1)).unwrap();
+    };
+    let e = damaged("missing", &|p| {
+        std::fs::remove_file(p.join("pose-03/cam-centre/v-005.png")).unwrap()
+    });
+    assert!(e.contains("pose-03/cam-centre/v-005.png"), "{e}");
+    let e = damaged("truncated", &|p| {
+        let f = p.join("pose-01/cam-left/white.png");
+        let b = std::fs::read(&f).unwrap();
+        std::fs::write(&f, &b[..b.len() / 2]).unwrap();
+    });
+    assert!(e.contains("pose-01/cam-left/white.png"), "{e}");
+    let e = damaged("depth", &|p| manifest(p, "bit_depth = 8", "bit_depth = 12"));
+    assert!(e.contains("captures.toml") && e.contains("bit_depth"), "{e}");
+    let e = damaged("escape", &|p| manifest(p, "name = \"pose-00\"", "name = \"../pose-00\""));
+    assert!(e.contains("poses[0].name"), "{e}");
+    let e = damaged("board", &|p| manifest(p, "cols = 9", "cols = 10"));
+    assert!(e.contains("target") && e.contains("odd"), "{e}");
+    let e = damaged("size", &|p| manifest(p, "width = 320", "width = 400"));
+    assert!(e.contains("pose-00") && e.contains("white.png"), "{e}");
+    // Too few poses left: the message says how many and names the refused views.
+    let e = damaged("few", &|p| {
+        let m = p.join("captures.toml");
+        let t = std::fs::read_to_string(&m).unwrap();
+        let cut = t.find("[[poses]]\nname = \"pose-03\"").unwrap();
+        std::fs::write(&m, &t[..cut]).unwrap();
+    });
+    assert!(e.contains("usable views") && e.contains("at least 6"), "{e}");
 }
