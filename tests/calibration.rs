@@ -745,7 +745,11 @@ fn calibrate_refuses_damaged_capture_folders_naming_the_file_or_field() {
     rollscan::hw::rig::read_calibration(&out.join("calibration.toml")).unwrap();
     // An existing output folder is not overwritten.
     let (o, _) = run(&caps, "good");
-    assert!(!o.status.success() && stderr(&o).contains("exists"), "{}", stderr(&o));
+    assert!(
+        !o.status.success() && stderr(&o).contains("exists"),
+        "{}",
+        stderr(&o)
+    );
 
     let damaged = |tag: &str, spoil: &dyn Fn(&std::path::Path)| -> String {
         let copy = dir.path().join(tag);
@@ -773,8 +777,13 @@ fn calibrate_refuses_damaged_capture_folders_naming_the_file_or_field() {
     });
     assert!(e.contains("pose-01/cam-left/white.png"), "{e}");
     let e = damaged("depth", &|p| manifest(p, "bit_depth = 8", "bit_depth = 12"));
-    assert!(e.contains("captures.toml") && e.contains("bit_depth"), "{e}");
-    let e = damaged("escape", &|p| manifest(p, "name = \"pose-00\"", "name = \"../pose-00\""));
+    assert!(
+        e.contains("captures.toml") && e.contains("bit_depth"),
+        "{e}"
+    );
+    let e = damaged("escape", &|p| {
+        manifest(p, "name = \"pose-00\"", "name = \"../pose-00\"")
+    });
     assert!(e.contains("poses[0].name"), "{e}");
     let e = damaged("board", &|p| manifest(p, "cols = 9", "cols = 10"));
     assert!(e.contains("target") && e.contains("odd"), "{e}");
@@ -787,5 +796,78 @@ fn calibrate_refuses_damaged_capture_folders_naming_the_file_or_field() {
         let cut = t.find("[[poses]]\nname = \"pose-03\"").unwrap();
         std::fs::write(&m, &t[..cut]).unwrap();
     });
-    assert!(e.contains("usable views") && e.contains("at least 6"), "{e}");
+    assert!(
+        e.contains("usable views") && e.contains("at least 6"),
+        "{e}"
+    );
+}
+
+/// The detector against a reference detector on the same images: six rendered views of the small
+/// rig's target (centre camera; tests/data/target/, written with OpenCV's corners by
+/// scripts/fixtures/opencv_target.py). Where OpenCV (findChessboardCorners + cornerSubPix) finds
+/// the board, ours must too, each of our corners within 0.15 px of OpenCV's and ours no farther
+/// from the simulator's true projections than OpenCV's (RMS, plus 0.01 px).
+#[test]
+fn the_detector_agrees_with_opencv_on_the_same_images() {
+    use rollscan::algo::target::detect;
+    let cfg = Config::load(Some(std::path::Path::new("tests/data/small-rig.toml"))).unwrap();
+    let board = cfg.file.calibrate.target;
+    let rig = rig_calibration(&cfg.file.sim).unwrap();
+    let cam = &rig.cameras[1].model;
+    let poses = board_poses(&board, 6, 30.0, [3.0, 2.5, 4.0], 1);
+    let dir = std::path::Path::new("tests/data/target");
+    let reference: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("opencv_corners.json")).unwrap()).unwrap();
+    let mut compared = 0;
+    for (k, pose) in poses.iter().enumerate() {
+        let name = format!("pose-{k:02}.png");
+        let png =
+            rollscan::output::read_gray_png(&std::fs::read(dir.join(&name)).unwrap()).unwrap();
+        let px: Vec<f32> = png.samples8.iter().map(|&v| v as f32).collect();
+        let gray = Gray {
+            width: png.width as usize,
+            height: png.height as usize,
+            pixels: &px,
+        };
+        let ours = detect(&gray, &board);
+        let Some(theirs) = reference["corners"][&name].as_array() else {
+            eprintln!(
+                "{name}: OpenCV found no board; ours: {:?}",
+                ours.as_ref().err()
+            );
+            continue;
+        };
+        let ours =
+            ours.unwrap_or_else(|e| panic!("{name}: OpenCV found the board, we did not: {e}"));
+        let theirs: Vec<[f64; 2]> = theirs
+            .iter()
+            .map(|p| [p[0].as_f64().unwrap(), p[1].as_f64().unwrap()])
+            .collect();
+        assert_eq!(theirs.len(), ours.len(), "{name}");
+        let truth: Vec<[f64; 2]> = (0..board.len())
+            .map(|q| {
+                let b = board.corner_mm(q);
+                cam.project(&pose.world(b[0], b[1])).unwrap()
+            })
+            .collect();
+        let dist = |a: &[f64; 2], b: &[f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]);
+        let nearest = |p: &[f64; 2], set: &[[f64; 2]]| {
+            set.iter().map(|q| dist(p, q)).fold(f64::INFINITY, f64::min)
+        };
+        let rms = |set: &[[f64; 2]]| {
+            (set.iter().map(|p| nearest(p, &truth).powi(2)).sum::<f64>() / set.len() as f64).sqrt()
+        };
+        let worst = ours.iter().map(|p| nearest(p, &theirs)).fold(0.0, f64::max);
+        let (ro, rt) = (rms(&ours), rms(&theirs));
+        eprintln!(
+            "{name}: ours vs OpenCV worst {worst:.3} px; vs truth RMS ours {ro:.3}, OpenCV {rt:.3} px"
+        );
+        assert!(worst <= 0.15, "{name}: a corner {worst} px from OpenCV's");
+        assert!(
+            ro <= rt + 0.01,
+            "{name}: ours {ro} px vs OpenCV {rt} px from truth"
+        );
+        compared += 1;
+    }
+    assert!(compared >= 4, "only {compared} images compared");
 }
