@@ -10,6 +10,7 @@
 pub mod acquire;
 pub mod algo;
 pub mod app;
+pub mod batch;
 pub mod bench;
 pub mod calibration;
 pub mod config;

@@ -72,11 +72,13 @@ enum Mode {
         #[arg(long)]
         align: Option<PathBuf>,
     },
-    /// Decode recorded frame sets into scan folders.
+    /// Decode recorded frame sets into scan folders: any number of them (docs/batch.md).
     Replay {
-        /// Frame set folders.
-        #[arg(required = true)]
+        /// Frame set folders, or folders to search for them.
         dirs: Vec<PathBuf>,
+        /// A file naming more frame set folders, one per line (# comments).
+        #[arg(long)]
+        list: Option<PathBuf>,
         /// Spool folder (overrides output.spool_dir).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -84,6 +86,33 @@ enum Mode {
         /// false).
         #[arg(long)]
         no_unwrap: bool,
+        /// Start no further set once one fails (the default goes on and records the failure).
+        #[arg(long)]
+        fail_fast: bool,
+        /// The summary's path prefix (PREFIX.jsonl and PREFIX.csv); a rerun with the same one
+        /// skips the sets it records as done with the same config. Default for more than one
+        /// set: SPOOL/replay-summary (SPOOL/replay-summary-K-of-N with --shard).
+        #[arg(long)]
+        summary: Option<PathBuf>,
+        /// Only the sets of shard K of N (0 ≤ K < N): a stable split by path, for job arrays.
+        #[arg(long)]
+        shard: Option<rollscan::batch::Shard>,
+        /// Sets processed at once (1–64).
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
+        /// Also redo the sets the summary records as failed.
+        #[arg(long)]
+        retry_failed: bool,
+    },
+    /// Merge replay summaries (of shards) into one, last record per set winning, and print its
+    /// digest.
+    MergeSummaries {
+        /// The shards' PREFIX.jsonl files.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// The merged summary's prefix (PREFIX.jsonl and PREFIX.csv are written).
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Turn another system's frames and calibration into a rollscan frame set (docs/import.md).
     Import {
@@ -182,13 +211,31 @@ fn main() -> ExitCode {
         .with_target(false)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    match run(cli) {
+    let code = match run(cli) {
         Ok(code) => code,
         Err(e) => {
             tracing::error!("{e:#}");
             ExitCode::FAILURE
         }
+    };
+    // For the tests' memory bounds: this process's own peak resident set (VmHWM).
+    if std::env::var_os("ROLLSCAN_REPORT_PEAK_RSS").is_some()
+        && let Some(kib) = std::fs::read_to_string("/proc/self/status")
+            .ok()
+            .and_then(|s| {
+                s.lines().find_map(|l| {
+                    l.strip_prefix("VmHWM:")?
+                        .trim()
+                        .strip_suffix("kB")?
+                        .trim()
+                        .parse::<u64>()
+                        .ok()
+                })
+            })
+    {
+        eprintln!("rollscan peak RSS: {kib} KiB");
     }
+    code
 }
 
 fn run(cli: Cli) -> Result<ExitCode> {
@@ -262,34 +309,65 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Mode::Replay {
             dirs,
+            list,
             out,
             no_unwrap,
+            fail_fast,
+            summary,
+            shard,
+            jobs,
+            retry_failed,
         } => {
-            let spool = out.unwrap_or_else(|| cfg.file.output.spool_dir.clone());
-            let (mut failed, mut refused) = (0, 0);
-            for d in &dirs {
-                match rollscan::app::replay_one(&cfg, d, &spool, !no_unwrap) {
-                    Ok(w) => {
-                        println!("{}", w.dir.display());
-                        if w.refused {
-                            tracing::error!("{}: not a finger, no print", d.display());
-                            refused += 1;
-                        }
-                    }
-                    Err(e) => {
-                        // The error names the frame set (its file, or the folder as context).
-                        tracing::error!("{e:#}");
-                        failed += 1;
-                    }
-                }
+            use rollscan::batch;
+            if dirs.is_empty() && list.is_none() {
+                anyhow::bail!(
+                    "replay: name frame set folders, folders holding them, or --list FILE"
+                );
             }
+            if !(1..=batch::MAX_JOBS).contains(&jobs) {
+                anyhow::bail!("--jobs: 1 to {}, not {jobs}", batch::MAX_JOBS);
+            }
+            let spool = out.unwrap_or_else(|| cfg.file.output.spool_dir.clone());
+            let sets = batch::find_sets(&dirs, list.as_deref())?;
+            let summary = summary.or_else(|| {
+                (sets.len() > 1).then(|| match shard {
+                    Some(s) => spool.join(format!("replay-summary-{}-of-{}", s.index, s.count)),
+                    None => spool.join("replay-summary"),
+                })
+            });
+            let opts = batch::Options {
+                spool,
+                print: !no_unwrap,
+                keep_going: !fail_fast,
+                summary,
+                shard,
+                jobs,
+                retry_failed,
+                bar: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+                log_every: std::time::Duration::from_secs(10),
+                quiet: cli.quiet,
+            };
+            let o = batch::run(&cfg, &sets, &opts)?;
+            let failed = o.records.iter().filter(|r| r.status == "failed").count();
+            let refused = o
+                .records
+                .iter()
+                .filter(|r| r.status == "not_a_finger")
+                .count();
             if failed > 0 {
-                tracing::error!("{failed} of {} frame sets failed", dirs.len());
+                tracing::error!("{failed} of {} frame sets failed", o.records.len());
                 return Ok(ExitCode::FAILURE);
             }
             if refused > 0 {
                 return Ok(ExitCode::from(EXIT_NOT_A_FINGER));
             }
+        }
+        Mode::MergeSummaries { files, out } => {
+            use rollscan::batch;
+            let all = batch::merge(&files)?;
+            batch::write_summary(&out, &all)?;
+            eprint!("{}", batch::digest(&all, 0, std::time::Duration::ZERO));
+            println!("{}", batch::summary_paths(&out).0.display());
         }
         Mode::Import {
             src,

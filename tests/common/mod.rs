@@ -67,8 +67,11 @@ pub fn rollscan(args: &[&str]) -> Output {
         .expect("run rollscan")
 }
 
-/// Runs the binary and measures it: its output, and its own peak resident set in KiB (from
-/// `wait4`'s resource usage of that one child, so other tests' children do not count).
+/// Runs the binary and measures it: its output, and its own peak resident set in KiB. The binary
+/// reports its VmHWM at exit (`ROLLSCAN_REPORT_PEAK_RSS`): that counts only its own address
+/// space, while `wait4`'s `ru_maxrss` (the fallback) also takes in the test process's own peak
+/// when the child was spawned by vfork (Linux records the old address space's high-water mark
+/// at exec), which made the figure depend on what other tests held at the time.
 // Waited for by wait4 (which reports its resource usage), not by `Child::wait`.
 #[allow(dead_code, clippy::zombie_processes)]
 pub fn rollscan_measured(args: &[&str]) -> (Output, u64) {
@@ -76,6 +79,7 @@ pub fn rollscan_measured(args: &[&str]) -> (Output, u64) {
     use std::os::unix::process::ExitStatusExt;
     let mut child = Command::new(env!("CARGO_BIN_EXE_rollscan"))
         .args(args)
+        .env("ROLLSCAN_REPORT_PEAK_RSS", "1")
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -100,7 +104,15 @@ pub fn rollscan_measured(args: &[&str]) -> (Output, u64) {
         stdout: out,
         stderr: err,
     };
-    (output, ru.ru_maxrss as u64)
+    let reported = String::from_utf8_lossy(&output.stderr)
+        .lines()
+        .find_map(|l| {
+            l.strip_prefix("rollscan peak RSS: ")?
+                .strip_suffix(" KiB")?
+                .parse()
+                .ok()
+        });
+    (output, reported.unwrap_or(ru.ru_maxrss as u64))
 }
 
 pub fn stderr(o: &Output) -> String {
