@@ -517,16 +517,26 @@ pub fn run(cfg: &Config, sets: &[PathBuf], opts: &Options) -> Result<Outcome> {
     let stop = std::sync::atomic::AtomicBool::new(false);
     let mut progress = progress;
     std::thread::scope(|scope| -> Result<()> {
+        let stop = &stop;
         for _ in 0..jobs {
             let (rx, tx) = (job_rx.clone(), res_tx.clone());
             scope.spawn(move || {
                 for (set, key) in rx {
-                    let _ = tx.send(replay_record(cfg, &set, key, &opts.spool, opts.print));
+                    // After a failure under --fail-fast, queued sets are dropped unrecorded
+                    // (a rerun does them).
+                    if stop.load(std::sync::atomic::Ordering::SeqCst) {
+                        continue;
+                    }
+                    let r = replay_record(cfg, &set, key, &opts.spool, opts.print);
+                    if r.status == "failed" && !opts.keep_going {
+                        stop.store(true, std::sync::atomic::Ordering::SeqCst);
+                    }
+                    let _ = tx.send(r);
                 }
             });
         }
         drop(res_tx);
-        let feeder = scope.spawn(|| {
+        let feeder = scope.spawn(move || {
             for t in todo {
                 if stop.load(std::sync::atomic::Ordering::SeqCst) {
                     break;

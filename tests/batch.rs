@@ -202,6 +202,21 @@ fn a_batch_keeps_going_records_every_set_and_shards_partition_it() {
     a.sort_by_key(key);
     b.sort_by_key(key);
     assert_eq!(a, b);
+
+    // --fail-fast, one job: the sets in order up to the first damaged one (set-04), then none.
+    let ff = t.path().join("fail-fast");
+    let o = replay(&[
+        arch.to_str().unwrap(),
+        "--out",
+        ff.to_str().unwrap(),
+        "--no-unwrap",
+        "--fail-fast",
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let rs = records(&ff.join("replay-summary.jsonl"));
+    let status: Vec<&str> = rs.iter().map(|r| r["status"].as_str().unwrap()).collect();
+    assert_eq!(status, ["ok", "ok", "ok", "ok", "failed"], "{rs:?}");
+    assert!(rs[4]["set"].as_str().unwrap().ends_with("set-04"));
 }
 
 /// A run killed part-way and started again finishes the rest without redoing any set the

@@ -211,6 +211,218 @@ fn project(p: &[f64], pose: &[f64], b: [f64; 2]) -> [f64; 2] {
     [p[0] * x + p[2], p[1] * y + p[3]]
 }
 
+/// Forward-mode automatic differentiation for the reprojection: a value with its derivatives
+/// with respect to the (at most [`SLOTS`]) parameters one observation depends on — its device's
+/// nine intrinsics, the device's pose relative to the first device (rig fits), the view's pose.
+mod dual {
+    use std::ops::{Add, Div, Mul, Neg, Sub};
+
+    pub const SLOTS: usize = 21;
+
+    #[derive(Clone, Copy, Debug)]
+    pub struct D {
+        pub v: f64,
+        pub g: [f64; SLOTS],
+    }
+
+    impl D {
+        pub fn c(v: f64) -> D {
+            D { v, g: [0.0; SLOTS] }
+        }
+        /// Parameter `slot` at value `v`.
+        pub fn var(v: f64, slot: usize) -> D {
+            let mut g = [0.0; SLOTS];
+            g[slot] = 1.0;
+            D { v, g }
+        }
+        fn map(self, v: f64, dv: f64) -> D {
+            let mut g = self.g;
+            for x in g.iter_mut() {
+                *x *= dv;
+            }
+            D { v, g }
+        }
+        pub fn sqrt(self) -> D {
+            let r = self.v.sqrt();
+            self.map(r, 0.5 / r)
+        }
+        pub fn sin(self) -> D {
+            self.map(self.v.sin(), self.v.cos())
+        }
+        pub fn cos(self) -> D {
+            self.map(self.v.cos(), -self.v.sin())
+        }
+    }
+
+    impl Add for D {
+        type Output = D;
+        fn add(self, o: D) -> D {
+            let mut g = self.g;
+            for (a, b) in g.iter_mut().zip(o.g) {
+                *a += b;
+            }
+            D { v: self.v + o.v, g }
+        }
+    }
+    impl Sub for D {
+        type Output = D;
+        fn sub(self, o: D) -> D {
+            self + (-o)
+        }
+    }
+    impl Neg for D {
+        type Output = D;
+        fn neg(self) -> D {
+            self.map(-self.v, -1.0)
+        }
+    }
+    impl Mul for D {
+        type Output = D;
+        fn mul(self, o: D) -> D {
+            let mut g = [0.0; SLOTS];
+            for (k, x) in g.iter_mut().enumerate() {
+                *x = self.g[k] * o.v + o.g[k] * self.v;
+            }
+            D { v: self.v * o.v, g }
+        }
+    }
+    impl Mul<f64> for D {
+        type Output = D;
+        fn mul(self, o: f64) -> D {
+            self.map(self.v * o, o)
+        }
+    }
+    impl Div for D {
+        type Output = D;
+        fn div(self, o: D) -> D {
+            let inv = 1.0 / o.v;
+            let mut g = [0.0; SLOTS];
+            for (k, x) in g.iter_mut().enumerate() {
+                *x = (self.g[k] - self.v * inv * o.g[k]) * inv;
+            }
+            D { v: self.v * inv, g }
+        }
+    }
+    impl Add<f64> for D {
+        type Output = D;
+        fn add(self, o: f64) -> D {
+            D {
+                v: self.v + o,
+                g: self.g,
+            }
+        }
+    }
+
+    fn cross(a: [D; 3], b: [D; 3]) -> [D; 3] {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    }
+
+    /// `p` rotated by the rotation vector `w` (Rodrigues: p + A·w×p + B·w×(w×p), A = sin θ/θ,
+    /// B = (1 − cos θ)/θ², by their series below θ = 1e-4).
+    pub fn rotate(w: [D; 3], p: [D; 3]) -> [D; 3] {
+        let t2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+        let (a, b) = if t2.v < 1e-8 {
+            (D::c(1.0) - t2 * (1.0 / 6.0), D::c(0.5) - t2 * (1.0 / 24.0))
+        } else {
+            let t = t2.sqrt();
+            (t.sin() / t, (D::c(1.0) - t.cos()) / t2)
+        };
+        let wp = cross(w, p);
+        let wwp = cross(w, wp);
+        [
+            p[0] + a * wp[0] + b * wwp[0],
+            p[1] + a * wp[1] + b * wwp[1],
+            p[2] + a * wp[2] + b * wwp[2],
+        ]
+    }
+}
+
+/// [`project`] with its derivatives: slots 0–8 the intrinsics `p`, 9–14 the device pose `dev`
+/// (applied after the view pose; `None` for the first device), 15–20 the view pose.
+fn project_dual(p: &[f64], dev: Option<&[f64]>, view: &[f64], b: [f64; 2]) -> [dual::D; 2] {
+    use dual::D;
+    let v = |x: &[f64], at: usize, k: usize| D::var(x[k], at + k);
+    let x = [D::c(b[0]), D::c(b[1]), D::c(0.0)];
+    let rv = dual::rotate([v(view, 15, 0), v(view, 15, 1), v(view, 15, 2)], x);
+    let mut c = [
+        rv[0] + v(view, 15, 3),
+        rv[1] + v(view, 15, 4),
+        rv[2] + v(view, 15, 5),
+    ];
+    if let Some(dp) = dev {
+        let rd = dual::rotate([v(dp, 9, 0), v(dp, 9, 1), v(dp, 9, 2)], c);
+        c = [
+            rd[0] + v(dp, 9, 3),
+            rd[1] + v(dp, 9, 4),
+            rd[2] + v(dp, 9, 5),
+        ];
+    }
+    let (x, y) = (c[0] / c[2], c[1] / c[2]);
+    let (fx, fy, cx, cy) = (v(p, 0, 0), v(p, 0, 1), v(p, 0, 2), v(p, 0, 3));
+    let (k1, k2, p1, p2, k3) = (v(p, 0, 4), v(p, 0, 5), v(p, 0, 6), v(p, 0, 7), v(p, 0, 8));
+    let r2 = x * x + y * y;
+    let radial = D::c(1.0) + r2 * (k1 + r2 * (k2 + r2 * k3));
+    let xd = x * radial + p1 * x * y * 2.0 + p2 * (r2 + x * x * 2.0);
+    let yd = y * radial + p1 * (r2 + y * y * 2.0) + p2 * x * y * 2.0;
+    [fx * xd + cx, fy * yd + cy]
+}
+
+/// The Jacobian over the free parameters of residuals built from observations: `rows(k)` gives
+/// observation k's two rows' dual residual and, per slot, the parameter index it stands for
+/// (`None`: unused); `scale(k)` its weight.
+fn sparse_jacobian(
+    n_obs: usize,
+    n_params: usize,
+    free: &[usize],
+    obs: impl Fn(usize) -> ([dual::D; 2], [Option<usize>; dual::SLOTS], f64),
+) -> DMatrix<f64> {
+    let mut col_of = vec![None; n_params];
+    for (c, &f) in free.iter().enumerate() {
+        col_of[f] = Some(c);
+    }
+    let mut j = DMatrix::zeros(2 * n_obs, free.len());
+    for k in 0..n_obs {
+        let (q, slots, w) = obs(k);
+        for (slot, idx) in slots.iter().enumerate() {
+            if let Some(col) = idx.and_then(|i| col_of[i]) {
+                j[(2 * k, col)] += q[0].g[slot] * w;
+                j[(2 * k + 1, col)] += q[1].g[slot] * w;
+            }
+        }
+    }
+    j
+}
+
+/// The single-camera fit's Jacobian (intrinsics at 0–8, view v's pose at 9 + 6v).
+fn camera_jacobian(params: &DVector<f64>, views: &[&View], free: &[usize]) -> DMatrix<f64> {
+    let s = params.as_slice();
+    let index: Vec<(usize, usize)> = views
+        .iter()
+        .enumerate()
+        .flat_map(|(vi, v)| (0..v.pixels.len()).map(move |k| (vi, k)))
+        .collect();
+    sparse_jacobian(index.len(), s.len(), free, |k| {
+        let (vi, q) = index[k];
+        let pose = &s[9 + 6 * vi..15 + 6 * vi];
+        let mut slots = [None; dual::SLOTS];
+        for (i, sl) in slots.iter_mut().enumerate().take(9) {
+            *sl = Some(i);
+        }
+        for i in 0..6 {
+            slots[15 + i] = Some(9 + 6 * vi + i);
+        }
+        (
+            project_dual(&s[..9], None, pose, views[vi].board_mm[q]),
+            slots,
+            1.0,
+        )
+    })
+}
+
 fn residuals(params: &DVector<f64>, views: &[&View]) -> DVector<f64> {
     let n: usize = views.iter().map(|v| v.pixels.len()).sum();
     let mut r = DVector::zeros(2 * n);
@@ -227,27 +439,19 @@ fn residuals(params: &DVector<f64>, views: &[&View]) -> DVector<f64> {
     r
 }
 
-/// Levenberg–Marquardt on `residuals` over the parameters `free` indexes (the rest held),
-/// forward-difference Jacobian; returns the parameters and the final Jacobian (free columns).
+/// Levenberg–Marquardt on `residuals` over the parameters `free` indexes (the rest held), with
+/// the Jacobian (free columns) from `jacobian` (automatic differentiation, [`dual`]); returns
+/// the parameters and the final Jacobian.
 fn levenberg_marquardt(
     mut p: DVector<f64>,
     free: &[usize],
     residuals: impl Fn(&DVector<f64>) -> DVector<f64>,
+    jac: impl Fn(&DVector<f64>) -> DMatrix<f64>,
 ) -> (DVector<f64>, DMatrix<f64>) {
     let mut r = residuals(&p);
     let mut cost = r.norm_squared();
     let mut mu = 1e-3;
-    let jacobian = |p: &DVector<f64>, r: &DVector<f64>| {
-        let mut j = DMatrix::zeros(r.len(), free.len());
-        for (col, &c) in free.iter().enumerate() {
-            let h = 1e-7 * p[c].abs().max(1e-2);
-            let mut q = p.clone();
-            q[c] += h;
-            let rq = residuals(&q);
-            j.set_column(col, &((rq - r) / h));
-        }
-        j
-    };
+    let jacobian = |p: &DVector<f64>, _r: &DVector<f64>| jac(p);
     let mut j = jacobian(&p, &r);
     for _ in 0..100 {
         let jtj = j.transpose() * &j;
@@ -470,7 +674,12 @@ fn calibrate_views(
         let free: Vec<usize> = (0..p.len())
             .filter(|&c| c != 8 || params.estimate_k3)
             .collect();
-        let (q, j) = levenberg_marquardt(p.clone(), &free, |p| residuals(p, &used));
+        let (q, j) = levenberg_marquardt(
+            p.clone(),
+            &free,
+            |p| residuals(p, &used),
+            |p| camera_jacobian(p, &used, &free),
+        );
         let r = residuals(&q, &used);
         let mut per_view = Vec::new();
         let mut k0 = 0;
@@ -748,7 +957,35 @@ pub fn refine_rig(
         }
         r
     };
-    let (q, j) = levenberg_marquardt(p0, &free, residuals);
+    let n_params = p0.len();
+    let jac = |p: &DVector<f64>| {
+        let s = p.as_slice();
+        sparse_jacobian(obs.len(), n_params, &free, |k| {
+            let o = &obs[k];
+            let mut slots = [None; dual::SLOTS];
+            for (i, sl) in slots.iter_mut().enumerate().take(9) {
+                *sl = Some(9 * o.device + i);
+            }
+            let dev = (o.device > 0).then(|| {
+                for i in 0..6 {
+                    slots[9 + i] = Some(dev_at(o.device) + i);
+                }
+                &s[dev_at(o.device)..dev_at(o.device) + 6]
+            });
+            for i in 0..6 {
+                slots[15 + i] = Some(view_at(o.view) + i);
+            }
+            let q = project_dual(
+                &s[9 * o.device..9 * o.device + 9],
+                dev,
+                &s[view_at(o.view)..view_at(o.view) + 6],
+                o.board_mm,
+            );
+            let wgt = 1.0 / sigma_px.get(o.device).copied().unwrap_or(1.0).max(1e-6);
+            (q, slots, wgt)
+        })
+    };
+    let (q, j) = levenberg_marquardt(p0, &free, residuals, jac);
     let r = residuals(&q);
     let unweight =
         |k: usize, o: &Observation| r[k] * sigma_px.get(o.device).copied().unwrap_or(1.0).max(1e-6);
@@ -946,4 +1183,57 @@ pub fn calibrate_rig(
         cameras,
         fit,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The automatic derivatives of the reprojection agree with central differences of
+    /// [`project`] (through a composed device pose, with distortion and a large rotation).
+    #[test]
+    fn automatic_derivatives_match_finite_differences() {
+        let intr = [
+            3900.0, 3890.0, 640.0, 512.0, -0.05, 0.02, 2e-4, -1e-4, 0.003,
+        ];
+        let dev = [0.1, -0.7, 0.05, 40.0, -2.0, 15.0];
+        let view = [2.9, 0.3, -0.2, -5.0, 3.0, 110.0];
+        let b = [7.2, 4.8];
+        let compose = |dev: &[f64], view: &[f64]| {
+            let rd = Rotation3::new(Vector3::new(dev[0], dev[1], dev[2]));
+            let rv = Rotation3::new(Vector3::new(view[0], view[1], view[2]));
+            let r = (rd * rv).scaled_axis();
+            let t =
+                rd * Vector3::new(view[3], view[4], view[5]) + Vector3::new(dev[3], dev[4], dev[5]);
+            [r.x, r.y, r.z, t.x, t.y, t.z]
+        };
+        let q = project_dual(&intr, Some(&dev), &view, b);
+        let plain = project(&intr, &compose(&dev, &view), b);
+        assert!((q[0].v - plain[0]).abs() < 1e-9 && (q[1].v - plain[1]).abs() < 1e-9);
+        let mut all: Vec<f64> = intr.to_vec();
+        all.extend_from_slice(&dev);
+        all.extend_from_slice(&view);
+        for slot in 0..dual::SLOTS {
+            let h = 1e-6 * all[slot].abs().max(0.1);
+            let at = |d: f64| {
+                let mut a = all.clone();
+                a[slot] += d;
+                project(&a[..9], &compose(&a[9..15], &a[15..21]), b)
+            };
+            let (hi, lo) = (at(h), at(-h));
+            for c in 0..2 {
+                let fd = (hi[c] - lo[c]) / (2.0 * h);
+                let ad = q[c].g[slot];
+                assert!(
+                    (fd - ad).abs() <= 1e-5 * fd.abs().max(1.0),
+                    "slot {slot}, coordinate {c}: automatic {ad}, finite differences {fd}"
+                );
+            }
+        }
+        // The small-angle series agrees with the closed form at its switch.
+        let tiny = [1e-5, -2e-5, 0.5e-5, 0.0, 0.0, 100.0];
+        let q = project_dual(&intr, None, &tiny, b);
+        let p = project(&intr, &tiny, b);
+        assert!((q[0].v - p[0]).abs() < 1e-9 && (q[1].v - p[1]).abs() < 1e-9);
+    }
 }
