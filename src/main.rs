@@ -86,7 +86,10 @@ enum Mode {
         /// false).
         #[arg(long)]
         no_unwrap: bool,
-        /// Start no further set once one fails (the default goes on and records the failure).
+        /// Go on past a failed set, recording its error (the default; for scripts that say so).
+        #[arg(long, conflicts_with = "fail_fast")]
+        keep_going: bool,
+        /// Start no further set once one fails.
         #[arg(long)]
         fail_fast: bool,
         /// The summary's path prefix (PREFIX.jsonl and PREFIX.csv); a rerun with the same one
@@ -312,6 +315,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             list,
             out,
             no_unwrap,
+            keep_going: _,
             fail_fast,
             summary,
             shard,

@@ -87,6 +87,7 @@ fn a_batch_keeps_going_records_every_set_and_shards_partition_it() {
         "--no-unwrap",
         "--jobs",
         "2",
+        "--keep-going",
     ]);
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(1), "{err}");
