@@ -1,9 +1,7 @@
 //! Batch replay (docs/batch.md): many frame sets, some damaged, through `rollscan replay` with
 //! its summary, resume, shards and progress output.
 
-mod common;
-
-use common::{TempDir, copy_tree, record_small, rollscan, small, stderr};
+use crate::common::{TempDir, copy_tree, record_small, rollscan, small, stderr};
 use serde_json::Value;
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};

@@ -1,7 +1,12 @@
 //! The built binary end to end on the small simulated rig: scan folders, record/replay, and bad
 //! input (each case must fail with a message naming the file and field, and leave no scan folder).
 
+#[path = "../common/mod.rs"]
 mod common;
+// The other command-line suites, in this one binary (one link instead of four in CI).
+mod batch;
+mod import;
+mod plausibility;
 use common::*;
 use std::path::{Path, PathBuf};
 

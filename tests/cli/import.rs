@@ -3,8 +3,7 @@
 //! back and replays to the same cloud bit for bit, and malformed inputs are refused naming the
 //! file and field, with nothing written.
 
-mod common;
-use common::*;
+use crate::common::*;
 use rollscan::import::calibration::rig_to_filestorage;
 use rollscan::import::filestorage::{self, Node};
 use std::path::{Path, PathBuf};

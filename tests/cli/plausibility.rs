@@ -2,8 +2,7 @@
 //! (issue 9): a wrong shift sign or orientation names the key; a sphere, a flat plate and a
 //! 200 mm object are refused as "not a finger" before any unwrap, with the cloud still written.
 
-mod common;
-use common::*;
+use crate::common::*;
 use std::path::{Path, PathBuf};
 
 fn record(dir: &Path) -> PathBuf {
