@@ -93,22 +93,27 @@ const METHODS: [Method; 6] = [
     Method::Springs,
 ];
 
-/// One member in every pose: the default method (`surface`) must beat every other method on
+/// One member in one pose: the default method (`surface`) must beat every other method on
 /// all-pairs and local error; the cylindrical baseline is reported. The scan's base-mesh
 /// geodesics must agree with the truth (no solver bias), and the truth with the closed form on
 /// a straight body.
-fn member(index: usize) {
+fn member(index: usize, pi: usize) {
     let m = &FAMILY[index];
-    let dir =
-        std::env::temp_dir().join(format!("rollscan-family-{}-{}", std::process::id(), m.name));
+    let dir = std::env::temp_dir().join(format!(
+        "rollscan-family-{}-{}-{pi}",
+        std::process::id(),
+        m.name
+    ));
     std::fs::create_dir_all(&dir).unwrap();
     let mut table = String::new();
     let only: Option<usize> = std::env::var("FAMILY_POSE")
         .ok()
         .and_then(|v| v.parse().ok());
-    for (pi, (pose_name, _)) in POSES.into_iter().enumerate() {
+    let pose_name = POSES[pi].0;
+    // One member in one pose per test, so the 15 balance over the test threads.
+    {
         if only.is_some_and(|o| o != pi) {
-            continue;
+            return;
         }
         let cfg = config(m, pi, &dir);
         assert_eq!(
@@ -392,26 +397,76 @@ fn analytic_mesh_bias(name: &str, scanner: &SimScanner) {
 }
 
 #[test]
-fn round_finger() {
-    member(0);
+fn round_finger_straight() {
+    member(0, 0);
 }
 
 #[test]
-fn tapered_finger() {
-    member(1);
+fn round_finger_rolled_plus_20() {
+    member(0, 1);
 }
 
 #[test]
-fn bent_finger() {
-    member(2);
+fn round_finger_rolled_minus_20() {
+    member(0, 2);
 }
 
 #[test]
-fn thumb() {
-    member(3);
+fn tapered_finger_straight() {
+    member(1, 0);
 }
 
 #[test]
-fn child_finger() {
-    member(4);
+fn tapered_finger_rolled_plus_20() {
+    member(1, 1);
+}
+
+#[test]
+fn tapered_finger_rolled_minus_20() {
+    member(1, 2);
+}
+
+#[test]
+fn bent_finger_straight() {
+    member(2, 0);
+}
+
+#[test]
+fn bent_finger_rolled_plus_20() {
+    member(2, 1);
+}
+
+#[test]
+fn bent_finger_rolled_minus_20() {
+    member(2, 2);
+}
+
+#[test]
+fn thumb_straight() {
+    member(3, 0);
+}
+
+#[test]
+fn thumb_rolled_plus_20() {
+    member(3, 1);
+}
+
+#[test]
+fn thumb_rolled_minus_20() {
+    member(3, 2);
+}
+
+#[test]
+fn child_finger_straight() {
+    member(4, 0);
+}
+
+#[test]
+fn child_finger_rolled_plus_20() {
+    member(4, 1);
+}
+
+#[test]
+fn child_finger_rolled_minus_20() {
+    member(4, 2);
 }
