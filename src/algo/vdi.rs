@@ -106,18 +106,25 @@ pub fn fit_sphere(points: &[Vector3<f64>]) -> Option<SphereFit> {
     })
 }
 
-/// The orthogonal least-squares plane (the smallest principal axis of the points).
-pub fn fit_plane(points: &[Vector3<f64>]) -> Option<PlaneFit> {
-    if points.len() < MIN_POINTS {
-        return None;
-    }
+/// The points' mean and the eigen-decomposition of their scatter matrix (non-empty `points`).
+fn principal_axes(
+    points: &[Vector3<f64>],
+) -> (Vector3<f64>, nalgebra::SymmetricEigen<f64, nalgebra::U3>) {
     let mean = points.iter().sum::<Vector3<f64>>() / points.len() as f64;
     let mut cov = Matrix3::<f64>::zeros();
     for p in points {
         let q = p - mean;
         cov += q * q.transpose();
     }
-    let eig = cov.symmetric_eigen();
+    (mean, cov.symmetric_eigen())
+}
+
+/// The orthogonal least-squares plane (the smallest principal axis of the points).
+pub fn fit_plane(points: &[Vector3<f64>]) -> Option<PlaneFit> {
+    if points.len() < MIN_POINTS {
+        return None;
+    }
+    let (mean, eig) = principal_axes(points);
     let k = eig.eigenvalues.imin();
     let normal = eig.eigenvectors.column(k).into_owned();
     if !normal.iter().all(|v| v.is_finite()) {
@@ -140,13 +147,7 @@ pub fn split_ball_bar(points: &[Vector3<f64>]) -> (Vec<Vector3<f64>>, Vec<Vector
     if points.is_empty() {
         return (Vec::new(), Vec::new());
     }
-    let mean = points.iter().sum::<Vector3<f64>>() / points.len() as f64;
-    let mut cov = Matrix3::<f64>::zeros();
-    for p in points {
-        let q = p - mean;
-        cov += q * q.transpose();
-    }
-    let eig = cov.symmetric_eigen();
+    let (mean, eig) = principal_axes(points);
     let axis = eig.eigenvectors.column(eig.eigenvalues.imax()).into_owned();
     let (lo, hi) = points
         .iter()
