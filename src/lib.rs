@@ -16,6 +16,7 @@ pub mod calibration;
 pub mod config;
 pub mod ctl;
 pub mod daemon;
+pub mod formats;
 pub mod hw;
 pub mod import;
 pub mod limits;

@@ -176,6 +176,21 @@ enum Mode {
         #[arg(required = true, trailing_var_arg = true, allow_hyphen_values = true)]
         command: Vec<String>,
     },
+    /// Convert between an 8-bit gray PNG and WSQ (FBI WSQ 3.1, docs/outputs.md): a WSQ input
+    /// is decoded to PNG, anything else encoded to WSQ.
+    Wsq {
+        /// The image to convert.
+        input: PathBuf,
+        /// The file to write (replaced atomically).
+        #[arg(long)]
+        out: PathBuf,
+        /// Bits per pixel when encoding (0.75 ≈ 15:1, the FBI's rate for 500 ppi prints).
+        #[arg(long, default_value_t = rollscan::formats::wsq::DEFAULT_BITRATE)]
+        bitrate: f32,
+        /// Resolution recorded when encoding, when the PNG does not carry one.
+        #[arg(long, default_value_t = 500)]
+        ppi: u32,
+    },
     /// Time decode and triangulation on the simulated rig and report peak memory.
     Bench {
         /// Repetitions of each timed run (the median is reported).
@@ -425,6 +440,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
         }
         Mode::Bench { repeat } => rollscan::bench::run(&cfg, repeat)?,
+        Mode::Wsq {
+            input,
+            out,
+            bitrate,
+            ppi,
+        } => rollscan::formats::convert_wsq(&input, &out, bitrate, ppi)?,
     }
     Ok(ExitCode::SUCCESS)
 }
