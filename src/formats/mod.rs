@@ -2,6 +2,9 @@
 //! ANSI/NIST-ITL transactions ([`an2k`]), ISO/IEC 19794-4 finger image records ([`iso19794`]),
 //! and the finger positions and impression types they label images with ([`finger`]).
 
+pub mod an2k;
+pub mod finger;
+pub mod iso19794;
 pub mod wsq;
 
 use anyhow::{Context, Result, bail};
