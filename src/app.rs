@@ -32,6 +32,9 @@ use std::time::Instant;
 pub struct Report {
     pub rollscan_version: &'static str,
     pub scan_id: String,
+    /// The finger the scan holds (`scan --finger`, `ctl scan --finger`, `output.finger`), as
+    /// every record labels it.
+    pub finger_position: FingerLabel,
     pub source: Source,
     pub stages: Vec<StageTime>,
     pub cameras: Vec<CameraReport>,
@@ -47,6 +50,23 @@ pub struct Report {
     pub decode: Option<DecodeReport>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub unwrap: Option<UnwrapReport>,
+}
+
+/// A finger position by name and by its ANSI/NIST-ITL / ISO code (FGP).
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct FingerLabel {
+    pub name: crate::formats::finger::FingerPosition,
+    pub code: u8,
+}
+
+impl FingerLabel {
+    pub fn of(cfg: &Config) -> FingerLabel {
+        let f = cfg.file.output.finger;
+        FingerLabel {
+            name: f,
+            code: f.code(),
+        }
+    }
 }
 
 /// The unwrap section of `report.json` (docs/outputs.md).
@@ -141,13 +161,41 @@ pub struct FusedParts {
 }
 
 impl UnwrapOut {
-    /// Writes print.png, mask.png, stretch.png and (if asked) ridges.ply into a staged folder.
-    fn write(&self, stage: &StagingDir, cfg: &Config, points: &[[f32; 3]]) -> Result<()> {
+    /// Writes the print in `output.formats` (print.png, print.wsq, print.an2, print.fir,
+    /// mesh.obj + mesh.mtl), mask.png, stretch.png and (if asked) ridges.ply into a staged folder.
+    fn write(
+        &self,
+        stage: &StagingDir,
+        cfg: &Config,
+        points: &[[f32; 3]],
+        scan_id: &str,
+    ) -> Result<()> {
+        use crate::config::OutputFormat;
         let p = &self.print;
-        let png = output::png_gray8(p.width, p.height, &p.gray, Some(p.ppi));
-        stage
-            .write("print.png", &png)
-            .context("writing print.png")?;
+        let formats = &cfg.file.output.formats;
+        if formats.contains(&OutputFormat::Png) {
+            let png = output::png_gray8(p.width, p.height, &p.gray, Some(p.ppi));
+            stage
+                .write("print.png", &png)
+                .context("writing print.png")?;
+        }
+        let labels = crate::formats::Labels {
+            scan_id,
+            finger: cfg.file.output.finger,
+            utc: utc_now(),
+            records: &cfg.file.output.records,
+        };
+        let img = crate::formats::RecordImage::of(p.width, p.height, p.ppi, &p.gray);
+        for (name, bytes) in crate::formats::record_files(&img, &labels, formats)? {
+            stage
+                .write(name, &bytes)
+                .with_context(|| format!("writing {name}"))?;
+        }
+        if formats.contains(&OutputFormat::Obj) {
+            let (obj, mtl) = textured_mesh(&self.unwrapped, p);
+            stage.write("mesh.obj", &obj).context("writing mesh.obj")?;
+            stage.write("mesh.mtl", &mtl).context("writing mesh.mtl")?;
+        }
         let mask: Vec<u8> = p.mask.iter().map(|&m| if m { 255 } else { 0 }).collect();
         let png = output::png_gray8(p.width, p.height, &mask, Some(p.ppi));
         stage.write("mask.png", &png).context("writing mask.png")?;
@@ -182,6 +230,59 @@ impl UnwrapOut {
         }
         Ok(())
     }
+}
+
+/// The print pixel (x right, y down, pixel centres at integers) of a print-frame point, mm.
+pub fn print_pixel(p: &Print, uw: [f64; 2]) -> [f64; 2] {
+    let k = p.px_per_mm();
+    [(uw[0] - p.origin_mm[0]) * k, (uw[1] - p.origin_mm[1]) * k]
+}
+
+/// The unwrap's base mesh (world mm) with each vertex's print position as its texture
+/// coordinate, as OBJ + MTL with print.png as the texture (MeshLab, Blender, Open3D read it).
+/// Only triangles whose three vertices were unwrapped are kept; OBJ's t runs up the image.
+pub fn textured_mesh(un: &Unwrapped, p: &Print) -> (Vec<u8>, Vec<u8>) {
+    use std::fmt::Write;
+    let mesh = &un.base.mesh;
+    let ok = |v: u32| un.vertex_uw[v as usize].iter().all(|c| c.is_finite());
+    let tris: Vec<[u32; 3]> = mesh
+        .tris
+        .iter()
+        .copied()
+        .filter(|t| t.iter().all(|&v| ok(v)))
+        .collect();
+    let mut index = vec![0u32; mesh.verts.len()];
+    let mut used = Vec::new();
+    for t in &tris {
+        for &v in t {
+            if index[v as usize] == 0 {
+                used.push(v);
+                index[v as usize] = used.len() as u32;
+            }
+        }
+    }
+    let mut o = String::with_capacity(used.len() * 64 + tris.len() * 24);
+    let _ = writeln!(
+        o,
+        "# rollscan {} base mesh, world mm; texture coordinates: print.png\nmtllib mesh.mtl\nusemtl print",
+        env!("CARGO_PKG_VERSION")
+    );
+    for &v in &used {
+        let x = mesh.verts[v as usize];
+        let _ = writeln!(o, "v {:.4} {:.4} {:.4}", x[0], x[1], x[2]);
+    }
+    for &v in &used {
+        let [px, py] = print_pixel(p, un.vertex_uw[v as usize]);
+        let s = (px + 0.5) / p.width as f64;
+        let t = 1.0 - (py + 0.5) / p.height as f64;
+        let _ = writeln!(o, "vt {s:.6} {t:.6}");
+    }
+    for t in &tris {
+        let [a, b, c] = t.map(|v| index[v as usize]);
+        let _ = writeln!(o, "f {a}/{a} {b}/{b} {c}/{c}");
+    }
+    let mtl = "# rollscan: the print as the base mesh's texture\nnewmtl print\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\nmap_Kd print.png\n";
+    (o.into_bytes(), mtl.as_bytes().to_vec())
 }
 
 /// Runs the unwrap stages on a cloud, timing them into `stages`. The `texture` and `fused`
@@ -574,6 +675,18 @@ pub fn new_scan_id() -> String {
     )
 }
 
+/// Now, UTC: (year, month, day, hour, minute, second).
+pub fn utc_now() -> (i64, u32, u32, u32, u32, u32) {
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default()
+        .as_secs();
+    let (days, secs) = ((now / 86_400) as i64, now % 86_400);
+    let (y, m, d) = civil_from_days(days);
+    let s = secs as u32;
+    (y, m, d, s / 3600, s / 60 % 60, s % 60)
+}
+
 /// Days since 1970-01-01 to (year, month, day), proleptic Gregorian (H. Hinnant's algorithm).
 fn civil_from_days(z: i64) -> (i64, u32, u32) {
     let z = z + 719_468;
@@ -604,12 +717,28 @@ pub fn write_scan(
         replay::write_frameset(&stage.path().join("frames"), fs, None)
             .context("recording the frame set")?;
     }
-    let ply = crate::ply::ply_bytes(&result.cloud, cfg.file.output.ply);
+    // Each point's print position beside it when there is a print (docs/outputs.md).
+    let coords: Option<(Vec<f32>, Vec<f32>)> =
+        unwrapped.filter(|_| cfg.file.output.print_coords).map(|u| {
+            u.unwrapped
+                .point_uw
+                .iter()
+                .map(|w| {
+                    let [x, y] = print_pixel(&u.print, [w[0] as f64, w[1] as f64]);
+                    (x as f32, y as f32)
+                })
+                .unzip()
+        });
+    let extra: Vec<(&str, &[f32])> = match &coords {
+        Some((x, y)) => vec![("print_u", x.as_slice()), ("print_v", y.as_slice())],
+        None => Vec::new(),
+    };
+    let ply = crate::ply::ply_bytes_with(&result.cloud, cfg.file.output.ply, &extra);
     stage
         .write("cloud.ply", &ply)
         .context("writing cloud.ply")?;
     if let Some(u) = unwrapped {
-        u.write(&stage, cfg, &result.cloud.points)?;
+        u.write(&stage, cfg, &result.cloud.points, &report.scan_id)?;
     }
     let json = serde_json::to_vec_pretty(report).context("encoding report.json")?;
     stage
@@ -856,6 +985,7 @@ impl SimScanner {
         });
         let report = Report {
             rollscan_version: env!("CARGO_PKG_VERSION"),
+            finger_position: FingerLabel::of(cfg),
             scan_id: new_scan_id(),
             source: Source {
                 kind: "simulated",
@@ -957,6 +1087,7 @@ pub fn unwrap_ply(
         .with_context(|| format!("{}", ply.display()))?;
     let report = Report {
         rollscan_version: env!("CARGO_PKG_VERSION"),
+        finger_position: FingerLabel::of(cfg),
         scan_id: new_scan_id(),
         source: Source {
             kind: "cloud",
@@ -978,7 +1109,7 @@ pub fn unwrap_ply(
     let stage = StagingDir::new(&target)
         .with_context(|| format!("cannot create a folder in {}", spool.display()))?;
     match &ps.out {
-        Some(out) => out.write(&stage, cfg, &cloud.points)?,
+        Some(out) => out.write(&stage, cfg, &cloud.points, &report.scan_id)?,
         // Refused: the folder keeps the cloud it judged beside the report saying why.
         None => stage
             .write(
@@ -1059,6 +1190,7 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path, print: bool) -> Result
     });
     let report = Report {
         rollscan_version: env!("CARGO_PKG_VERSION"),
+        finger_position: FingerLabel::of(cfg),
         scan_id: new_scan_id(),
         source: Source {
             kind: "replay",
@@ -1173,6 +1305,7 @@ pub fn process_capture(
             refuse_wrong_schedule(fs, prepared, &mut result, cfg, &ps)?;
             let report = Report {
                 rollscan_version: env!("CARGO_PKG_VERSION"),
+                finger_position: FingerLabel::of(cfg),
                 scan_id: new_scan_id(),
                 source: Source {
                     kind: "hardware",

@@ -126,6 +126,17 @@ pub struct OutputParams {
     pub ridges_ply: bool,
     /// Unwrap the cloud into print.png and stretch.png; false writes the cloud only.
     pub print: bool,
+    /// The files the print is written as (docs/outputs.md): `png` (print.png), `wsq`
+    /// (print.wsq), `an2k` (print.an2, ANSI/NIST-ITL), `iso19794-4` (print.fir), `obj` (the base
+    /// mesh textured with the print: mesh.obj, mesh.mtl; needs `png`).
+    pub formats: Vec<OutputFormat>,
+    /// The finger a scan holds when the scan command does not say (`scan --finger`,
+    /// `ctl scan --finger`).
+    pub finger: crate::formats::finger::FingerPosition,
+    /// Each cloud point's print position (`print_u`, `print_v`, print pixels) in cloud.ply
+    /// when there is a print.
+    pub print_coords: bool,
+    pub records: RecordParams,
 }
 
 impl Default for OutputParams {
@@ -135,7 +146,123 @@ impl Default for OutputParams {
             ply: PlyEncoding::Binary,
             ridges_ply: false,
             print: true,
+            formats: vec![OutputFormat::Png],
+            finger: Default::default(),
+            print_coords: true,
+            records: RecordParams::default(),
         }
+    }
+}
+
+/// A file format of the print (`output.formats`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum OutputFormat {
+    #[serde(rename = "png")]
+    Png,
+    #[serde(rename = "wsq")]
+    Wsq,
+    #[serde(rename = "an2k")]
+    An2k,
+    #[serde(rename = "iso19794-4")]
+    Iso19794_4,
+    #[serde(rename = "obj")]
+    Obj,
+}
+
+/// Image compression inside the ANSI/NIST and ISO records (`output.records.compression`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RecordCompression {
+    Wsq,
+    Png,
+}
+
+/// `[output.records]`: what the WSQ, ANSI/NIST-ITL and ISO/IEC 19794-4 files say besides the
+/// image (docs/outputs.md, field by field).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordParams {
+    /// WSQ bit rate, bits per pixel (0.75: the FBI's rate for 500 ppi, about 15:1).
+    pub wsq_bitrate: f64,
+    /// How the records hold the image.
+    pub compression: RecordCompression,
+    /// Impression type code (ANSI/NIST-ITL 1-2011 Table 7; 25 = live-scan optical contactless
+    /// rolled).
+    pub impression: u8,
+    /// 1.004 TOT, 1.007 DAI, 1.008 ORI, 14.004 SRC: as the receiving agency assigns them.
+    pub transaction_type: String,
+    pub destination_agency: String,
+    pub originating_agency: String,
+    pub source_agency: String,
+    /// 14.904 MMS: the capture device's make, model and serial number.
+    pub device_make: String,
+    pub device_model: String,
+    pub device_serial: String,
+    /// ISO/IEC 19794-4 capture device technology, vendor and type identifiers (0: unreported).
+    pub device_technology: u8,
+    pub vendor_id: u16,
+    pub device_type_id: u16,
+}
+
+impl Default for RecordParams {
+    fn default() -> Self {
+        RecordParams {
+            wsq_bitrate: crate::formats::wsq::DEFAULT_BITRATE as f64,
+            compression: RecordCompression::Wsq,
+            impression: crate::formats::finger::CONTACTLESS_ROLLED,
+            transaction_type: "RSCAN".into(),
+            destination_agency: "NONE".into(),
+            originating_agency: "NONE".into(),
+            source_agency: "NONE".into(),
+            device_make: "rollscan".into(),
+            device_model: "structured-light".into(),
+            device_serial: "0".into(),
+            device_technology: 0,
+            vendor_id: 0,
+            device_type_id: 0,
+        }
+    }
+}
+
+impl RecordParams {
+    /// The text fields as the records take them: printable ASCII without the separators, and
+    /// within the standards' lengths; the impression a code rollscan knows.
+    pub fn validate(&self) -> Result<(), String> {
+        let fields: [(&str, &str, usize); 7] = [
+            ("transaction_type", &self.transaction_type, 16),
+            ("destination_agency", &self.destination_agency, 35),
+            ("originating_agency", &self.originating_agency, 35),
+            ("source_agency", &self.source_agency, 35),
+            ("device_make", &self.device_make, 50),
+            ("device_model", &self.device_model, 50),
+            ("device_serial", &self.device_serial, 50),
+        ];
+        for (key, v, max) in fields {
+            if v.is_empty() || v.len() > max || !v.bytes().all(|c| (0x20..0x7f).contains(&c)) {
+                return Err(format!(
+                    "{key}: must be 1–{max} printable ASCII characters, not {v:?}"
+                ));
+            }
+        }
+        if !self
+            .transaction_type
+            .bytes()
+            .all(|c| c.is_ascii_alphanumeric())
+        {
+            return Err("transaction_type: letters and digits only".into());
+        }
+        if crate::formats::finger::impression_name(self.impression).is_none() {
+            let codes: Vec<String> = crate::formats::finger::IMPRESSION_CODES
+                .iter()
+                .map(|(c, _)| c.to_string())
+                .collect();
+            return Err(format!(
+                "impression: {} is not one of {}",
+                self.impression,
+                codes.join(", ")
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -393,6 +520,20 @@ impl Config {
         if f.output.spool_dir.as_os_str().is_empty() {
             return Err(self.invalid("output.spool_dir", "must not be empty"));
         }
+        let formats = &f.output.formats;
+        if formats.is_empty() {
+            return Err(self.invalid("output.formats", "must name at least one format"));
+        }
+        if formats.contains(&OutputFormat::Obj) && !formats.contains(&OutputFormat::Png) {
+            return Err(self.invalid(
+                "output.formats",
+                "\"obj\" needs \"png\" (print.png is the mesh's texture)",
+            ));
+        }
+        f.output.records.validate().map_err(|e| {
+            let (key, why) = e.split_once(": ").unwrap_or(("", &e));
+            self.invalid(&format!("output.records.{key}"), why)
+        })?;
         Ok(())
     }
 
@@ -454,6 +595,11 @@ fn merge_under(over: &mut toml::Table, under: toml::Table) {
 /// unbounded work (print pixels ∝ ppi², base cells ∝ 1/cell_mm², landmarks × vertices, sweeps).
 /// docs/config.md lists them ("Ranges"; test-enforced).
 pub const RANGES: &[(&str, f64, f64)] = &[
+    ("output.records.wsq_bitrate", 0.1, 8.0),
+    ("output.records.impression", 0.0, 29.0),
+    ("output.records.device_technology", 0.0, 255.0),
+    ("output.records.vendor_id", 0.0, 65535.0),
+    ("output.records.device_type_id", 0.0, 65535.0),
     ("acquire.exposure_us", 1.0, 1e6),
     ("acquire.period_us", 1.0, 1e6),
     ("acquire.led_current_ma", 0.0, 5000.0),

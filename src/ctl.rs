@@ -4,6 +4,8 @@
 //! numbers bounded, before the daemon acts on it; `fuzz/fuzz_targets/ctl.rs` feeds it any bytes.
 //! The daemon resolves camera ids against its rig afterwards.
 
+use crate::formats::finger::FingerPosition;
+
 /// Longest command line the daemon reads (bytes, newline included); a longer one is refused
 /// without being read further.
 pub const MAX_LINE: usize = 4096;
@@ -27,10 +29,11 @@ pub const FAULTS: &str = "garbage N | drop-reply N | silent | error OP | late-sw
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Command {
     Status,
-    /// Scan now and reply when the scan is done.
-    Scan,
-    /// Queue a scan and reply at once.
-    Trigger,
+    /// Scan now and reply when the scan is done (`scan [--finger POSITION]`: the finger it
+    /// holds, else `output.finger`).
+    Scan(Option<FingerPosition>),
+    /// Queue a scan and reply at once (`trigger [--finger POSITION]`).
+    Trigger(Option<FingerPosition>),
     Reload,
     /// Show the printed target's capture sequence (white, then the schedule along u and v),
     /// record every camera's frames as the next pose of calibration session `.0` (a plain name:
@@ -71,8 +74,22 @@ pub fn parse(raw: &[u8]) -> Result<Command, String> {
     let words: Vec<&str> = line.split_whitespace().collect();
     Ok(match words.as_slice() {
         ["status"] => Command::Status,
-        ["scan"] => Command::Scan,
-        ["trigger"] => Command::Trigger,
+        ["scan"] => Command::Scan(None),
+        ["trigger"] => Command::Trigger(None),
+        [w @ ("scan" | "trigger"), "--finger", f] => {
+            let f: FingerPosition = f.parse().map_err(|_| {
+                format!(
+                    "{w} --finger: {} is not a finger position (right-thumb … right-little, \
+                     left-thumb … left-little, unknown)",
+                    quoted(Some(f)).trim()
+                )
+            })?;
+            if *w == "scan" {
+                Command::Scan(Some(f))
+            } else {
+                Command::Trigger(Some(f))
+            }
+        }
         ["reload"] => Command::Reload,
         ["calibrate-capture", name] => {
             let plain = !name.is_empty()
@@ -94,7 +111,7 @@ pub fn parse(raw: &[u8]) -> Result<Command, String> {
         ["inject", rest @ ..] => Command::Inject(parse_fault(rest)?),
         _ => {
             return Err(format!(
-                "unknown command{} (status, scan, trigger, reload, calibrate-capture SESSION, \
+                "unknown command{} (status, scan [--finger F], trigger [--finger F], reload, calibrate-capture SESSION, \
                  inject FAULT…, clear)",
                 quoted(words.first().copied())
             ));
@@ -180,7 +197,17 @@ mod tests {
     #[test]
     fn commands_parse_and_numbers_are_bounded() {
         assert_eq!(parse(b"status\n"), Ok(Command::Status));
-        assert_eq!(parse(b"  scan  "), Ok(Command::Scan));
+        assert_eq!(parse(b"  scan  "), Ok(Command::Scan(None)));
+        assert_eq!(
+            parse(b"scan --finger left-ring\n"),
+            Ok(Command::Scan(Some(FingerPosition::LeftRing)))
+        );
+        assert_eq!(
+            parse(b"trigger --finger right-thumb"),
+            Ok(Command::Trigger(Some(FingerPosition::RightThumb)))
+        );
+        assert!(parse(b"scan --finger right-toe").is_err());
+        assert!(parse(b"scan --finger").is_err());
         assert_eq!(
             parse(b"inject drop-frame cam1 3\n"),
             Ok(Command::Inject(Fault::DropFrame("cam1".into(), 3)))

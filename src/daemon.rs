@@ -56,6 +56,8 @@ struct ScanRequest {
     reply: Option<Sender<Outcome>>,
     /// Captures already refused for motion (`acquire.motion_retries`).
     moved: u32,
+    /// The finger it holds, when the command said (else `output.finger`).
+    finger: Option<crate::formats::finger::FingerPosition>,
 }
 
 /// The result of one scan, as `rollscan ctl scan` prints it.
@@ -179,6 +181,7 @@ impl Shared {
         tx: &Sender<ScanRequest>,
         trigger: Trigger,
         reply: Option<Sender<Outcome>>,
+        finger: Option<crate::formats::finger::FingerPosition>,
     ) -> Result<u64, String> {
         if self.shutdown.load(Ordering::SeqCst) {
             return Err("the daemon is stopping".into());
@@ -190,6 +193,7 @@ impl Shared {
             queued: Instant::now(),
             reply,
             moved: 0,
+            finger,
         };
         match tx.try_send(req) {
             Ok(()) => {
@@ -474,7 +478,7 @@ fn capture_loop(
                 let held = last_finger.is_some_and(|t| t.elapsed() < holdoff);
                 if cfg.file.daemon.finger_trigger && !held {
                     last_finger = Some(Instant::now());
-                    match sh.enqueue(req_tx, Trigger::Finger, None) {
+                    match sh.enqueue(req_tx, Trigger::Finger, None, None) {
                         Ok(n) => tracing::info!("finger present: scan {n} queued"),
                         Err(e) => tracing::warn!("finger present: {e}"),
                     }
@@ -728,6 +732,15 @@ fn process_loop(
     let processor = Arc::new(processor);
     for (req, cap, cfg) in rx {
         sh.set(|s| s.processing = true);
+        // A finger named by the command labels this scan only.
+        let cfg = match req.finger {
+            Some(f) if f != cfg.file.output.finger => {
+                let mut c = (*cfg).clone();
+                c.file.output.finger = f;
+                Arc::new(c)
+            }
+            _ => cfg,
+        };
         let budget = Duration::from_millis(cfg.file.daemon.processing_budget_ms);
         let slot = crate::progress::StageSlot::default();
         let (rtx, rrx) = bounded(1);
@@ -990,9 +1003,9 @@ fn serve(mut stream: UnixStream, sh: &Shared, tx: &Sender<ScanRequest>) -> std::
             s.heap_kib = (crate::bench::heap_live() / 1024) as u64;
             serde_json::json!({ "ok": true, "status": s })
         }
-        Command::Scan => {
+        Command::Scan(finger) => {
             let (rtx, rrx) = bounded(1);
-            match sh.enqueue(tx, Trigger::Control, Some(rtx)) {
+            match sh.enqueue(tx, Trigger::Control, Some(rtx), finger) {
                 Ok(_) => match rrx.recv() {
                     Ok(o) => serde_json::to_value(&o)?,
                     Err(_) => err_json("the daemon stopped before the scan finished"),
@@ -1014,7 +1027,7 @@ fn serve(mut stream: UnixStream, sh: &Shared, tx: &Sender<ScanRequest>) -> std::
                 Err(TrySendError::Disconnected(_)) => err_json("the daemon is stopping"),
             }
         }
-        Command::Trigger => match sh.enqueue(tx, Trigger::Control, None) {
+        Command::Trigger(finger) => match sh.enqueue(tx, Trigger::Control, None, finger) {
             Ok(n) => serde_json::json!({ "ok": true, "scan": n, "queued": true }),
             Err(e) => err_json(e),
         },

@@ -42,6 +42,10 @@ enum Mode {
         /// the two-stage pipeline.
         #[arg(long, default_value_t = 1)]
         count: u64,
+        /// The finger the scan holds (right-thumb … right-little, left-thumb … left-little;
+        /// overrides output.finger): report.json and every record carry it.
+        #[arg(long)]
+        finger: Option<rollscan::formats::finger::FingerPosition>,
     },
     /// Record one capture of the simulated rig, with ground truth, as a frame set folder; with
     /// --target, captures of the printed target for `calibrate` instead.
@@ -160,6 +164,10 @@ enum Mode {
         /// Output folder's parent (overrides output.spool_dir).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// The finger the scan holds (right-thumb … right-little, left-thumb … left-little;
+        /// overrides output.finger): report.json and every record carry it.
+        #[arg(long)]
+        finger: Option<rollscan::formats::finger::FingerPosition>,
     },
     /// Run the scanner service: scan on finger present or `rollscan ctl scan` until SIGTERM.
     Daemon {
@@ -257,9 +265,20 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> Result<ExitCode> {
-    let cfg = rollscan::config::Config::load(cli.config.as_deref())?;
+    let mut cfg = rollscan::config::Config::load(cli.config.as_deref())?;
+    if let Mode::Scan {
+        finger: Some(f), ..
+    }
+    | Mode::Unwrap {
+        finger: Some(f), ..
+    } = &cli.mode
+    {
+        cfg.file.output.finger = *f;
+    }
     match cli.mode {
-        Mode::Scan { seed, out, count } => {
+        Mode::Scan {
+            seed, out, count, ..
+        } => {
             if count == 1 {
                 let w = rollscan::app::scan(&cfg, seed, out.as_deref())?;
                 println!("{}", w.dir.display());
@@ -419,7 +438,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let dir = rollscan::import::import(&opts, &out)?;
             println!("{}", dir.display());
         }
-        Mode::Unwrap { cloud, method, out } => {
+        Mode::Unwrap {
+            cloud, method, out, ..
+        } => {
             let spool = out.unwrap_or_else(|| cfg.file.output.spool_dir.clone());
             let w = rollscan::app::unwrap_ply(&cfg, &cloud, method, &spool)?;
             println!("{}", w.dir.display());

@@ -18,6 +18,17 @@ pub enum PlyEncoding {
 
 /// Encodes a cloud as PLY with normals and colours when present.
 pub fn ply_bytes(cloud: &PointCloud, encoding: PlyEncoding) -> Vec<u8> {
+    ply_bytes_with(cloud, encoding, &[])
+}
+
+/// [`ply_bytes`] with extra per-vertex float properties after the others (name, one value per
+/// point; a property of another length is left out).
+pub fn ply_bytes_with(
+    cloud: &PointCloud,
+    encoding: PlyEncoding,
+    extra: &[(&str, &[f32])],
+) -> Vec<u8> {
+    let extra: Vec<&(&str, &[f32])> = extra.iter().filter(|e| e.1.len() == cloud.len()).collect();
     let mut out: Vec<u8> = Vec::with_capacity(cloud.len() * 27 + 300);
     let fmt = match encoding {
         PlyEncoding::Binary => "binary_little_endian",
@@ -37,6 +48,9 @@ pub fn ply_bytes(cloud: &PointCloud, encoding: PlyEncoding) -> Vec<u8> {
     if colors.is_some() {
         header.push_str("property uchar red\nproperty uchar green\nproperty uchar blue\n");
     }
+    for (name, _) in &extra {
+        header.push_str(&format!("property float {name}\n"));
+    }
     header.push_str("end_header\n");
     out.extend_from_slice(header.as_bytes());
     for (i, p) in cloud.points.iter().enumerate() {
@@ -51,6 +65,9 @@ pub fn ply_bytes(cloud: &PointCloud, encoding: PlyEncoding) -> Vec<u8> {
                 if let Some(c) = colors {
                     out.extend_from_slice(&c[i]);
                 }
+                for (_, v) in &extra {
+                    out.extend_from_slice(&v[i].to_le_bytes());
+                }
             }
             PlyEncoding::Ascii => {
                 // Writing into a Vec cannot fail.
@@ -60,6 +77,9 @@ pub fn ply_bytes(cloud: &PointCloud, encoding: PlyEncoding) -> Vec<u8> {
                 }
                 if let Some(c) = colors {
                     let _ = write!(out, " {} {} {}", c[i][0], c[i][1], c[i][2]);
+                }
+                for (_, v) in &extra {
+                    let _ = write!(out, " {}", v[i]);
                 }
                 out.push(b'\n');
             }

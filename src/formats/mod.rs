@@ -41,3 +41,150 @@ pub fn convert_wsq(input: &Path, out: &Path, bitrate: f32, ppi: u32) -> Result<(
     };
     crate::output::write_atomic(out, &encoded).with_context(|| format!("writing {}", out.display()))
 }
+
+use crate::config::{OutputFormat, RecordCompression, RecordParams};
+use finger::FingerPosition;
+
+/// What a record says about the scan besides the image.
+pub struct Labels<'a> {
+    /// The scan id (the transaction control number, 1.009).
+    pub scan_id: &'a str,
+    pub finger: FingerPosition,
+    /// Capture time, UTC: (year, month, day, hour, minute, second).
+    pub utc: (i64, u32, u32, u32, u32, u32),
+    pub records: &'a RecordParams,
+}
+
+/// The print as the records take it: 8-bit gray, at least 256 pixels each way (WSQ's smallest
+/// image; a smaller print is padded with white at the right and bottom, so its pixels keep their
+/// coordinates).
+pub struct RecordImage {
+    pub width: u32,
+    pub height: u32,
+    pub ppi: f64,
+    pub gray: Vec<u8>,
+}
+
+impl RecordImage {
+    pub fn of(width: u32, height: u32, ppi: f64, gray: &[u8]) -> RecordImage {
+        let (w, h) = (
+            width.max(wsq::MIN_ENCODE_SIDE),
+            height.max(wsq::MIN_ENCODE_SIDE),
+        );
+        let mut out = vec![255u8; w as usize * h as usize];
+        for (r, row) in gray.chunks_exact(width as usize).enumerate() {
+            out[r * w as usize..][..width as usize].copy_from_slice(row);
+        }
+        RecordImage {
+            width: w,
+            height: h,
+            ppi,
+            gray: out,
+        }
+    }
+}
+
+/// The print's record files the formats ask for (all but print.png and the mesh, which the
+/// caller writes): (file name, bytes).
+pub fn record_files(
+    img: &RecordImage,
+    labels: &Labels,
+    formats: &[OutputFormat],
+) -> Result<Vec<(&'static str, Vec<u8>)>> {
+    let rp = labels.records;
+    let ppi = img.ppi.round() as u32;
+    let wanted = |f| formats.contains(&f);
+    let needs_wsq = wanted(OutputFormat::Wsq)
+        || (rp.compression == RecordCompression::Wsq
+            && (wanted(OutputFormat::An2k) || wanted(OutputFormat::Iso19794_4)));
+    let comment = format!(
+        "rollscan {} scan {} finger {} (FGP {})",
+        env!("CARGO_PKG_VERSION"),
+        labels.scan_id,
+        labels.finger,
+        labels.finger.code()
+    );
+    let wsq_bytes = if needs_wsq {
+        Some(
+            wsq::encode(
+                &img.gray,
+                img.width,
+                img.height,
+                ppi,
+                rp.wsq_bitrate as f32,
+                Some(&comment),
+            )
+            .context("encoding the print as WSQ")?,
+        )
+    } else {
+        None
+    };
+    let (record_image, an2k_cga, iso_code) = match (rp.compression, &wsq_bytes) {
+        (RecordCompression::Wsq, Some(b)) => (
+            b.clone(),
+            an2k::Compression::Wsq,
+            iso19794::Compression::Wsq,
+        ),
+        _ => (
+            crate::output::png_gray8(img.width, img.height, &img.gray, Some(img.ppi)),
+            an2k::Compression::Png,
+            iso19794::Compression::Png,
+        ),
+    };
+    let mut files = Vec::new();
+    if let (true, Some(b)) = (wanted(OutputFormat::Wsq), &wsq_bytes) {
+        files.push(("print.wsq", b.clone()));
+    }
+    if wanted(OutputFormat::An2k) {
+        let info = an2k::TransactionInfo {
+            tot: rp.transaction_type.clone(),
+            dai: rp.destination_agency.clone(),
+            ori: rp.originating_agency.clone(),
+            tcn: labels.scan_id.to_string(),
+            utc: labels.utc,
+            ppi: img.ppi,
+            domain: ("ROLLSCAN".into(), env!("CARGO_PKG_VERSION").into()),
+        };
+        let image = an2k::FingerImage {
+            idc: 1,
+            impression: rp.impression,
+            finger: labels.finger,
+            source_agency: rp.source_agency.clone(),
+            width: img.width,
+            height: img.height,
+            ppi: img.ppi,
+            compression: an2k_cga,
+            data: &record_image,
+            device: (
+                rp.device_make.clone(),
+                rp.device_model.clone(),
+                rp.device_serial.clone(),
+            ),
+            comment: Some(comment.clone()),
+        };
+        files.push(("print.an2", an2k::transaction(&info, &[image])));
+    }
+    if wanted(OutputFormat::Iso19794_4) {
+        let (y, mo, d, h, mi, s) = labels.utc;
+        let rep = iso19794::Representation {
+            captured: (y as u16, mo as u8, d as u8, h as u8, mi as u8, s as u8, 0),
+            device_technology: rp.device_technology,
+            vendor_id: rp.vendor_id,
+            device_type_id: rp.device_type_id,
+            quality: Vec::new(),
+            finger: labels.finger,
+            number: 0,
+            ppi: ppi as u16,
+            compression: iso_code,
+            impression: rp.impression,
+            width: img.width as u16,
+            height: img.height as u16,
+            data: record_image.clone(),
+        };
+        files.push((
+            "print.fir",
+            iso19794::encode(&[rep]).map_err(|e| anyhow::anyhow!("the ISO record: {e}"))?,
+        ));
+    }
+    Ok(files)
+}
