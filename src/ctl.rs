@@ -111,8 +111,8 @@ pub fn parse(raw: &[u8]) -> Result<Command, String> {
         ["inject", rest @ ..] => Command::Inject(parse_fault(rest)?),
         _ => {
             return Err(format!(
-                "unknown command{} (status, scan [--finger F], trigger [--finger F], reload, calibrate-capture SESSION, \
-                 inject FAULT…, clear)",
+                "unknown command{} (status, scan [--finger F], trigger [--finger F], reload, \
+                 calibrate-capture SESSION, inject FAULT…, clear)",
                 quoted(words.first().copied())
             ));
         }
@@ -235,8 +235,8 @@ mod tests {
         assert!(!parse(long.as_bytes()).unwrap_err().contains("xxx"));
         assert_eq!(
             parse(b"fly\n").unwrap_err(),
-            "unknown command \"fly\" (status, scan, trigger, reload, calibrate-capture SESSION, \
-             inject FAULT…, clear)"
+            "unknown command \"fly\" (status, scan [--finger F], trigger [--finger F], reload, \
+             calibrate-capture SESSION, inject FAULT…, clear)"
         );
         assert_eq!(
             parse(b"calibrate-capture lab-2026.12\n"),

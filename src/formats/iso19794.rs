@@ -334,8 +334,8 @@ mod tests {
             height: 3,
             data: (0..12).collect(),
         };
-        let b = encode(&[r.clone()]).unwrap();
-        assert_eq!(&b[..8], b"FIR\0020\0");
+        let b = encode(std::slice::from_ref(&r)).unwrap();
+        assert_eq!(&b[..8], b"FIR\x00020\x00");
         assert_eq!(
             u32::from_be_bytes(b[8..12].try_into().unwrap()) as usize,
             b.len()
