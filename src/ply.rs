@@ -156,6 +156,12 @@ enum Format {
 
 /// Parses PLY bytes into a cloud; the error says what is wrong (the caller adds the file name).
 pub fn read_ply(bytes: &[u8]) -> Result<PointCloud, String> {
+    read_ply_with(bytes, &[]).map(|(c, _)| c)
+}
+
+/// [`read_ply`], also returning the named extra vertex properties (each one value per point;
+/// a name the file lacks is an error).
+pub fn read_ply_with(bytes: &[u8], extra: &[&str]) -> Result<(PointCloud, Vec<Vec<f32>>), String> {
     use crate::limits::{MAX_PLY_HEADER_BYTES, MAX_PLY_VERTICES};
     let head = &bytes[..bytes.len().min(MAX_PLY_HEADER_BYTES)];
     let end = find(head, b"end_header").ok_or_else(|| {
@@ -245,6 +251,11 @@ pub fn read_ply(bytes: &[u8]) -> Result<PointCloud, String> {
         (Some(a), Some(b), Some(c)) => Some([a, b, c]),
         _ => None,
     };
+    let extra_cols: Vec<usize> = extra
+        .iter()
+        .map(|e| col(e).ok_or_else(|| format!("no vertex property {e:?}")))
+        .collect::<Result<_, _>>()?;
+    let mut extra_out: Vec<Vec<f32>> = extra_cols.iter().map(|_| Vec::new()).collect();
     // The count is checked against the limit and against the file's real size before anything
     // is allocated for it: a binary vertex takes `stride` bytes, an ASCII one at least one
     // character and one separator per property.
@@ -318,8 +329,11 @@ pub fn read_ply(bytes: &[u8]) -> Result<PointCloud, String> {
         if let (Some(c), Some(out)) = (color_cols, cloud.colors.as_mut()) {
             out.push(c.map(|i| row[i].clamp(0.0, 255.0) as u8));
         }
+        for (&c, out) in extra_cols.iter().zip(&mut extra_out) {
+            out.push(row[c] as f32);
+        }
     }
-    Ok(cloud)
+    Ok((cloud, extra_out))
 }
 
 fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {

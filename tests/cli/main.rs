@@ -5,6 +5,7 @@
 mod common;
 // The other command-line suites, in this one binary (one link instead of four in CI).
 mod batch;
+mod formats;
 mod import;
 mod plausibility;
 use common::*;
