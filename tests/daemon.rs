@@ -243,7 +243,9 @@ fn daemon_scans_on_command_and_on_finger_and_each_scan_matches_truth() {
     assert_eq!(mode & 0o777, 0o660, "socket mode {mode:o}");
     assert_eq!(d.status()["state"], "idle");
     let a = d.scan_ok();
-    let b = d.scan_ok();
+    // The finger a command names labels its scan only.
+    let (ok, b) = d.ctl(&["scan", "--finger", "left-thumb"]);
+    assert!(ok, "{b}");
     assert_eq!(
         (a["attempts"].as_u64(), b["attempts"].as_u64()),
         (Some(1), Some(1))
@@ -255,6 +257,17 @@ fn daemon_scans_on_command_and_on_finger_and_each_scan_matches_truth() {
     assert_eq!(s["scans_failed"], 0);
     let folders = whole_scan_folders(&d.spool);
     assert_eq!(folders.len(), 3);
+    let fingers: Vec<String> = folders
+        .iter()
+        .map(|f| {
+            let r: Value =
+                serde_json::from_slice(&std::fs::read(f.join("report.json")).unwrap()).unwrap();
+            r["finger_position"]["name"].as_str().unwrap().to_string()
+        })
+        .collect();
+    let thumbs = fingers.iter().filter(|f| *f == "left-thumb").count();
+    let unknown = fingers.iter().filter(|f| *f == "unknown").count();
+    assert_eq!((thumbs, unknown), (1, 2), "{fingers:?}");
     for f in &folders {
         check_against_truth(f);
         let m = std::fs::metadata(f.join("print.png"))

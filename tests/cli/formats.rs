@@ -385,11 +385,11 @@ fn a_scan_writes_every_format_consistently() {
     let verts: Vec<[f32; 3]> = v.iter().map(|p| p.map(|c| c as f32)).collect();
     let tree = rollscan::algo::knn::KnnIndex::new(&verts).unwrap();
     let mut errs = Vec::new();
-    for i in 0..cloud.len() {
+    for (i, p) in cloud.points.iter().enumerate() {
         if !uv[0][i].is_finite() {
             continue;
         }
-        let (k, d2) = tree.nearest(&cloud.points[i], 1)[0];
+        let (k, d2) = tree.nearest(p, 1)[0];
         if d2 > 0.05f32.powi(2) {
             continue;
         }
