@@ -166,6 +166,7 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
         "| unwrap (surface) | threads | points | unwrap ms | render ms | total ms (min) | stage heap peak MB |"
     );
     println!("|---|---|---|---|---|---|---|");
+    let mut last_print = None;
     for stride in [2u32, 1] {
         let mut p = params;
         p.merge.stride = stride;
@@ -181,7 +182,7 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
                 &mut stages,
             )?;
             heap = heap.max(heap_peak() - base);
-            drop(out);
+            last_print = Some(out.print);
             let (u, r) = (stage_ms(&stages, "unwrap"), stage_ms(&stages, "render"));
             un.push(u);
             re.push(r);
@@ -198,6 +199,10 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
         );
     }
     println!();
+    if let Some(p) = last_print {
+        wsq_table(&p, cfg, repeat)?;
+        println!();
+    }
     methods_table(cfg, &fs, &scanner, params, repeat)?;
     println!();
     println!("| k | normal variation (stride 2 cloud) | curvature-signal print NCC vs truth |");
@@ -240,6 +245,49 @@ pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
             rss as f64 / MB
         );
     }
+    Ok(())
+}
+
+/// WSQ encode and decode of the print at `output.records.wsq_bitrate`: time, size, PSNR.
+fn wsq_table(p: &crate::algo::unwrap::Print, cfg: &Config, repeat: usize) -> Result<()> {
+    use crate::formats::{RecordImage, wsq};
+    let img = RecordImage::of(p.width, p.height, p.ppi, &p.gray);
+    let rate = cfg.file.output.records.wsq_bitrate as f32;
+    let (mut enc, mut dec) = (Vec::new(), Vec::new());
+    let (mut bytes, mut back) = (Vec::new(), Vec::new());
+    for _ in 0..repeat.max(1) {
+        let t0 = Instant::now();
+        bytes = wsq::encode(
+            &img.gray,
+            img.width,
+            img.height,
+            p.ppi.round() as u32,
+            rate,
+            None,
+        )?;
+        enc.push(t0.elapsed().as_secs_f64() * 1e3);
+        let t0 = Instant::now();
+        back = wsq::decode(&bytes)?.pixels;
+        dec.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    let px = (img.width * img.height) as f64;
+    println!(
+        "| WSQ of the print | pixels | bytes | bpp | ratio | encode ms (min) | decode ms (min) | PSNR dB |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
+    println!(
+        "| {rate} bpp | {} × {} | {} | {:.3} | {:.1}:1 | {:.1} ({:.1}) | {:.1} ({:.1}) | {:.2} |",
+        img.width,
+        img.height,
+        bytes.len(),
+        bytes.len() as f64 * 8.0 / px,
+        px / bytes.len() as f64,
+        median(enc.clone()),
+        min(&enc),
+        median(dec.clone()),
+        min(&dec),
+        wsq::psnr(&img.gray, &back)
+    );
     Ok(())
 }
 

@@ -381,21 +381,20 @@ fn analyse_line(x: &[f32], out: &mut [f32], inv: bool) {
     let n = x.len();
     let (ll, hl) = band_lengths(n);
     let (lo_at, hi_at) = if inv { (hl, 0) } else { (0, ll) };
+    // The line extended by 4 samples each side, so the taps need no edge tests.
+    const PAD: isize = 4;
+    let xp: Vec<f32> = (-PAD..n as isize + PAD)
+        .map(|i| x[ext(i, n, true, true)])
+        .collect();
     for k in 0..ll {
-        let c = 2 * k as isize;
-        let mut s = 0.0f32;
-        for (t, &f) in LOFILT.iter().enumerate() {
-            s += f * x[ext(c + t as isize - 4, n, true, true)];
-        }
-        out[lo_at + k] = s;
+        // Taps at 2k − 4 … 2k + 4, i.e. padded 2k … 2k + 8.
+        let w = &xp[2 * k..2 * k + 9];
+        out[lo_at + k] = LOFILT.iter().zip(w).map(|(f, v)| f * v).sum();
     }
     for k in 0..hl {
-        let c = 2 * k as isize + 1;
-        let mut s = 0.0f32;
-        for (t, &f) in HIFILT.iter().enumerate() {
-            s += f * x[ext(c + t as isize - 3, n, true, true)];
-        }
-        out[hi_at + k] = s;
+        // Taps at 2k + 1 − 3 … 2k + 1 + 3, i.e. padded 2k + 2 … 2k + 8.
+        let w = &xp[2 * k + 2..2 * k + 9];
+        out[hi_at + k] = HIFILT.iter().zip(w).map(|(f, v)| f * v).sum();
     }
 }
 
@@ -433,31 +432,39 @@ impl Synthesis {
         let odd = n % 2 == 1;
         // The subbands' symmetries follow from the signal's whole-sample extension: the
         // lowpass is whole-sample at the left, and at the right when n is odd; the highpass
-        // half-sample at the left, and whole-sample at the right when n is even.
+        // half-sample at the left, and whole-sample at the right when n is even. Both are
+        // extended by PAD coefficients each side once, so the taps need no edge tests.
+        const PAD: isize = 4;
+        let pad = |band: &[f32], lw: bool, rw: bool| -> Vec<f32> {
+            if band.is_empty() {
+                return Vec::new();
+            }
+            (-PAD..band.len() as isize + PAD)
+                .map(|i| band[ext(i, band.len(), lw, rw)])
+                .collect()
+        };
+        let lp = pad(lo, true, odd);
+        let hp = pad(hi, false, !odd);
         let (lc, hc) = ((self.lo.len() / 2) as isize, (self.hi.len() / 2) as isize);
         for (m, xm) in x.iter_mut().enumerate() {
             let m = m as isize;
             let mut s = 0.0f32;
-            if ll > 0 {
-                // x[m] += L[k] g0[m − 2k]: k from (m − lc)/2 to (m + lc)/2.
-                let k0 = (m - lc).div_euclid(2);
-                for k in k0..=k0 + lc + 1 {
-                    let t = m - 2 * k + lc;
-                    if t < 0 || t >= self.lo.len() as isize {
-                        continue;
-                    }
-                    s += self.lo[t as usize] * lo[ext(k, ll, true, odd)];
+            if !lp.is_empty() {
+                // x[m] += L[k] g0[m − 2k + lc] over the k the filter reaches.
+                let k0 = (m - lc + 1).div_euclid(2);
+                let mut k = k0;
+                while 2 * k <= m + lc {
+                    s += self.lo[(m - 2 * k + lc) as usize] * lp[(k + PAD) as usize];
+                    k += 1;
                 }
             }
-            if hl > 0 {
-                // x[m] += H[k] g1[m − 2k − 1].
-                let k0 = (m - 1 - hc).div_euclid(2);
-                for k in k0..=k0 + hc + 1 {
-                    let t = m - 2 * k - 1 + hc;
-                    if t < 0 || t >= self.hi.len() as isize {
-                        continue;
-                    }
-                    s += self.hi[t as usize] * hi[ext(k, hl, false, !odd)];
+            if !hp.is_empty() {
+                // x[m] += H[k] g1[m − 2k − 1 + hc].
+                let k0 = (m - hc).div_euclid(2);
+                let mut k = k0;
+                while 2 * k < m + hc {
+                    s += self.hi[(m - 2 * k - 1 + hc) as usize] * hp[(k + PAD) as usize];
+                    k += 1;
                 }
             }
             *xm = s;
