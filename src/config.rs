@@ -776,6 +776,51 @@ mod tests {
         assert!(e.contains("levels[0].periods"), "{e}");
     }
 
+    #[test]
+    fn output_formats_and_records_are_checked_naming_the_key() {
+        let bad = |text: &str, want: &str| {
+            let e = Config::parse(text, "o.toml").unwrap_err().to_string();
+            assert!(e.contains(want), "{e}");
+        };
+        bad(
+            "[output]\nformats = [\"obj\"]\n",
+            "o.toml: output.formats: \"obj\" needs",
+        );
+        bad(
+            "[output]\nformats = []\n",
+            "output.formats: must name at least one",
+        );
+        bad("[output]\nformats = [\"jpeg\"]\n", "jpeg");
+        bad("[output]\nfinger = \"right-toe\"\n", "right-toe");
+        bad(
+            "[output.records]\nimpression = 5\n",
+            "output.records.impression: 5 is not",
+        );
+        bad("[output.records]\nimpression = 300\n", "impression");
+        bad(
+            "[output.records]\ntransaction_type = \"A B\"\n",
+            "transaction_type",
+        );
+        bad(
+            "[output.records]\nsource_agency = \"\"\n",
+            "output.records.source_agency",
+        );
+        bad(
+            "[output.records]\ndevice_serial = \"x\u{1d}y\"\n",
+            "device_serial",
+        );
+        bad(
+            "[output.records]\nwsq_bitrate = 20.0\n",
+            "output.records.wsq_bitrate",
+        );
+        let ok = Config::parse(
+            "[output]\nformats = [\"wsq\", \"an2k\"]\nfinger = \"left-index\"\n",
+            "ok.toml",
+        )
+        .unwrap();
+        assert_eq!(ok.file.output.finger.code(), 7);
+    }
+
     /// Every numeric key of the built-in config and of config/scanner.toml has a range, and a
     /// value just outside each range is refused naming the key.
     #[test]
