@@ -185,11 +185,18 @@ impl UnwrapOut {
             utc: utc_now(),
             records: &cfg.file.output.records,
         };
-        let img = crate::formats::RecordImage::of(p.width, p.height, p.ppi, &p.gray);
-        for (name, bytes) in crate::formats::record_files(&img, &labels, formats)? {
-            stage
-                .write(name, &bytes)
-                .with_context(|| format!("writing {name}"))?;
+        let records = [
+            OutputFormat::Wsq,
+            OutputFormat::An2k,
+            OutputFormat::Iso19794_4,
+        ];
+        if records.iter().any(|f| formats.contains(f)) {
+            let img = crate::formats::RecordImage::of(p.width, p.height, p.ppi, &p.gray);
+            for (name, bytes) in crate::formats::record_files(&img, &labels, formats)? {
+                stage
+                    .write(name, &bytes)
+                    .with_context(|| format!("writing {name}"))?;
+            }
         }
         if formats.contains(&OutputFormat::Obj) {
             let (obj, mtl) = textured_mesh(&self.unwrapped, p);

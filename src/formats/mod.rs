@@ -119,7 +119,13 @@ pub fn record_files(
     } else {
         None
     };
+    let records = wanted(OutputFormat::An2k) || wanted(OutputFormat::Iso19794_4);
     let (record_image, an2k_cga, iso_code) = match (rp.compression, &wsq_bytes) {
+        _ if !records => (
+            Vec::new(),
+            an2k::Compression::None,
+            iso19794::Compression::Uncompressed,
+        ),
         (RecordCompression::Wsq, Some(b)) => (
             b.clone(),
             an2k::Compression::Wsq,

@@ -799,6 +799,13 @@ impl Table {
     /// JPEG Annex K.2 code sizes from symbol frequencies, with one reserved symbol so no code is
     /// all ones, limited to 16 bits by K.3's adjustment.
     fn from_counts(counts: &[u64; HUFF_SYMBOLS]) -> Table {
+        if counts.iter().all(|&c| c == 0) {
+            // Empty blocks (every subband dropped): a table without codes.
+            return Table {
+                bits: [0; 16],
+                values: Vec::new(),
+            };
+        }
         let n = HUFF_SYMBOLS + 1;
         let mut freq: Vec<u64> = counts.to_vec();
         freq.push(1); // the reserved symbol
@@ -1616,6 +1623,21 @@ mod tests {
                 covered + corner >= w * h - corner,
                 "{w}×{h}: {covered} covered"
             );
+        }
+    }
+
+    #[test]
+    fn uniform_and_two_level_images_round_trip() {
+        let (w, h) = (256u32, 300u32);
+        for px in [
+            vec![77u8; (w * h) as usize],
+            (0..w * h)
+                .map(|i| if i % w < w / 2 { 10 } else { 240 })
+                .collect(),
+        ] {
+            let b = encode(&px, w, h, 500, 0.75, None).unwrap();
+            let d = decode(&b).unwrap();
+            assert!(psnr(&px, &d.pixels) > 20.0, "{}", psnr(&px, &d.pixels));
         }
     }
 
