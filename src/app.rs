@@ -173,12 +173,11 @@ impl UnwrapOut {
         use crate::config::OutputFormat;
         let p = &self.print;
         let formats = &cfg.file.output.formats;
-        if formats.contains(&OutputFormat::Png) {
-            let png = output::png_gray8(p.width, p.height, &p.gray, Some(p.ppi));
-            stage
-                .write("print.png", &png)
-                .context("writing print.png")?;
-        }
+        // print.png always ("png" is required in output.formats).
+        let png = output::png_gray8(p.width, p.height, &p.gray, Some(p.ppi));
+        stage
+            .write("print.png", &png)
+            .context("writing print.png")?;
         let labels = crate::formats::Labels {
             scan_id,
             finger: cfg.file.output.finger,

@@ -126,9 +126,9 @@ pub struct OutputParams {
     pub ridges_ply: bool,
     /// Unwrap the cloud into print.png and stretch.png; false writes the cloud only.
     pub print: bool,
-    /// The files the print is written as (docs/outputs.md): `png` (print.png), `wsq`
+    /// The files the print is written as (docs/outputs.md): `png` (print.png, always), `wsq`
     /// (print.wsq), `an2k` (print.an2, ANSI/NIST-ITL), `iso19794-4` (print.fir), `obj` (the base
-    /// mesh textured with the print: mesh.obj, mesh.mtl; needs `png`).
+    /// mesh textured with the print: mesh.obj, mesh.mtl).
     pub formats: Vec<OutputFormat>,
     /// The finger a scan holds when the scan command does not say (`scan --finger`,
     /// `ctl scan --finger`).
@@ -521,13 +521,12 @@ impl Config {
             return Err(self.invalid("output.spool_dir", "must not be empty"));
         }
         let formats = &f.output.formats;
-        if formats.is_empty() {
-            return Err(self.invalid("output.formats", "must name at least one format"));
-        }
-        if formats.contains(&OutputFormat::Obj) && !formats.contains(&OutputFormat::Png) {
+        if !formats.contains(&OutputFormat::Png) {
             return Err(self.invalid(
                 "output.formats",
-                "\"obj\" needs \"png\" (print.png is the mesh's texture)",
+                "must include \"png\": print.png is the scan folder's print (the report, \
+                 batch summaries and the mesh's texture refer to it); the others are written \
+                 beside it",
             ));
         }
         f.output.records.validate().map_err(|e| {
@@ -784,12 +783,9 @@ mod tests {
         };
         bad(
             "[output]\nformats = [\"obj\"]\n",
-            "o.toml: output.formats: \"obj\" needs",
+            "o.toml: output.formats: must include \"png\"",
         );
-        bad(
-            "[output]\nformats = []\n",
-            "output.formats: must name at least one",
-        );
+        bad("[output]\nformats = []\n", "output.formats: must include");
         bad("[output]\nformats = [\"jpeg\"]\n", "jpeg");
         bad("[output]\nfinger = \"right-toe\"\n", "right-toe");
         bad(
@@ -814,7 +810,7 @@ mod tests {
             "output.records.wsq_bitrate",
         );
         let ok = Config::parse(
-            "[output]\nformats = [\"wsq\", \"an2k\"]\nfinger = \"left-index\"\n",
+            "[output]\nformats = [\"png\", \"wsq\", \"an2k\"]\nfinger = \"left-index\"\n",
             "ok.toml",
         )
         .unwrap();
