@@ -195,7 +195,7 @@ enum Mode {
         /// Bits per pixel when encoding (0.75 ≈ 15:1, the FBI's rate for 500 ppi prints).
         #[arg(long, default_value_t = rollscan::formats::wsq::DEFAULT_BITRATE)]
         bitrate: f32,
-        /// Resolution recorded when encoding, when the PNG does not carry one.
+        /// Resolution recorded when encoding, when the PNG does not carry one (1 … 10 000 ppi).
         #[arg(long, default_value_t = 500)]
         ppi: u32,
     },

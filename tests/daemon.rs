@@ -968,9 +968,19 @@ fn a_staged_folder_left_by_kill_9_is_removed_at_the_next_start() {
         kept.join("print.png").exists(),
         "a committed scan was removed"
     );
+    // The daemon logs the removal just after it: wait for the line (a slow host may not have
+    // written it yet when the files are gone) before stopping the daemon.
+    let t0 = Instant::now();
+    let mut l = String::new();
+    while t0.elapsed() < Duration::from_secs(20) {
+        l = std::fs::read_to_string(&log).unwrap_or_default();
+        if l.contains("removed 2 staging") {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let _ = child.kill();
     let _ = child.wait();
-    let l = std::fs::read_to_string(&log).unwrap();
     assert!(l.contains("removed 2 staging"), "{l}");
 }
 

@@ -10,6 +10,9 @@ pub mod wsq;
 use anyhow::{Context, Result, bail};
 use std::path::Path;
 
+/// Resolutions `rollscan wsq` records, pixels per inch (a PNG's pHYs outside it is ignored).
+pub const PPI_RANGE: std::ops::RangeInclusive<u32> = 1..=10_000;
+
 /// Largest WSQ file read, bytes (an uncompressed image of the decoder's pixel limit).
 pub const MAX_WSQ_BYTES: u64 = wsq::MAX_PIXELS;
 
@@ -31,10 +34,18 @@ pub fn convert_wsq(input: &Path, out: &Path, bitrate: f32, ppi: u32) -> Result<(
                 png.bit_depth
             );
         }
+        if !PPI_RANGE.contains(&ppi) {
+            bail!(
+                "--ppi {ppi} is outside {} … {}",
+                PPI_RANGE.start(),
+                PPI_RANGE.end()
+            );
+        }
+        // The PNG's own resolution when it has a plausible one.
         let ppi = png
             .pixels_per_metre
             .map(|m| (m as f64 * 0.0254).round() as u32)
-            .filter(|&p| p > 0)
+            .filter(|p| PPI_RANGE.contains(p))
             .unwrap_or(ppi);
         wsq::encode(&png.samples8, png.width, png.height, ppi, bitrate, None)
             .with_context(|| format!("{}", input.display()))?
@@ -93,6 +104,14 @@ pub fn record_files(
 ) -> Result<Vec<(&'static str, Vec<u8>)>> {
     let rp = labels.records;
     let ppi = img.ppi.round() as u32;
+    // The ISO record's line lengths and rates are 16-bit.
+    if img.width > u16::MAX as u32 || img.height > u16::MAX as u32 || ppi > u16::MAX as u32 {
+        bail!(
+            "a {} × {} print at {ppi} ppi does not fit the records' 16-bit fields",
+            img.width,
+            img.height
+        );
+    }
     let wanted = |f| formats.contains(&f);
     let needs_wsq = wanted(OutputFormat::Wsq)
         || (rp.compression == RecordCompression::Wsq

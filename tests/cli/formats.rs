@@ -140,6 +140,22 @@ fn malformed_wsq_is_refused_with_clear_errors() {
     assert!(stderr(&o).contains("huge.wsq"), "{}", stderr(&o));
     assert!(!out.exists());
     assert!(kib < 60_000, "peak RSS {kib} KiB");
+    // A resolution outside its bound is refused naming the flag.
+    let src = data("synthetic.png");
+    let o = rollscan(&[
+        "wsq",
+        src.to_str().unwrap(),
+        "--ppi",
+        "0",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--ppi 0"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!out.exists());
 }
 
 /// The committed rollscan-written transaction as the nistitl parser read it, field by field,
