@@ -665,18 +665,10 @@ static SCAN_COUNTER: AtomicU64 = AtomicU64::new(0);
 /// A new scan id: UTC time to the second, process id and a counter, so ids sort by time and
 /// never collide within or across processes.
 pub fn new_scan_id() -> String {
-    let now = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap_or_default()
-        .as_secs();
-    let (days, secs) = ((now / 86_400) as i64, now % 86_400);
-    let (y, m, d) = civil_from_days(days);
+    let (y, m, d, hh, mm, ss) = utc_now();
     let n = SCAN_COUNTER.fetch_add(1, Ordering::Relaxed);
     format!(
-        "scan-{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z-{}-{n}",
-        secs / 3600,
-        secs / 60 % 60,
-        secs % 60,
+        "scan-{y:04}{m:02}{d:02}T{hh:02}{mm:02}{ss:02}Z-{}-{n}",
         std::process::id()
     )
 }

@@ -139,15 +139,8 @@ fn trees(width: usize, height: usize) -> ([WNode; 20], [QNode; 64]) {
         w[i].inv_cl = true;
     }
     w_tree4(&mut w, 0, 1, width, height, 0, 0, true);
-    let half = |l: usize| {
-        if l % 2 == 0 {
-            (l / 2, l / 2)
-        } else {
-            (l.div_ceil(2), l / 2)
-        }
-    };
-    let (lenx, lenx2) = half(w[1].lenx);
-    let (leny, leny2) = half(w[1].leny);
+    let (lenx, lenx2) = split(w[1].lenx, false);
+    let (leny, leny2) = split(w[1].leny, false);
     w_tree4(&mut w, 4, 6, lenx2, leny, lenx, 0, false);
     w_tree4(&mut w, 5, 10, lenx, leny2, 0, leny, false);
     w_tree4(&mut w, 14, 15, lenx, leny, 0, 0, false);
@@ -184,32 +177,15 @@ fn w_tree4(
     w[p2 + 2].x = x;
     w[p2].y = y;
     w[p2 + 1].y = y;
-    if lenx % 2 == 0 {
-        w[p2].lenx = lenx / 2;
-        w[p2 + 1].lenx = w[p2].lenx;
-    } else if p1 == 4 {
-        w[p2].lenx = (lenx - 1) / 2;
-        w[p2 + 1].lenx = w[p2].lenx + 1;
-    } else {
-        w[p2].lenx = lenx.div_ceil(2);
-        w[p2 + 1].lenx = w[p2].lenx - 1;
-    }
+    // Node 4 is inverted along rows (its smaller highpass half first), node 5 along columns.
+    (w[p2].lenx, w[p2 + 1].lenx) = split(lenx, p1 == 4);
     w[p2 + 1].x = w[p2].lenx + x;
     if !stop1 {
         w[p2 + 3].lenx = w[p2 + 1].lenx;
         w[p2 + 3].x = w[p2 + 1].x;
     }
     w[p2 + 2].lenx = w[p2].lenx;
-    if leny % 2 == 0 {
-        w[p2].leny = leny / 2;
-        w[p2 + 2].leny = w[p2].leny;
-    } else if p1 == 5 {
-        w[p2].leny = (leny - 1) / 2;
-        w[p2 + 2].leny = w[p2].leny + 1;
-    } else {
-        w[p2].leny = leny.div_ceil(2);
-        w[p2 + 2].leny = w[p2].leny - 1;
-    }
+    (w[p2].leny, w[p2 + 2].leny) = split(leny, p1 == 5);
     w[p2 + 2].y = w[p2].leny + y;
     if !stop1 {
         w[p2 + 3].leny = w[p2 + 2].leny;
