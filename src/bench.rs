@@ -78,12 +78,15 @@ fn stage_ms(stages: &[StageTime], prefix: &str) -> f64 {
 
 const MB: f64 = 1024.0 * 1024.0;
 
-pub fn run(cfg: &Config, repeat: usize) -> Result<()> {
+pub fn run(cfg: &Config, repeat: usize, latency_only: bool) -> Result<()> {
     let repeat = repeat.max(1);
     let scanner = SimScanner::new(cfg, None)?;
     let t0 = Instant::now();
     let fs = scanner.rig.capture(0);
     let capture_ms = t0.elapsed().as_secs_f64() * 1e3;
+    if latency_only {
+        return latency(cfg, &fs, &scanner.prepared, repeat);
+    }
     let params = cfg.process_params();
     let cam = fs.calibration.cameras.len() / 2;
     let dev = &fs.calibration.cameras[cam].model;
@@ -358,6 +361,74 @@ fn methods_table(
             d.euclidean_all_pairs * 100.0,
             median(times.clone()),
             min(&times)
+        );
+    }
+    Ok(())
+}
+
+/// Capture end → print.png committed, as a scanner runs it: the frames are in memory (rendered
+/// once beforehand), each run decodes, merges, checks, unwraps, renders and writes a scan folder
+/// (no simulator metrics: the hardware path of [`crate::app::process_capture`]). Prints each
+/// stage's median and the total's median and best.
+fn latency(
+    cfg: &Config,
+    fs: &crate::types::FrameSet,
+    prepared: &pipeline::Prepared,
+    repeat: usize,
+) -> Result<()> {
+    let spool = std::env::temp_dir().join(format!("rollscan-bench-{}", std::process::id()));
+    crate::output::create_private_dir(&spool)?;
+    let processor = crate::app::Processor::Hardware(Box::new(pipeline::Prepared::new(
+        &prepared.calibration,
+        prepared.orientation,
+    )));
+    let mut per_stage: Vec<(String, Vec<f64>)> = Vec::new();
+    let (mut total, mut heap) = (Vec::new(), 0usize);
+    for _ in 0..repeat {
+        let base = heap_reset_peak();
+        let t0 = Instant::now();
+        let dir = crate::app::process_capture(cfg, &processor, fs, 0.0, &spool, false)?;
+        total.push(t0.elapsed().as_secs_f64() * 1e3);
+        heap = heap.max(heap_peak() - base);
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("report.json"))?)?;
+        for s in report["stages"].as_array().into_iter().flatten() {
+            let (name, ms) = (
+                s["stage"].as_str().unwrap_or("?").to_string(),
+                s["wall_ms"].as_f64().unwrap_or(f64::NAN),
+            );
+            if name == "capture" {
+                continue;
+            }
+            match per_stage.iter_mut().find(|(n, _)| *n == name) {
+                Some((_, v)) => v.push(ms),
+                None => per_stage.push((name, vec![ms])),
+            }
+        }
+        std::fs::remove_dir_all(&dir)?;
+    }
+    let _ = std::fs::remove_dir_all(&spool);
+    println!(
+        "rollscan bench --latency — capture end → print.png committed, {} threads, median of {repeat} runs",
+        rayon::current_num_threads()
+    );
+    println!();
+    println!("| stage | median ms | best ms |");
+    println!("|---|---|---|");
+    for (name, v) in &per_stage {
+        println!("| {name} | {:.1} | {:.1} |", median(v.clone()), min(v));
+    }
+    println!(
+        "| **total (capture end → folder committed)** | **{:.1}** | **{:.1}** |",
+        median(total.clone()),
+        min(&total)
+    );
+    println!();
+    println!("heap peak above the frames: {:.1} MB", heap as f64 / MB);
+    if let Some(rss) = peak_rss() {
+        println!(
+            "peak resident set (simulator included): {:.1} MB",
+            rss as f64 / MB
         );
     }
     Ok(())

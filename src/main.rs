@@ -204,6 +204,10 @@ enum Mode {
         /// Repetitions of each timed run (the median is reported).
         #[arg(long, default_value_t = 7)]
         repeat: usize,
+        /// Time only what a scanner runs after the last frame (decode … print.png committed),
+        /// stage by stage, with no simulator metrics; skips the other tables.
+        #[arg(long)]
+        latency: bool,
     },
 }
 
@@ -460,7 +464,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 return Ok(ExitCode::FAILURE);
             }
         }
-        Mode::Bench { repeat } => rollscan::bench::run(&cfg, repeat)?,
+        Mode::Bench { repeat, latency } => rollscan::bench::run(&cfg, repeat, latency)?,
         Mode::Wsq {
             input,
             out,

@@ -318,31 +318,48 @@ pub fn normalised_smooth_rows(
         (r, k)
     };
     let (r, k) = kernel(sigma_cells);
+    // Each output sums its in-range taps in increasing tap order (out-of-range taps skipped, as
+    // zero padding would not be: 0·x can be −0 or NaN); looping tap-outer, pixel-inner keeps
+    // exactly that order per output while the inner loop runs over contiguous memory without a
+    // bounds test per tap, so the compiler vectorises it. `reference_pass` below is the
+    // tap-by-tap definition the tests compare with, bit for bit.
     let pass = |src: &[f64], horizontal: bool| -> Vec<f64> {
         let mut out = vec![0.0; src.len()];
         out.par_chunks_mut(nu).enumerate().for_each(|(j, row)| {
-            let widened;
-            let (r, k) = match horizontal.then(|| stretch(j)).filter(|s| *s > 1.0) {
-                Some(s) => {
-                    widened = kernel(sigma_cells * s);
-                    (widened.0, &widened.1)
-                }
-                None => (r, &k),
-            };
-            for (i, o) in row.iter_mut().enumerate() {
-                let mut acc = 0.0;
-                for (t, kv) in k.iter().enumerate() {
+            if horizontal {
+                let widened;
+                let (r, k) = match stretch(j) {
+                    s if s > 1.0 => {
+                        widened = kernel(sigma_cells * s);
+                        (widened.0, &widened.1)
+                    }
+                    _ => (r, &k),
+                };
+                let line = &src[j * nu..(j + 1) * nu];
+                for (t, &kv) in k.iter().enumerate() {
                     let off = t as isize - r;
-                    let (ii, jj) = if horizontal {
-                        (i as isize + off, j as isize)
-                    } else {
-                        (i as isize, j as isize + off)
-                    };
-                    if ii >= 0 && jj >= 0 && (ii as usize) < nu && (jj as usize) < nv {
-                        acc += kv * src[jj as usize * nu + ii as usize];
+                    // Outputs i with 0 ≤ i + off < nu.
+                    let lo = (-off).max(0) as usize;
+                    let hi = (nu as isize - off).clamp(0, nu as isize) as usize;
+                    if lo >= hi {
+                        continue;
+                    }
+                    let from = (lo as isize + off) as usize;
+                    for (o, s) in row[lo..hi].iter_mut().zip(&line[from..from + hi - lo]) {
+                        *o += kv * s;
                     }
                 }
-                *o = acc;
+            } else {
+                for (t, &kv) in k.iter().enumerate() {
+                    let jj = j as isize + t as isize - r;
+                    if jj < 0 || jj as usize >= nv {
+                        continue;
+                    }
+                    let line = &src[jj as usize * nu..(jj as usize + 1) * nu];
+                    for (o, s) in row.iter_mut().zip(line) {
+                        *o += kv * s;
+                    }
+                }
             }
         });
         out
@@ -465,4 +482,95 @@ pub fn surface_base(
         radius,
         mesh,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The tap-by-tap definition of one separable pass (the loop before the fast one).
+    fn reference_pass(
+        src: &[f64],
+        nu: usize,
+        nv: usize,
+        horizontal: bool,
+        kernel: impl Fn(usize) -> (isize, Vec<f64>),
+    ) -> Vec<f64> {
+        let mut out = vec![0.0; src.len()];
+        for j in 0..nv {
+            let (r, k) = kernel(j);
+            for i in 0..nu {
+                let mut acc = 0.0;
+                for (t, kv) in k.iter().enumerate() {
+                    let off = t as isize - r;
+                    let (ii, jj) = if horizontal {
+                        (i as isize + off, j as isize)
+                    } else {
+                        (i as isize, j as isize + off)
+                    };
+                    if ii >= 0 && jj >= 0 && (ii as usize) < nu && (jj as usize) < nv {
+                        acc += kv * src[jj as usize * nu + ii as usize];
+                    }
+                }
+                out[j * nu + i] = acc;
+            }
+        }
+        out
+    }
+
+    /// The vectorised smoothing equals the tap-by-tap definition bit for bit, kernels wider
+    /// than the grid and stretched rows included.
+    #[test]
+    fn smoothing_equals_the_tap_by_tap_definition_bit_for_bit() {
+        let gauss = |sigma: f64| -> (isize, Vec<f64>) {
+            let r = (3.0 * sigma).ceil().max(1.0) as isize;
+            let k = (-r..=r)
+                .map(|x| (-(x * x) as f64 / (2.0 * sigma * sigma)).exp())
+                .collect();
+            (r, k)
+        };
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for (nu, nv, sigma) in [(97, 61, 10.0), (7, 5, 4.0), (40, 33, 1.3), (1, 9, 2.0)] {
+            let sum: Vec<f64> = (0..nu * nv)
+                .map(|_| if rnd() < 0.3 { 0.0 } else { rnd() * 5.0 - 1.0 })
+                .collect();
+            let weight: Vec<f64> = sum
+                .iter()
+                .map(|s| if *s == 0.0 { 0.0 } else { rnd() * 3.0 })
+                .collect();
+            let stretch = |j: usize| {
+                if j % 3 == 0 {
+                    1.0 + j as f64 / nv as f64
+                } else {
+                    1.0
+                }
+            };
+            let fast = normalised_smooth_rows(&sum, &weight, nu, nv, sigma, 0.05, stretch);
+            let h = |j: usize| {
+                let s = stretch(j);
+                gauss(if s > 1.0 { sigma * s } else { sigma })
+            };
+            let v = |_| gauss(sigma);
+            let s2 = reference_pass(&reference_pass(&sum, nu, nv, true, h), nu, nv, false, v);
+            let w2 = reference_pass(&reference_pass(&weight, nu, nv, true, h), nu, nv, false, v);
+            let peak: f64 = gauss(sigma).1.iter().sum::<f64>().powi(2);
+            for (i, f) in fast.iter().enumerate() {
+                let r = if w2[i] >= 0.05 * peak {
+                    s2[i] / w2[i]
+                } else {
+                    f64::NAN
+                };
+                assert!(
+                    f.to_bits() == r.to_bits() || (f.is_nan() && r.is_nan()),
+                    "{nu}×{nv} σ {sigma}: cell {i}: {f} vs {r}"
+                );
+            }
+        }
+    }
 }
