@@ -25,4 +25,5 @@ pub mod output;
 pub mod pipeline;
 pub mod ply;
 pub mod progress;
+pub mod simd;
 pub mod types;

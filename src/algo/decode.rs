@@ -52,6 +52,31 @@ pub fn decode_phase<T: Sample>(
     extent: f64,
     params: &DecodeParams,
 ) -> Result<PhaseMap, DecodeError> {
+    decode_phase_at(
+        crate::simd::detected(),
+        frames,
+        width,
+        height,
+        full_scale,
+        schedule,
+        extent,
+        params,
+    )
+}
+
+/// [`decode_phase`] with its row loops compiled for `level` (the tests run every level the CPU
+/// has and compare the results bit for bit).
+#[allow(clippy::too_many_arguments)]
+pub fn decode_phase_at<T: Sample>(
+    level: crate::simd::Level,
+    frames: &[&[T]],
+    width: u32,
+    height: u32,
+    full_scale: f32,
+    schedule: &PatternSchedule,
+    extent: f64,
+    params: &DecodeParams,
+) -> Result<PhaseMap, DecodeError> {
     schedule.validate().map_err(DecodeError::Schedule)?;
     let expected = schedule.frame_count();
     if frames.len() != expected {
@@ -77,6 +102,7 @@ pub fn decode_phase<T: Sample>(
         |row: usize| -> Vec<&[T]> { frames.iter().map(|f| &f[row * w..(row + 1) * w]).collect() };
     let floor = params.min_modulation * full_scale;
 
+    let t0 = std::time::Instant::now();
     // Pass 1: samples for the noise and the fringe contrast.
     let samples: Vec<Samples> = (0..h)
         .into_par_iter()
@@ -84,7 +110,7 @@ pub fn decode_phase<T: Sample>(
         .map_init(
             || RowScratch::new(nl, w),
             |sc, row| {
-                measure_row(&row_of(row), &levels, sc, None);
+                measure_row(level, &row_of(row), &levels, sc, None);
                 collect_samples(sc, &levels, full_scale, floor)
             },
         )
@@ -118,6 +144,7 @@ pub fn decode_phase<T: Sample>(
         full_scale,
     };
 
+    let t_noise = t0.elapsed();
     // Pass 2. `coord` holds the absolute fine phase until the last pass.
     let mut coord = vec![f32::NAN; n_px];
     let mut modulation = vec![0f32; n_px];
@@ -132,7 +159,7 @@ pub fn decode_phase<T: Sample>(
         .map_init(
             || RowScratch::new(nl, w),
             |sc, (row, (((abs, modulation), texture), state))| {
-                measure_row(&row_of(row), &levels, sc, Some(texture));
+                measure_row(level, &row_of(row), &levels, sc, Some(texture));
                 let fine = &sc.modulation[nl - 1];
                 modulation.copy_from_slice(&fine[..w]);
                 classify_row(sc, &levels, &rules, row, state, abs)
@@ -169,6 +196,7 @@ pub fn decode_phase<T: Sample>(
         });
     }
 
+    let t_measure = t0.elapsed();
     // Pass 3.
     if params.grow_step_rad > 0.0 && nl > 1 {
         grow_orders(
@@ -180,6 +208,7 @@ pub fn decode_phase<T: Sample>(
             &[UNLIT, SATURATED, WASHED_OUT],
         );
     }
+    let t_grow = t0.elapsed();
     let scale = (extent / (std::f64::consts::TAU * schedule.levels[nl - 1].periods)) as f32;
     let (lo, hi) = (params.edge_margin_px, extent as f32 - params.edge_margin_px);
     if nl > 1 {
@@ -192,6 +221,7 @@ pub fn decode_phase<T: Sample>(
             params.min_region_px as usize,
         );
     }
+    let t_check = t0.elapsed();
     let row_counts: Vec<DecodeCounts> = coord
         .par_chunks_mut(w)
         .zip(modulation.par_chunks_mut(w))
@@ -240,6 +270,17 @@ pub fn decode_phase<T: Sample>(
     for r in &row_counts {
         counts.add(r);
     }
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+    tracing::debug!(
+        "decode {width}×{height} ({}): noise pass {:.1} ms, measure and classify {:.1} ms, growth \
+         {:.1} ms, neighbour check {:.1} ms, coordinates {:.1} ms",
+        level.name(),
+        ms(t_noise),
+        ms(t_measure - t_noise),
+        ms(t_grow - t_measure),
+        ms(t_check - t_grow),
+        ms(t0.elapsed() - t_check)
+    );
     Ok(PhaseMap {
         width,
         height,
@@ -580,10 +621,22 @@ impl RowScratch {
     }
 }
 
+crate::simd::dispatch! {
+    /// [`measure_row_body`] compiled for `level` (the same code at 128 and 256 bits: identical
+    /// results).
+    fn measure_row<T: Sample>(
+        rows: &[&[T]],
+        levels: &[LevelTable],
+        sc: &mut RowScratch,
+        texture: Option<&mut [f32]>,
+    ) => measure_row_body
+}
+
 /// Measures one image row: per level S, C (so φ and B), the mean A, the phase-shift residual, and
 /// the sample maximum. Every slice is cut to exactly the row width, so the loops have no bounds
 /// checks and no branches, and the compiler vectorises them.
-fn measure_row<T: Sample>(
+#[inline(always)]
+fn measure_row_body<T: Sample>(
     rows: &[&[T]],
     levels: &[LevelTable],
     sc: &mut RowScratch,

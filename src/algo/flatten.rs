@@ -95,6 +95,7 @@ pub fn flatten_mesh(
     rim_mm: f64,
 ) -> Result<Flattening, AlgoError> {
     check(mesh, p)?;
+    let t0 = std::time::Instant::now();
     let used: Vec<u32> = (0..mesh.verts.len() as u32)
         .filter(|&v| !mesh.vert_tris[v as usize].is_empty())
         .collect();
@@ -121,6 +122,7 @@ pub fn flatten_mesh(
         }
         None => used.clone(),
     };
+    let t_depth = t0.elapsed();
     let landmarks = farthest_points(mesh, &candidates, p.landmarks.min(candidates.len()));
     let rows: Vec<Vec<f64>> = landmarks
         .par_iter()
@@ -132,6 +134,7 @@ pub fn flatten_mesh(
     {
         return Err(AlgoError::Degenerate("the mesh is not connected".into()));
     }
+    let t_march = t0.elapsed();
     let mut uv = landmark_mds(&rows, &landmarks, mesh.verts.len(), &used)?;
     let mut pairs = Pairs::new(mesh, &used, &landmarks, &rows);
     if let Some(d) = &depth {
@@ -144,10 +147,24 @@ pub fn flatten_mesh(
         }
     }
     let stress_mds = pairs.stress(&uv);
+    let t_pairs = t0.elapsed();
+    let sweeper = Sweeper::new(&pairs, crate::simd::detected());
     for _ in 0..p.smacof_sweeps {
-        uv = pairs.guttman_sweep(&uv);
+        uv = sweeper.sweep(&uv);
     }
     let stress_final = pairs.stress(&uv);
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+    tracing::debug!(
+        "flatten {} vertices, {} pairs: rim depth {:.1} ms, landmark marches {:.1} ms, MDS and \
+         pairs {:.1} ms, {} sweeps {:.1} ms",
+        used.len(),
+        pairs.other.len(),
+        ms(t_depth),
+        ms(t_march - t_depth),
+        ms(t_pairs - t_march),
+        p.smacof_sweeps,
+        ms(t0.elapsed() - t_pairs)
+    );
     Ok(Flattening {
         uv,
         landmarks,
@@ -311,10 +328,11 @@ impl Pairs {
         if den > 0.0 { num / den } else { 0.0 }
     }
 
-    /// x_i ← Σⱼ wᵢⱼ (xⱼ + dᵢⱼ·(xᵢ − xⱼ)/‖xᵢ − xⱼ‖) / Σⱼ wᵢⱼ.
-    fn guttman_sweep(&self, uv: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    /// x_i ← Σⱼ wᵢⱼ (xⱼ + dᵢⱼ·(xᵢ − xⱼ)/‖xᵢ − xⱼ‖) / Σⱼ wᵢⱼ — the definition, pair by pair
+    /// (the reference the fast [`Sweeper`] is tested against).
+    #[cfg(test)]
+    fn guttman_sweep_reference(&self, uv: &[[f64; 2]]) -> Vec<[f64; 2]> {
         (0..uv.len())
-            .into_par_iter()
             .map(|i| {
                 let (s, e) = (self.start[i], self.start[i + 1]);
                 if s == e {
@@ -324,8 +342,6 @@ impl Pairs {
                 for k in s..e {
                     let j = self.other[k] as usize;
                     let (dx, dy) = (uv[i][0] - uv[j][0], uv[i][1] - uv[j][1]);
-                    // sqrt, not hypot: no overflow is possible at these magnitudes, and glibc's
-                    // hypot was a quarter of the whole unwrap's instructions here.
                     let r = (dx * dx + dy * dy).sqrt().max(1e-12);
                     let w = self.weight[k];
                     x += w * (uv[j][0] + self.dist[k] * dx / r);
@@ -335,6 +351,234 @@ impl Pairs {
                 [x / wsum, y / wsum]
             })
             .collect()
+    }
+}
+
+/// The Guttman sweep, arranged for speed: per pair the weight and w·d are stored (one division
+/// per pair instead of two), each row's Σw once, and the row's sum in four independent lanes so
+/// the square roots and divisions run four at a time (AVX2) or two (SSE2). `sqrt`, not `hypot`:
+/// no overflow is possible at these magnitudes, and glibc's hypot was a quarter of the whole
+/// unwrap's instructions. Against the pair-by-pair definition the rounding differs (a different
+/// association of the same terms): after 90 sweeps the vertices agree within 1e-9 mm (test).
+struct Sweeper<'a> {
+    pairs: &'a Pairs,
+    wd: Vec<f64>,
+    wsum: Vec<f64>,
+    level: crate::simd::Level,
+}
+
+impl<'a> Sweeper<'a> {
+    fn new(pairs: &'a Pairs, level: crate::simd::Level) -> Sweeper<'a> {
+        let n = pairs.start.len() - 1;
+        Sweeper {
+            wd: pairs
+                .weight
+                .iter()
+                .zip(&pairs.dist)
+                .map(|(w, d)| w * d)
+                .collect(),
+            wsum: (0..n)
+                .map(|i| {
+                    pairs.weight[pairs.start[i]..pairs.start[i + 1]]
+                        .iter()
+                        .sum()
+                })
+                .collect(),
+            pairs,
+            level,
+        }
+    }
+
+    fn sweep(&self, uv: &[[f64; 2]]) -> Vec<[f64; 2]> {
+        let p = self.pairs;
+        (0..uv.len())
+            .into_par_iter()
+            .map(|i| {
+                let (s, e) = (p.start[i], p.start[i + 1]);
+                if s == e {
+                    return uv[i];
+                }
+                let (x, y) = sweep_row(
+                    self.level,
+                    uv,
+                    uv[i],
+                    &p.other[s..e],
+                    &p.weight[s..e],
+                    &self.wd[s..e],
+                );
+                [x / self.wsum[i], y / self.wsum[i]]
+            })
+            .collect()
+    }
+}
+
+/// Σ w·xⱼ + (w·d/r)·(xᵢ − xⱼ) over one row's pairs, in four lanes: pair k goes to lane k mod 4
+/// (the remainder to lane 0), each lane's operations in the same order at every level, and the
+/// lanes summed as (0 + 1) + (2 + 3).
+fn sweep_row(
+    level: crate::simd::Level,
+    uv: &[[f64; 2]],
+    xi: [f64; 2],
+    other: &[u32],
+    w: &[f64],
+    wd: &[f64],
+) -> (f64, f64) {
+    let n = other.len().min(w.len()).min(wd.len());
+    let body = n / 4 * 4;
+    let (mut ax, mut ay) = ([0.0f64; 4], [0.0f64; 4]);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if level == crate::simd::Level::Avx2 && std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            unsafe {
+                sweep_lanes_avx2(
+                    uv,
+                    xi,
+                    &other[..body],
+                    &w[..body],
+                    &wd[..body],
+                    &mut ax,
+                    &mut ay,
+                )
+            };
+        } else {
+            sweep_lanes_sse2(
+                uv,
+                xi,
+                &other[..body],
+                &w[..body],
+                &wd[..body],
+                &mut ax,
+                &mut ay,
+            );
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = level;
+        for k in 0..body {
+            let l = k % 4;
+            let q = uv[other[k] as usize];
+            let (dx, dy) = (xi[0] - q[0], xi[1] - q[1]);
+            let r = (dx * dx + dy * dy).sqrt().max(1e-12);
+            let f = wd[k] / r;
+            ax[l] += w[k] * q[0] + f * dx;
+            ay[l] += w[k] * q[1] + f * dy;
+        }
+    }
+    for k in body..n {
+        let q = uv[other[k] as usize];
+        let (dx, dy) = (xi[0] - q[0], xi[1] - q[1]);
+        let r = (dx * dx + dy * dy).sqrt().max(1e-12);
+        let f = wd[k] / r;
+        ax[0] += w[k] * q[0] + f * dx;
+        ay[0] += w[k] * q[1] + f * dy;
+    }
+    (
+        (ax[0] + ax[1]) + (ax[2] + ax[3]),
+        (ay[0] + ay[1]) + (ay[2] + ay[3]),
+    )
+}
+
+/// The four lanes as two SSE2 pairs (lanes 0–1, 2–3). `other.len()` is a multiple of 4.
+#[cfg(target_arch = "x86_64")]
+fn sweep_lanes_sse2(
+    uv: &[[f64; 2]],
+    xi: [f64; 2],
+    other: &[u32],
+    w: &[f64],
+    wd: &[f64],
+    ax: &mut [f64; 4],
+    ay: &mut [f64; 4],
+) {
+    use std::arch::x86_64::*;
+    // SAFETY: SSE2 is part of the x86-64 baseline; loads and stores go through checked
+    // slices and arrays of exactly two lanes.
+    unsafe {
+        let (x0, y0) = (_mm_set1_pd(xi[0]), _mm_set1_pd(xi[1]));
+        let tiny = _mm_set1_pd(1e-12);
+        let mut acc = [
+            _mm_loadu_pd(ax[0..2].as_ptr()),
+            _mm_loadu_pd(ax[2..4].as_ptr()),
+            _mm_loadu_pd(ay[0..2].as_ptr()),
+            _mm_loadu_pd(ay[2..4].as_ptr()),
+        ];
+        for c in (0..other.len()).step_by(4) {
+            for h in 0..2 {
+                let k = c + 2 * h;
+                let (p, q) = (uv[other[k] as usize], uv[other[k + 1] as usize]);
+                let px = _mm_set_pd(q[0], p[0]);
+                let py = _mm_set_pd(q[1], p[1]);
+                let dx = _mm_sub_pd(x0, px);
+                let dy = _mm_sub_pd(y0, py);
+                let r = _mm_sqrt_pd(_mm_add_pd(_mm_mul_pd(dx, dx), _mm_mul_pd(dy, dy)));
+                let f = _mm_div_pd(_mm_loadu_pd(wd[k..k + 2].as_ptr()), _mm_max_pd(r, tiny));
+                let wk = _mm_loadu_pd(w[k..k + 2].as_ptr());
+                acc[h] = _mm_add_pd(acc[h], _mm_add_pd(_mm_mul_pd(wk, px), _mm_mul_pd(f, dx)));
+                acc[2 + h] = _mm_add_pd(
+                    acc[2 + h],
+                    _mm_add_pd(_mm_mul_pd(wk, py), _mm_mul_pd(f, dy)),
+                );
+            }
+        }
+        _mm_storeu_pd(ax[0..2].as_mut_ptr(), acc[0]);
+        _mm_storeu_pd(ax[2..4].as_mut_ptr(), acc[1]);
+        _mm_storeu_pd(ay[0..2].as_mut_ptr(), acc[2]);
+        _mm_storeu_pd(ay[2..4].as_mut_ptr(), acc[3]);
+    }
+}
+
+/// The four lanes in one AVX2 register each, the same operations as [`sweep_lanes_sse2`]
+/// (no FMA). `other.len()` is a multiple of 4.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn sweep_lanes_avx2(
+    uv: &[[f64; 2]],
+    xi: [f64; 2],
+    other: &[u32],
+    w: &[f64],
+    wd: &[f64],
+    ax: &mut [f64; 4],
+    ay: &mut [f64; 4],
+) {
+    use std::arch::x86_64::*;
+    let (x0, y0) = (_mm256_set1_pd(xi[0]), _mm256_set1_pd(xi[1]));
+    let tiny = _mm256_set1_pd(1e-12);
+    // SAFETY: loads and stores go through checked slices and arrays of exactly four lanes.
+    let (mut sx, mut sy) = unsafe { (_mm256_loadu_pd(ax.as_ptr()), _mm256_loadu_pd(ay.as_ptr())) };
+    for c in (0..other.len()).step_by(4) {
+        let q = [
+            uv[other[c] as usize],
+            uv[other[c + 1] as usize],
+            uv[other[c + 2] as usize],
+            uv[other[c + 3] as usize],
+        ];
+        let px = _mm256_set_pd(q[3][0], q[2][0], q[1][0], q[0][0]);
+        let py = _mm256_set_pd(q[3][1], q[2][1], q[1][1], q[0][1]);
+        let dx = _mm256_sub_pd(x0, px);
+        let dy = _mm256_sub_pd(y0, py);
+        let r = _mm256_sqrt_pd(_mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy)));
+        // SAFETY: as above.
+        let (wdk, wk) = unsafe {
+            (
+                _mm256_loadu_pd(wd[c..c + 4].as_ptr()),
+                _mm256_loadu_pd(w[c..c + 4].as_ptr()),
+            )
+        };
+        let f = _mm256_div_pd(wdk, _mm256_max_pd(r, tiny));
+        sx = _mm256_add_pd(
+            sx,
+            _mm256_add_pd(_mm256_mul_pd(wk, px), _mm256_mul_pd(f, dx)),
+        );
+        sy = _mm256_add_pd(
+            sy,
+            _mm256_add_pd(_mm256_mul_pd(wk, py), _mm256_mul_pd(f, dy)),
+        );
+    }
+    // SAFETY: as above.
+    unsafe {
+        _mm256_storeu_pd(ax.as_mut_ptr(), sx);
+        _mm256_storeu_pd(ay.as_mut_ptr(), sy);
     }
 }
 
@@ -370,6 +614,64 @@ mod tests {
             }
         }
         sum / n as f64
+    }
+
+    /// The fast sweep (every SIMD level this CPU runs) follows the pair-by-pair definition
+    /// through 90 sweeps on a doubly curved mesh within 1e-9 mm, and the levels agree bit for bit.
+    #[test]
+    fn fast_sweep_follows_the_definition_and_levels_agree_bit_for_bit() {
+        let (r, n) = (8.0, 41);
+        let m = grid_mesh(n, n, |i, j| {
+            let (lon, lat) = ((i - 20.0) * 0.04, (j - 20.0) * 0.04);
+            [
+                r * lat.cos() * lon.sin(),
+                r * lat.sin(),
+                r * lat.cos() * lon.cos(),
+            ]
+        });
+        let used: Vec<u32> = (0..m.verts.len() as u32).collect();
+        let landmarks = farthest_points(&m, &used, 24);
+        let rows: Vec<Vec<f64>> = landmarks
+            .iter()
+            .map(|&l| FastMarching::new(&m).distances(&[l]).to_vec())
+            .collect();
+        let start = landmark_mds(&rows, &landmarks, m.verts.len(), &used).unwrap();
+        let pairs = Pairs::new(&m, &used, &landmarks, &rows);
+        let mut reference = start.clone();
+        for _ in 0..90 {
+            reference = pairs.guttman_sweep_reference(&reference);
+        }
+        let mut results = Vec::new();
+        for level in crate::simd::available() {
+            let sweeper = Sweeper::new(&pairs, level);
+            let mut uv = start.clone();
+            for _ in 0..90 {
+                uv = sweeper.sweep(&uv);
+            }
+            let worst = uv
+                .iter()
+                .zip(&reference)
+                .map(|(a, b)| (a[0] - b[0]).abs().max((a[1] - b[1]).abs()))
+                .fold(0.0, f64::max);
+            assert!(worst <= 1e-9, "{level:?}: {worst} mm from the definition");
+            results.push(uv);
+        }
+        for uv in &results[1..] {
+            assert!(
+                uv.iter()
+                    .zip(&results[0])
+                    .all(|(a, b)| a[0].to_bits() == b[0].to_bits()
+                        && a[1].to_bits() == b[1].to_bits()),
+                "SIMD levels differ"
+            );
+        }
+        // The sweeps moved the vertices (the comparison is not of an unchanged start).
+        let moved = start
+            .iter()
+            .zip(&reference)
+            .map(|(a, b)| (a[0] - b[0]).abs())
+            .fold(0.0, f64::max);
+        assert!(moved > 1e-4, "moved {moved}");
     }
 
     /// A flat sheet flattens with no distortion beyond the geodesic solver's.

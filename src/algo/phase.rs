@@ -384,7 +384,7 @@ pub enum DecodeError {
     },
 }
 
-pub use super::decode::decode_phase;
+pub use super::decode::{decode_phase, decode_phase_at};
 
 /// Round to nearest for |x| < 2²², without SSE4.1's `roundps` (so it vectorises on baseline
 /// x86-64): adding and subtracting 1.5·2²³ leaves the nearest integer in the mantissa.

@@ -8,6 +8,7 @@ mod batch;
 mod formats;
 mod import;
 mod plausibility;
+mod simd;
 use common::*;
 use std::path::{Path, PathBuf};
 
