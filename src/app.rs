@@ -299,8 +299,20 @@ pub fn unwrap_and_render(
     shading: Option<&Shading>,
     stages: &mut Vec<StageTime>,
 ) -> Result<UnwrapOut> {
+    let unwrapped = unwrap_only(points, p, shading, stages)?;
+    render_unwrapped(points, unwrapped, p, shading, stages)
+}
+
+/// The unwrap half of [`unwrap_and_render`]: the flattening (and, for the curvature signal,
+/// the neighbours, normals and curvature), timed into `stages`.
+pub fn unwrap_only(
+    points: &[[f32; 3]],
+    p: &UnwrapParams,
+    shading: Option<&Shading>,
+    stages: &mut Vec<StageTime>,
+) -> Result<Unwrapped> {
     let needs_texture = matches!(p.ridge_signal, RidgeSignal::Texture | RidgeSignal::Fused);
-    let shading = match shading {
+    match shading {
         Some(s) if needs_texture && s.colors.len() != points.len() => anyhow::bail!(
             "the cloud has {} colours for {} points",
             s.colors.len(),
@@ -311,8 +323,8 @@ pub fn unwrap_and_render(
              cloud read from a file has no light (use \"height\" or \"curvature\")",
             signal_name(p.ridge_signal)
         ),
-        s => s,
-    };
+        _ => {}
+    }
     crate::progress::enter("unwrap");
     let t0 = Instant::now();
     let mut unwrapped = unwrap_cloud(points, p).context("unwrapping the cloud")?;
@@ -327,6 +339,33 @@ pub fn unwrap_and_render(
             });
         }
     }
+    stages.push(StageTime {
+        stage: format!(
+            "unwrap:{}",
+            serde_json::to_value(p.method)
+                .ok()
+                .and_then(|v| v.as_str().map(String::from))
+                .unwrap_or_default()
+        ),
+        wall_ms: (t1 - t0).as_secs_f64() * 1e3,
+    });
+    Ok(unwrapped)
+}
+
+/// The render half of [`unwrap_and_render`]: the print (and the texture and fusion maps it is
+/// drawn from, for those signals) and the stretch map.
+pub fn render_unwrapped(
+    points: &[[f32; 3]],
+    unwrapped: Unwrapped,
+    p: &UnwrapParams,
+    shading: Option<&Shading>,
+    stages: &mut Vec<StageTime>,
+) -> Result<UnwrapOut> {
+    let shading = if matches!(p.ridge_signal, RidgeSignal::Texture | RidgeSignal::Fused) {
+        shading
+    } else {
+        None
+    };
     crate::progress::enter("render");
     let t1r = Instant::now();
     let mut fused = None;
@@ -367,16 +406,6 @@ pub fn unwrap_and_render(
         _ => render_print(points, &unwrapped, p.ppi),
     }
     .context("rendering the print")?;
-    stages.push(StageTime {
-        stage: format!(
-            "unwrap:{}",
-            serde_json::to_value(p.method)
-                .ok()
-                .and_then(|v| v.as_str().map(String::from))
-                .unwrap_or_default()
-        ),
-        wall_ms: (t1 - t0).as_secs_f64() * 1e3,
-    });
     let stretch = render_stretch(&unwrapped, &print);
     stages.push(StageTime {
         stage: "render".into(),
@@ -431,6 +460,27 @@ pub fn print_stage(
     shading: Option<&Shading>,
     stages: &mut Vec<StageTime>,
 ) -> Result<PrintStage> {
+    let half = print_unwrap(points, cfg, unwrap, print, shading, stages)?;
+    print_render(points, half, unwrap, shading, stages)
+}
+
+/// The first half of [`print_stage`]: the finger check and the unwrap.
+pub struct PrintHalf {
+    pub finger: Option<FingerCheck>,
+    pub unwrapped: Option<Unwrapped>,
+    pub no_print: Option<String>,
+}
+
+/// [`print_stage`] up to the unwrap (the finger check, then the flattening if the check passes
+/// and a print is wanted).
+pub fn print_unwrap(
+    points: &[[f32; 3]],
+    cfg: &Config,
+    unwrap: &UnwrapParams,
+    print: bool,
+    shading: Option<&Shading>,
+    stages: &mut Vec<StageTime>,
+) -> Result<PrintHalf> {
     if let Some(i) = points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
         anyhow::bail!("point {i} of the cloud has a non-finite coordinate");
     }
@@ -446,24 +496,43 @@ pub fn print_stage(
     });
     if let Some(reason) = finger.as_ref().and_then(|f| f.reason.clone()) {
         tracing::warn!("not a finger: {reason}; writing the cloud without a print");
-        return Ok(PrintStage {
+        return Ok(PrintHalf {
             finger,
-            out: None,
+            unwrapped: None,
             no_print: Some(format!("not a finger: {reason}")),
         });
     }
     if !print {
-        return Ok(PrintStage {
+        return Ok(PrintHalf {
             finger,
-            out: None,
+            unwrapped: None,
             no_print: Some("no print asked for (--no-unwrap or output.print = false)".into()),
         });
     }
-    let out = unwrap_and_render(points, unwrap, shading, stages)?;
-    Ok(PrintStage {
+    let unwrapped = unwrap_only(points, unwrap, shading, stages)?;
+    Ok(PrintHalf {
         finger,
-        out: Some(out),
+        unwrapped: Some(unwrapped),
         no_print: None,
+    })
+}
+
+/// The second half of [`print_stage`]: the render, when there is an unwrap.
+pub fn print_render(
+    points: &[[f32; 3]],
+    half: PrintHalf,
+    unwrap: &UnwrapParams,
+    shading: Option<&Shading>,
+    stages: &mut Vec<StageTime>,
+) -> Result<PrintStage> {
+    let out = match half.unwrapped {
+        Some(u) => Some(render_unwrapped(points, u, unwrap, shading, stages)?),
+        None => None,
+    };
+    Ok(PrintStage {
+        finger: half.finger,
+        out,
+        no_print: half.no_print,
     })
 }
 
@@ -940,16 +1009,27 @@ impl SimScanner {
         &self,
         cfg: &Config,
         fs: &FrameSet,
-        mut result: ScanResult,
+        result: ScanResult,
     ) -> Result<(ScanResult, PrintStage, Report)> {
-        // The decode metrics need only the decode: measure them while the cloud is unwrapped.
+        let (result, half, decode) = self.unwrap_measuring(cfg, fs, result)?;
+        self.render_and_report(cfg, fs, result, half, decode)
+    }
+
+    /// The finger check and unwrap, with the decode metrics against truth measured alongside
+    /// (they need only the decode). Returns them with their time.
+    pub fn unwrap_measuring(
+        &self,
+        cfg: &Config,
+        fs: &FrameSet,
+        mut result: ScanResult,
+    ) -> Result<(ScanResult, PrintHalf, (DecodeReport, f64))> {
         let mut stages = std::mem::take(&mut result.stages);
         // The unwrap may run on a pool thread: it reports its stages to this scan's slot.
         let slot = crate::progress::current();
-        let (out, (decode, decode_ms)) = rayon::join(
+        let (half, decode) = rayon::join(
             || {
                 crate::progress::within(slot, || {
-                    print_stage(
+                    print_unwrap(
                         &result.cloud.points,
                         cfg,
                         &cfg.file.unwrap,
@@ -966,8 +1046,29 @@ impl SimScanner {
             },
         );
         result.stages = stages;
-        tracing::debug!("decode metrics against truth: {decode_ms:.0} ms (beside the unwrap)");
-        let ps = out?;
+        tracing::debug!(
+            "decode metrics against truth: {:.0} ms (beside the unwrap)",
+            decode.1
+        );
+        Ok((result, half?, decode))
+    }
+
+    /// The render, the unwrap metrics against truth, and the report.
+    pub fn render_and_report(
+        &self,
+        cfg: &Config,
+        fs: &FrameSet,
+        mut result: ScanResult,
+        half: PrintHalf,
+        (decode, decode_ms): (DecodeReport, f64),
+    ) -> Result<(ScanResult, PrintStage, Report)> {
+        let ps = print_render(
+            &result.cloud.points,
+            half,
+            &cfg.file.unwrap,
+            Shading::of_scan(&result.cloud, &fs.calibration).as_ref(),
+            &mut result.stages,
+        )?;
         let mut unwrap = ps.report();
         crate::progress::enter("truth metrics");
         let t0 = Instant::now();
@@ -1266,85 +1367,240 @@ pub enum Processor {
     Hardware(Box<Prepared>),
 }
 
-/// Decodes, unwraps and writes one capture into a scan folder in `spool` (with its frame set
-/// under frames/ when `record`); returns the folder.
-pub fn process_capture(
-    cfg: &Config,
-    processor: &Processor,
-    fs: &FrameSet,
-    capture_ms: f64,
-    spool: &Path,
-    record: bool,
-) -> Result<PathBuf> {
-    let capture = StageTime {
-        stage: "capture".into(),
-        wall_ms: capture_ms,
-    };
+/// The processing stages of a capture, in order: the daemon runs each on its own thread, joined
+/// by bounded channels (docs/architecture.md); [`process_capture`] runs them in turn.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ScanStage {
+    /// Every camera decoded and triangulated, the points checked against the working volume.
+    Decode,
+    /// The cameras' points merged into one cloud.
+    Merge,
+    /// The finger check and the flattening (on the simulated rig, the decode metrics alongside).
+    Unwrap,
+    /// The print, the stretch map, the report (and the truth metrics on the simulated rig).
+    Render,
+    /// The scan folder written and committed.
+    Write,
+}
+
+impl ScanStage {
+    pub const ALL: [ScanStage; 5] = [
+        ScanStage::Decode,
+        ScanStage::Merge,
+        ScanStage::Unwrap,
+        ScanStage::Render,
+        ScanStage::Write,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ScanStage::Decode => "decode",
+            ScanStage::Merge => "merge",
+            ScanStage::Unwrap => "unwrap",
+            ScanStage::Render => "render",
+            ScanStage::Write => "write",
+        }
+    }
+}
+
+/// One capture on its way through the [`ScanStage`]s: its inputs, and what each stage has made.
+pub struct ScanJob {
+    pub cfg: std::sync::Arc<Config>,
+    pub frames: std::sync::Arc<FrameSet>,
+    pub capture_ms: f64,
+    pub spool: PathBuf,
+    /// Record the frame set under frames/ in the folder.
+    pub record: bool,
+    stages: Vec<StageTime>,
+    cameras: Vec<pipeline::CameraResult>,
+    result: Option<ScanResult>,
+    half: Option<PrintHalf>,
+    decode: Option<(DecodeReport, f64)>,
+    written: Option<(PrintStage, Report)>,
+    /// The committed scan folder, after [`ScanStage::Write`].
+    pub folder: Option<PathBuf>,
+}
+
+impl ScanJob {
+    pub fn new(
+        cfg: std::sync::Arc<Config>,
+        frames: std::sync::Arc<FrameSet>,
+        capture_ms: f64,
+        spool: PathBuf,
+        record: bool,
+    ) -> ScanJob {
+        ScanJob {
+            cfg,
+            frames,
+            capture_ms,
+            spool,
+            record,
+            stages: Vec::new(),
+            cameras: Vec::new(),
+            result: None,
+            half: None,
+            decode: None,
+            written: None,
+            folder: None,
+        }
+    }
+}
+
+/// Runs one stage of a scan. A stage given a job that skipped an earlier one fails naming it.
+pub fn run_stage(stage: ScanStage, processor: &Processor, mut job: ScanJob) -> Result<ScanJob> {
     let prepared = match processor {
         Processor::Sim(s) => &s.prepared,
         Processor::Hardware(p) => p,
     };
-    crate::progress::enter("decode");
-    let mut result =
-        pipeline::process(fs, prepared, &cfg.process_params()).context("decoding failed")?;
-    result.stages.insert(0, capture);
-    let (result, ps, report) = match processor {
-        Processor::Sim(s) => s.unwrap_and_report(cfg, fs, result)?,
-        Processor::Hardware(_) => {
-            let ps = print_stage(
-                &result.cloud.points,
-                cfg,
-                &cfg.file.unwrap,
-                cfg.file.output.print,
-                Shading::of_scan(&result.cloud, &fs.calibration).as_ref(),
-                &mut result.stages,
-            )
-            .context("unwrapping failed")?;
-            refuse_wrong_schedule(fs, prepared, &mut result, cfg, &ps)?;
-            let report = Report {
-                rollscan_version: env!("CARGO_PKG_VERSION"),
-                finger_position: FingerLabel::of(cfg),
-                scan_id: new_scan_id(),
-                source: Source {
-                    kind: "hardware",
-                    frameset: None,
-                    seed: None,
-                },
-                stages: result.stages.clone(),
-                cameras: camera_reports(&result),
-                cloud: CloudReport {
-                    file: "cloud.ply",
-                    points: result.cloud.len(),
-                },
-                finger: ps.finger.clone(),
-                no_print: ps.no_print.clone(),
-                decode: None,
-                unwrap: ps.report(),
-            };
-            (result, ps, report)
+    let missing =
+        |what: &str| anyhow::anyhow!("stage {}: no {what} (a stage was skipped)", stage.name());
+    let cfg = job.cfg.clone();
+    let fs = job.frames.clone();
+    match stage {
+        ScanStage::Decode => {
+            crate::progress::enter("decode");
+            let (cameras, stages) = pipeline::decode_all(&fs, prepared, &cfg.process_params())
+                .context("decoding failed")?;
+            job.stages = std::iter::once(StageTime {
+                stage: "capture".into(),
+                wall_ms: job.capture_ms,
+            })
+            .chain(stages)
+            .collect();
+            job.cameras = cameras;
         }
-    };
-    log_decode(&report);
-    if !crate::progress::begin_commit() {
-        anyhow::bail!(
-            "the processing budget ran out before the scan folder was written; nothing written"
-        );
+        ScanStage::Merge => {
+            crate::progress::enter("merge");
+            let cameras = std::mem::take(&mut job.cameras);
+            let stages = std::mem::take(&mut job.stages);
+            job.result = Some(pipeline::merge_cameras(
+                &fs,
+                cameras,
+                stages,
+                &cfg.process_params().merge,
+            ));
+        }
+        ScanStage::Unwrap => {
+            let mut result = job.result.take().ok_or_else(|| missing("cloud"))?;
+            match processor {
+                Processor::Sim(s) => {
+                    let (result, half, decode) = s.unwrap_measuring(&cfg, &fs, result)?;
+                    job.result = Some(result);
+                    job.half = Some(half);
+                    job.decode = Some(decode);
+                }
+                Processor::Hardware(_) => {
+                    let half = print_unwrap(
+                        &result.cloud.points,
+                        &cfg,
+                        &cfg.file.unwrap,
+                        cfg.file.output.print,
+                        Shading::of_scan(&result.cloud, &fs.calibration).as_ref(),
+                        &mut result.stages,
+                    )
+                    .context("unwrapping failed")?;
+                    job.result = Some(result);
+                    job.half = Some(half);
+                }
+            }
+        }
+        ScanStage::Render => {
+            let result = job.result.take().ok_or_else(|| missing("cloud"))?;
+            let half = job.half.take().ok_or_else(|| missing("unwrap"))?;
+            let (result, ps, report) = match processor {
+                Processor::Sim(s) => {
+                    let decode = job.decode.take().ok_or_else(|| missing("decode metrics"))?;
+                    s.render_and_report(&cfg, &fs, result, half, decode)?
+                }
+                Processor::Hardware(_) => {
+                    let mut result = result;
+                    let ps = print_render(
+                        &result.cloud.points,
+                        half,
+                        &cfg.file.unwrap,
+                        Shading::of_scan(&result.cloud, &fs.calibration).as_ref(),
+                        &mut result.stages,
+                    )
+                    .context("unwrapping failed")?;
+                    refuse_wrong_schedule(&fs, prepared, &mut result, &cfg, &ps)?;
+                    let report = Report {
+                        rollscan_version: env!("CARGO_PKG_VERSION"),
+                        finger_position: FingerLabel::of(&cfg),
+                        scan_id: new_scan_id(),
+                        source: Source {
+                            kind: "hardware",
+                            frameset: None,
+                            seed: None,
+                        },
+                        stages: result.stages.clone(),
+                        cameras: camera_reports(&result),
+                        cloud: CloudReport {
+                            file: "cloud.ply",
+                            points: result.cloud.len(),
+                        },
+                        finger: ps.finger.clone(),
+                        no_print: ps.no_print.clone(),
+                        decode: None,
+                        unwrap: ps.report(),
+                    };
+                    (result, ps, report)
+                }
+            };
+            job.result = Some(result);
+            job.written = Some((ps, report));
+        }
+        ScanStage::Write => {
+            let result = job.result.take().ok_or_else(|| missing("cloud"))?;
+            let (ps, report) = job.written.take().ok_or_else(|| missing("report"))?;
+            log_decode(&report);
+            if !crate::progress::begin_commit() {
+                anyhow::bail!(
+                    "the processing budget ran out before the scan folder was written; nothing \
+                     written"
+                );
+            }
+            let t0 = Instant::now();
+            let dir = write_scan(
+                &job.spool,
+                &cfg,
+                &result,
+                ps.out.as_ref(),
+                &report,
+                job.record.then_some(&*fs),
+            )?;
+            tracing::debug!(
+                "{}: written in {:.0} ms",
+                dir.display(),
+                t0.elapsed().as_secs_f64() * 1e3
+            );
+            job.folder = Some(dir);
+        }
     }
-    let t0 = Instant::now();
-    let dir = write_scan(
-        spool,
-        cfg,
-        &result,
-        ps.out.as_ref(),
-        &report,
-        record.then_some(fs),
-    )?;
-    tracing::debug!(
-        "{}: written in {:.0} ms",
-        dir.display(),
-        t0.elapsed().as_secs_f64() * 1e3
+    Ok(job)
+}
+
+/// Decodes, unwraps and writes one capture into a scan folder in `spool` (with its frame set
+/// under frames/ when `record`): every [`ScanStage`] in turn, on this thread. Returns the folder.
+pub fn process_capture(
+    cfg: &std::sync::Arc<Config>,
+    processor: &Processor,
+    fs: &std::sync::Arc<FrameSet>,
+    capture_ms: f64,
+    spool: &Path,
+    record: bool,
+) -> Result<PathBuf> {
+    let mut job = ScanJob::new(
+        cfg.clone(),
+        fs.clone(),
+        capture_ms,
+        spool.to_path_buf(),
+        record,
     );
-    Ok(dir)
+    for stage in ScanStage::ALL {
+        job = run_stage(stage, processor, job)?;
+    }
+    job.folder
+        .ok_or_else(|| anyhow::anyhow!("the write stage wrote no folder"))
 }
 
 #[cfg(test)]

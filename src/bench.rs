@@ -382,12 +382,16 @@ fn latency(
         &prepared.calibration,
         prepared.orientation,
     )));
+    let (cfg, fs) = (
+        std::sync::Arc::new(cfg.clone()),
+        std::sync::Arc::new(fs.clone()),
+    );
     let mut per_stage: Vec<(String, Vec<f64>)> = Vec::new();
     let (mut total, mut heap) = (Vec::new(), 0usize);
     for _ in 0..repeat {
         let base = heap_reset_peak();
         let t0 = Instant::now();
-        let dir = crate::app::process_capture(cfg, &processor, fs, 0.0, &spool, false)?;
+        let dir = crate::app::process_capture(&cfg, &processor, &fs, 0.0, &spool, false)?;
         total.push(t0.elapsed().as_secs_f64() * 1e3);
         heap = heap.max(heap_peak() - base);
         let report: serde_json::Value =

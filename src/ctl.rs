@@ -18,6 +18,8 @@ pub const MAX_FAULT_MS: u64 = 3_600_000;
 
 /// The processing stages a `stall` can hold up (`crate::progress` names).
 pub const STALL_STAGES: [&str; 5] = ["decode", "unwrap", "render", "truth metrics", "write"];
+/// The daemon's processing stages, which `inject fail STAGE` can fail once.
+pub const FAIL_STAGES: [&str; 5] = ["decode", "merge", "unwrap", "render", "write"];
 
 /// The faults `rollscan ctl inject` knows (simulated rig only); docs/testing.md lists them.
 pub const FAULTS: &str = "garbage N | drop-reply N | silent | error OP | late-switch MS | \
@@ -51,6 +53,8 @@ pub enum Fault {
     Clear,
     /// Hold the named stage (one of [`STALL_STAGES`]) for this long, ms.
     Stall(&'static str, u64),
+    /// Fail the next scan in the named processing stage (one of [`FAIL_STAGES`]), once.
+    Fail(&'static str),
     Garbage(u32),
     DropReply(u32),
     Silent,
@@ -171,6 +175,15 @@ fn parse_fault(words: &[&str]) -> Result<Fault, String> {
         ["stall", "truth", "metrics", ms] => {
             Fault::Stall("truth metrics", number(ms, MAX_FAULT_MS)?)
         }
+        ["fail", stage] => Fault::Fail(FAIL_STAGES.into_iter().find(|s| s == stage).ok_or_else(
+            || {
+                format!(
+                    "no processing stage{} (stages: {})",
+                    quoted(Some(stage)),
+                    FAIL_STAGES.join(", ")
+                )
+            },
+        )?),
         ["garbage", n] => Fault::Garbage(count(n)?),
         ["drop-reply", n] => Fault::DropReply(count(n)?),
         ["silent"] => Fault::Silent,

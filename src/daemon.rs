@@ -1,24 +1,31 @@
 //! `rollscan daemon`: the scanner service.
 //!
-//! Three threads and two bounded channels (the one place besides [`crate::pipeline`] with
-//! threads):
+//! A capture thread, a chain of processing stages on their own threads, and bounded channels
+//! between them all (the threads live here and in [`crate::pipeline`]):
 //!
 //! ```text
-//!  control socket ─┐                    capture thread                 processing thread
-//!  finger present ─┴─► scan queue ──► (owns projector + cameras) ──► decode, unwrap, write
-//!                     (daemon.queue)    acquire with retries     (1)   scan folder, reply
+//!  control socket ─┐                  capture thread
+//!  finger present ─┴─► scan queue ─► (projector + cameras) ─(1)─► dispatcher ─(1)─► decode
+//!                     (daemon.queue)  acquire with retries                            │ (1)
+//!       reply, log ◄── collector ◄─(1)── write ◄─(1)── render ◄─(1)── unwrap ◄─(1)── merge
+//!                     (trigger order, budget)
 //! ```
 //!
-//! Scan N+1 is captured while scan N is processed; the capture thread blocks when the processor
-//! is one capture behind (backpressure), and a trigger beyond `daemon.queue` waiting scans is
-//! refused with a reply saying so, never dropped. A failed scan is reported to its requester
-//! and logged, and the next one proceeds. SIGINT/SIGTERM: stop taking triggers, finish the
-//! capture and processing in flight, fail what is still queued, blank the projector and switch
-//! its LED off, close the cameras, remove the socket, exit 0. Under systemd: READY, STATUS,
-//! WATCHDOG (while the capture thread is alive) and STOPPING notifications.
+//! Each stage ([`crate::app::ScanStage`]) holds one scan at a time, so on a host with more cores
+//! consecutive scans overlap stage by stage (scan N+1 decodes while scan N unwraps); a full
+//! channel blocks the stage before it, up to the capture thread, and a trigger beyond
+//! `daemon.queue` waiting scans is refused with a reply saying so, never dropped. A stage's
+//! error travels on as data: that scan fails, is reported to its requester and logged, and the
+//! next one proceeds. The collector reports outcomes in trigger order and enforces
+//! `daemon.processing_budget_ms`: a scan stuck in a stage fails naming it, and that stage's
+//! worker is abandoned to finish alone (it may never write) while a fresh one serves the scans
+//! behind it. SIGINT/SIGTERM: stop taking triggers, finish the capture and processing in
+//! flight, fail what is still queued, blank the projector and switch its LED off, close the
+//! cameras, remove the socket, exit 0. Under systemd: READY, STATUS, WATCHDOG (while the capture
+//! thread is alive and no stage is wedged past its budget) and STOPPING notifications.
 
 use crate::acquire::Capture;
-use crate::app::{Processor, SimScanner, process_capture};
+use crate::app::{Processor, ScanStage, SimScanner};
 use crate::config::{Config, RigKind};
 use crate::ctl::{Command, Fault};
 use crate::hw::projector::Event;
@@ -121,6 +128,8 @@ struct Shared {
     heartbeat_ms: AtomicU64,
     /// Scans whose processing outlived its budget and still runs (the watchdog waits for 0).
     overdue: AtomicU64,
+    /// Scans in the processing stages (dispatched, outcome not yet reported).
+    in_flight: std::sync::atomic::AtomicUsize,
     /// The simulated devices, for fault injection.
     sim: Mutex<Option<(Arc<SimShared>, Arc<SimRig>)>>,
     notifier: Notifier,
@@ -275,6 +284,7 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
         next_number: AtomicU64::new(1),
         heartbeat_ms: AtomicU64::new(0),
         overdue: AtomicU64::new(0),
+        in_flight: std::sync::atomic::AtomicUsize::new(0),
         sim: Mutex::new(rig.sim.as_ref().map(|s| (s.shared(), s.rig.clone()))),
         notifier,
         queue: cfg.file.daemon.queue,
@@ -723,6 +733,27 @@ fn capture_one(
 /// `daemon.processing_budget_ms`: a worker past it fails its scan naming the stage it is in, is
 /// cancelled (it writes nothing when it gets to the folder) and left to end on its own, and the
 /// loop goes on with the next capture.
+/// A scan in the processing stages, as the daemon sees it.
+struct Job {
+    slot: crate::progress::StageSlot,
+    scan: crate::app::ScanJob,
+}
+
+/// What the collector needs of a scan it is waiting for.
+struct InFlight {
+    seq: u64,
+    req: ScanRequest,
+    attempts: u32,
+    capture_ms: f64,
+    cfg: Arc<Config>,
+    slot: crate::progress::StageSlot,
+    started: Instant,
+}
+
+/// Feeds captures into the chain of processing stages (decode → merge → unwrap → render →
+/// write, one thread each, bounded channels of one scan), and hands each scan to the collector,
+/// which reports the outcomes in trigger order. A full chain blocks this thread, and so the
+/// capture thread behind it: back-pressure up to the scan queue.
 fn process_loop(
     processor: Processor,
     sh: &Arc<Shared>,
@@ -730,8 +761,42 @@ fn process_loop(
     retry_tx: &Sender<ScanRequest>,
 ) {
     let processor = Arc::new(processor);
-    for (req, cap, cfg) in rx {
-        sh.set(|s| s.processing = true);
+    let stages: Vec<(&'static str, crate::pipeline::StageFn<Job>)> = ScanStage::ALL
+        .into_iter()
+        .map(|stage| {
+            let (p, sh) = (processor.clone(), sh.clone());
+            let f: crate::pipeline::StageFn<Job> =
+                Arc::new(move |job: Job| daemon_stage(stage, &p, &sh, job));
+            (stage.name(), f)
+        })
+        .collect();
+    let chain = match crate::pipeline::Chain::new(1, stages) {
+        Ok(c) => c,
+        Err(e) => {
+            tracing::error!("cannot start the processing stages: {e}");
+            return;
+        }
+    };
+    let crate::pipeline::Chain {
+        input,
+        output,
+        control,
+    } = chain;
+    let (meta_tx, meta_rx) = crossbeam_channel::unbounded::<InFlight>();
+    let collector = {
+        let (sh, retry_tx) = (sh.clone(), retry_tx.clone());
+        std::thread::Builder::new()
+            .name("collector".into())
+            .spawn(move || collect(&sh, &control, &output, &meta_rx, &retry_tx))
+    };
+    let collector = match collector {
+        Ok(c) => c,
+        Err(e) => {
+            tracing::error!("cannot start the collector: {e}");
+            return;
+        }
+    };
+    for (seq, (req, cap, cfg)) in (1u64..).zip(rx) {
         // A finger named by the command labels this scan only.
         let cfg = match req.finger {
             Some(f) if f != cfg.file.output.finger => {
@@ -741,80 +806,158 @@ fn process_loop(
             }
             _ => cfg,
         };
-        let budget = Duration::from_millis(cfg.file.daemon.processing_budget_ms);
         let slot = crate::progress::StageSlot::default();
-        let (rtx, rrx) = bounded(1);
-        let frames = Arc::new(cap.frames);
-        let worker = {
-            let (processor, cfg, slot, frames, sh) = (
-                processor.clone(),
+        let job = Job {
+            slot: slot.clone(),
+            scan: crate::app::ScanJob::new(
                 cfg.clone(),
-                slot.clone(),
-                frames.clone(),
-                sh.clone(),
-            );
-            let wall_ms = cap.wall_ms;
-            std::thread::Builder::new()
-                .name(format!("scan-{}", req.number))
-                .spawn(move || {
-                    crate::progress::track(slot.clone());
-                    let r = process_capture(
-                        &cfg,
-                        &processor,
-                        &frames,
-                        wall_ms,
-                        &cfg.file.output.spool_dir,
-                        cfg.file.daemon.record_frames,
-                    );
-                    // Done and cancelled are decided under the slot's lock: either the daemon
-                    // cancelled first (and counted it overdue) or it sees `done` and waits.
-                    let cancelled = {
-                        let mut st = crate::progress::lock(&slot);
-                        st.done = true;
-                        st.cancelled
-                    };
-                    if cancelled {
-                        sh.overdue.fetch_sub(1, Ordering::SeqCst);
-                        tracing::warn!(
-                            "an overdue scan's processing ended ({})",
-                            match &r {
-                                Ok(_) => "it had committed".to_string(),
-                                Err(e) => format!("{e:#}"),
-                            }
-                        );
-                    }
-                    let _ = rtx.send(r);
-                })
+                Arc::new(cap.frames),
+                cap.wall_ms,
+                cfg.file.output.spool_dir.clone(),
+                cfg.file.daemon.record_frames,
+            ),
         };
-        let r = match worker {
-            Err(e) => Err(anyhow::anyhow!("cannot start the processing thread: {e}")),
-            Ok(_) => match rrx.recv_timeout(budget) {
-                Ok(r) => r,
-                Err(crossbeam_channel::RecvTimeoutError::Disconnected) => Err(anyhow::anyhow!(
-                    "the processing thread panicked (in stage {})",
-                    crate::progress::lock(&slot).name
-                )),
+        sh.in_flight.fetch_add(1, Ordering::SeqCst);
+        sh.set(|s| s.processing = true);
+        let _ = meta_tx.send(InFlight {
+            seq,
+            req,
+            attempts: cap.attempts,
+            capture_ms: cap.wall_ms,
+            cfg,
+            slot,
+            started: Instant::now(),
+        });
+        if input
+            .send(crate::pipeline::Ticket { seq, job: Ok(job) })
+            .is_err()
+        {
+            break;
+        }
+    }
+    drop(input);
+    drop(meta_tx);
+    let _ = collector.join();
+}
+
+/// One stage of one scan, on the stage's thread: the scan's slot names the stage for the budget;
+/// a scan the collector has cancelled is not run further (and counts as no longer overdue once
+/// its stage returns).
+fn daemon_stage(stage: ScanStage, processor: &Processor, sh: &Shared, job: Job) -> Result<Job> {
+    crate::progress::track(job.slot.clone());
+    let Job { slot, scan } = job;
+    let end_overdue = |how: String| {
+        sh.overdue.fetch_sub(1, Ordering::SeqCst);
+        tracing::warn!("an overdue scan's processing ended ({how})");
+    };
+    if crate::progress::lock(&slot).cancelled {
+        end_overdue(format!("cancelled before stage {}", stage.name()));
+        bail!("cancelled: past daemon.processing_budget_ms");
+    }
+    let r = if crate::progress::take_failure(stage.name()) {
+        Err(anyhow::anyhow!("stage {}: injected failure", stage.name()))
+    } else {
+        crate::app::run_stage(stage, processor, scan)
+    };
+    // Done and cancelled are decided under the slot's lock: either the collector cancelled
+    // first (and counted it overdue) or it sees `done` and waits for the result.
+    let cancelled = {
+        let mut st = crate::progress::lock(&slot);
+        if stage == ScanStage::Write || r.is_err() {
+            st.done = true;
+        }
+        st.cancelled
+    };
+    if cancelled {
+        end_overdue(match &r {
+            Ok(_) if stage == ScanStage::Write => "it had committed".to_string(),
+            Ok(_) => format!("after stage {}", stage.name()),
+            Err(e) => format!("{e:#}"),
+        });
+        bail!("cancelled: past daemon.processing_budget_ms");
+    }
+    r.map(|scan| Job { slot, scan })
+}
+
+/// Reports the scans' outcomes in trigger order. Each scan must come out of the chain within
+/// `daemon.processing_budget_ms` of the later of its start and the previous scan's completion
+/// (so the time it overlapped an earlier scan is free); one that does not is failed naming the
+/// stage it is in, and that stage's worker is abandoned to finish alone, so the scans behind it
+/// go on.
+fn collect(
+    sh: &Arc<Shared>,
+    control: &crate::pipeline::ChainControl<Job>,
+    output: &Receiver<crate::pipeline::Ticket<Job>>,
+    meta: &Receiver<InFlight>,
+    retry_tx: &Sender<ScanRequest>,
+) {
+    let mut arrived: std::collections::BTreeMap<u64, Result<Job>> = Default::default();
+    let mut last_done = Instant::now();
+    for m in meta.iter() {
+        let InFlight {
+            seq,
+            req,
+            attempts,
+            capture_ms,
+            cfg,
+            slot,
+            started,
+        } = m;
+        let budget = Duration::from_millis(cfg.file.daemon.processing_budget_ms);
+        let deadline = started.max(last_done) + budget;
+        let mut patient = false;
+        let r: Result<PathBuf> = loop {
+            if let Some(r) = arrived.remove(&seq) {
+                break r.and_then(|j| {
+                    j.scan
+                        .folder
+                        .ok_or_else(|| anyhow::anyhow!("the write stage wrote no folder"))
+                });
+            }
+            let got = if patient {
+                output
+                    .recv()
+                    .map_err(|_| crossbeam_channel::RecvTimeoutError::Disconnected)
+            } else {
+                output.recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            };
+            match got {
+                Ok(t) => {
+                    arrived.insert(t.seq, t.job);
+                }
+                Err(crossbeam_channel::RecvTimeoutError::Disconnected) => {
+                    break Err(anyhow::anyhow!("the processing stages stopped"));
+                }
                 Err(crossbeam_channel::RecvTimeoutError::Timeout) => {
                     let mut st = crate::progress::lock(&slot);
                     if st.committing || st.done {
-                        // Writing the folder already, or finished just now: wait for it (bounded
-                        // by the disk).
-                        drop(st);
-                        rrx.recv()
-                            .unwrap_or_else(|_| Err(anyhow::anyhow!("the processing thread died")))
-                    } else {
-                        st.cancelled = true;
-                        sh.overdue.fetch_add(1, Ordering::SeqCst);
-                        Err(anyhow::anyhow!(
-                            "processing exceeded daemon.processing_budget_ms = {} ms in stage {}",
-                            budget.as_millis(),
-                            if st.name.is_empty() { "start" } else { st.name }
-                        ))
+                        // Writing the folder already, or finished just now: wait for it
+                        // (bounded by the disk).
+                        patient = true;
+                        continue;
                     }
+                    st.cancelled = true;
+                    sh.overdue.fetch_add(1, Ordering::SeqCst);
+                    let name = if st.name.is_empty() { "start" } else { st.name };
+                    drop(st);
+                    control.abandon(seq);
+                    break Err(anyhow::anyhow!(
+                        "processing exceeded daemon.processing_budget_ms = {} ms in stage {name}",
+                        budget.as_millis()
+                    ));
                 }
-            },
+            }
         };
-        sh.set(|s| s.processing = false);
+        // An abandoned scan's result, should it still come, is not wanted.
+        arrived.retain(|s, _| *s > seq);
+        last_done = Instant::now();
+        if sh.in_flight.fetch_sub(1, Ordering::SeqCst) == 1 {
+            sh.set(|s| s.processing = false);
+        }
+        let cap = CaptureMeta {
+            attempts,
+            wall_ms: capture_ms,
+        };
         match r {
             Ok(folder) => {
                 let latency_ms = req.queued.elapsed().as_secs_f64() * 1e3;
@@ -895,6 +1038,12 @@ fn process_loop(
             Err(e) => fail(sh, req, format!("{e:#}"), cap.attempts),
         }
     }
+}
+
+/// What the outcome report needs of a capture.
+struct CaptureMeta {
+    attempts: u32,
+    wall_ms: f64,
 }
 
 /// Whether a scan failed because the finger moved more than `decode.max_motion_px` allows.
@@ -1097,7 +1246,9 @@ fn inject(sh: &Shared, fault: &Fault) -> Result<String, String> {
         Fault::Clear => {
             *f = Faults::default();
             crate::progress::set_stall(None);
+            crate::progress::set_failure(None);
         }
+        Fault::Fail(stage) => crate::progress::set_failure(Some(stage)),
         Fault::Stall(stage, ms) => {
             crate::progress::set_stall(Some(((*stage).into(), Duration::from_millis(*ms))))
         }

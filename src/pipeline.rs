@@ -13,7 +13,10 @@ use crate::algo::phase::{
 use crate::algo::plausibility::{CheckParams, WorkingVolume};
 use crate::algo::triangulate::{CameraPoints, Triangulator};
 use crate::types::{FrameSet, Pixels, PointCloud, RigCalibration};
+use crossbeam_channel::{Receiver, Sender};
 use serde::Serialize;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 /// Parameters of the decode stages.
@@ -363,6 +366,17 @@ pub fn process(
     prepared: &Prepared,
     params: &ProcessParams,
 ) -> Result<ScanResult, PipelineError> {
+    let (cameras, stages) = decode_all(fs, prepared, params)?;
+    Ok(merge_cameras(fs, cameras, stages, &params.merge))
+}
+
+/// The decode half of [`process`]: every camera decoded and triangulated, and the points
+/// checked against the working volume; the stage times so far.
+pub fn decode_all(
+    fs: &FrameSet,
+    prepared: &Prepared,
+    params: &ProcessParams,
+) -> Result<(Vec<CameraResult>, Vec<StageTime>), PipelineError> {
     if fs.calibration != prepared.calibration || fs.schedule.orientation != prepared.orientation {
         return Err(PipelineError::Mismatch(
             "calibration or fringe orientation differs from the prepared rig".into(),
@@ -383,6 +397,16 @@ pub fn process(
     timed(&mut stages, "working volume".into(), || {
         check_working_volume(&mut cameras, prepared, fs, &params.checks)
     })?;
+    Ok((cameras, stages))
+}
+
+/// The merge half of [`process`]: the decoded cameras' points into one cloud.
+pub fn merge_cameras(
+    fs: &FrameSet,
+    cameras: Vec<CameraResult>,
+    mut stages: Vec<StageTime>,
+    params: &MergeParams,
+) -> ScanResult {
     let (cloud, merge) = timed(&mut stages, "merge".into(), || {
         let views: Vec<MergeView> = cameras
             .iter()
@@ -398,14 +422,143 @@ pub fn process(
                 },
             })
             .collect();
-        merge_views(&views, &params.merge)
+        merge_views(&views, params)
     });
-    Ok(ScanResult {
+    ScanResult {
         cameras,
         cloud,
         merge,
         stages,
-    })
+    }
+}
+
+/// One job on its way through a [`Chain`]: its sequence number and the job, or the error of the
+/// stage that failed it (later stages pass an error on without running).
+pub struct Ticket<J> {
+    pub seq: u64,
+    pub job: anyhow::Result<J>,
+}
+
+/// A stage's work on one job.
+pub type StageFn<J> = Arc<dyn Fn(J) -> anyhow::Result<J> + Send + Sync>;
+
+struct StageCtl<J> {
+    name: &'static str,
+    f: StageFn<J>,
+    rx: Receiver<Ticket<J>>,
+    tx: Sender<Ticket<J>>,
+    /// The job each of the stage's workers holds, with the flag that retires that worker.
+    busy: Mutex<Vec<(u64, Arc<AtomicBool>)>>,
+}
+
+/// Stages on their own threads, joined by bounded channels: job n+1 runs stage k while job n runs
+/// stage k+1. Each stage is one worker, so jobs leave in the order they came in; a full channel
+/// blocks the stage before it (back-pressure up to whoever submits). A stage's error or panic
+/// travels on as data: that job fails, the next proceeds. A job stuck in a stage can be
+/// [abandoned](ChainControl::abandon): its worker is retired (it finishes that job, drops the
+/// result and exits) and a fresh worker takes the stage's next jobs.
+pub struct Chain<J> {
+    pub input: Sender<Ticket<J>>,
+    pub output: Receiver<Ticket<J>>,
+    pub control: ChainControl<J>,
+}
+
+/// The handle that abandons stuck jobs.
+pub struct ChainControl<J> {
+    stages: Vec<Arc<StageCtl<J>>>,
+}
+
+impl<J> Clone for ChainControl<J> {
+    fn clone(&self) -> Self {
+        ChainControl {
+            stages: self.stages.clone(),
+        }
+    }
+}
+
+impl<J: Send + 'static> Chain<J> {
+    /// Starts one worker per stage; every channel holds `capacity` jobs.
+    pub fn new(
+        capacity: usize,
+        stages: Vec<(&'static str, StageFn<J>)>,
+    ) -> std::io::Result<Chain<J>> {
+        let (input, mut rx) = crossbeam_channel::bounded(capacity);
+        let mut ctls = Vec::with_capacity(stages.len());
+        for (name, f) in stages {
+            let (tx, next) = crossbeam_channel::bounded(capacity);
+            ctls.push(Arc::new(StageCtl {
+                name,
+                f,
+                rx,
+                tx,
+                busy: Mutex::new(Vec::new()),
+            }));
+            rx = next;
+        }
+        for c in &ctls {
+            spawn_worker(c.clone())?;
+        }
+        Ok(Chain {
+            input,
+            output: rx,
+            control: ChainControl { stages: ctls },
+        })
+    }
+}
+
+impl<J: Send + 'static> ChainControl<J> {
+    /// Retires the worker that holds job `seq` and starts a replacement on its stage; returns the
+    /// stage's name, or None when no worker holds the job (it is between stages, or done).
+    pub fn abandon(&self, seq: u64) -> Option<&'static str> {
+        for c in &self.stages {
+            let busy = c.busy.lock().unwrap_or_else(|e| e.into_inner());
+            if let Some((_, retired)) = busy.iter().find(|(s, _)| *s == seq) {
+                retired.store(true, Ordering::SeqCst);
+                drop(busy);
+                if let Err(e) = spawn_worker(c.clone()) {
+                    tracing::error!("stage {}: cannot start a replacement worker: {e}", c.name);
+                }
+                return Some(c.name);
+            }
+        }
+        None
+    }
+}
+
+fn spawn_worker<J: Send + 'static>(ctl: Arc<StageCtl<J>>) -> std::io::Result<()> {
+    std::thread::Builder::new()
+        .name(format!("stage-{}", ctl.name))
+        .spawn(move || stage_worker(&ctl))
+        .map(|_| ())
+}
+
+fn stage_worker<J>(ctl: &StageCtl<J>) {
+    let retired = Arc::new(AtomicBool::new(false));
+    while let Ok(t) = ctl.rx.recv() {
+        let lock = || ctl.busy.lock().unwrap_or_else(|e| e.into_inner());
+        lock().push((t.seq, retired.clone()));
+        let job = match t.job {
+            Ok(j) => match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| (ctl.f)(j))) {
+                Ok(r) => r,
+                Err(p) => Err(anyhow::anyhow!(
+                    "stage {} panicked: {}",
+                    ctl.name,
+                    p.downcast_ref::<&str>()
+                        .map(|s| s.to_string())
+                        .or_else(|| p.downcast_ref::<String>().cloned())
+                        .unwrap_or_default()
+                )),
+            },
+            Err(e) => Err(e),
+        };
+        lock().retain(|(s, _)| *s != t.seq);
+        if retired.load(Ordering::SeqCst) {
+            return; // abandoned: a replacement took the stage over
+        }
+        if ctl.tx.send(Ticket { seq: t.seq, job }).is_err() {
+            return; // nobody reads the results any more
+        }
+    }
 }
 
 /// Runs jobs through two stages on their own threads, joined by bounded channels (capacity
@@ -450,8 +603,7 @@ where
 mod tests {
     use super::*;
     use crossbeam_channel::bounded;
-    use std::sync::Arc;
-    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::atomic::AtomicUsize;
     use std::time::Duration;
 
     #[test]
@@ -479,6 +631,129 @@ mod tests {
                 Ok(41),
                 Ok(51)
             ]
+        );
+    }
+
+    fn stage(f: impl Fn(u64) -> anyhow::Result<u64> + Send + Sync + 'static) -> StageFn<u64> {
+        Arc::new(f)
+    }
+
+    /// 200 jobs through three stages of uneven, jittered duration: every job comes out, in
+    /// order; the one a stage fails and the one whose stage panics come out as errors naming
+    /// their stage, and the jobs after them are untouched.
+    #[test]
+    fn a_chain_keeps_order_loses_nothing_and_a_failure_fails_only_its_job() {
+        let jitter = |j: u64| Duration::from_micros((j * 7919) % 300);
+        let chain = Chain::new(
+            1,
+            vec![
+                (
+                    "a",
+                    stage(move |j| {
+                        std::thread::sleep(jitter(j));
+                        Ok(j * 10)
+                    }),
+                ),
+                (
+                    "b",
+                    stage(move |j| {
+                        if j == 370 {
+                            anyhow::bail!("stage b: job 37 refused");
+                        }
+                        if j == 1230 {
+                            panic!("job 123 broke stage b");
+                        }
+                        std::thread::sleep(jitter(j + 1));
+                        Ok(j + 1)
+                    }),
+                ),
+                (
+                    "c",
+                    stage(move |j| {
+                        std::thread::sleep(jitter(j + 2));
+                        Ok(j)
+                    }),
+                ),
+            ],
+        )
+        .unwrap();
+        let input = chain.input.clone();
+        let feeder = std::thread::spawn(move || {
+            for seq in 0..200u64 {
+                input.send(Ticket { seq, job: Ok(seq) }).unwrap();
+            }
+        });
+        let mut seen = Vec::new();
+        for _ in 0..200 {
+            let t = chain
+                .output
+                .recv_timeout(Duration::from_secs(30))
+                .expect("a result");
+            seen.push(t.seq);
+            match t.seq {
+                37 => assert!(format!("{:#}", t.job.unwrap_err()).contains("job 37 refused")),
+                123 => {
+                    let e = format!("{:#}", t.job.unwrap_err());
+                    assert!(e.contains("stage b panicked: job 123 broke stage b"), "{e}");
+                }
+                n => assert_eq!(t.job.unwrap(), n * 10 + 1),
+            }
+        }
+        feeder.join().unwrap();
+        assert_eq!(seen, (0..200).collect::<Vec<_>>());
+    }
+
+    /// A job stuck in a stage is abandoned: its worker is retired and a fresh one serves the
+    /// jobs behind it, which come out in order; the stuck job's result, when its stage returns,
+    /// is dropped.
+    #[test]
+    fn an_abandoned_job_does_not_hold_up_the_jobs_behind_it() {
+        let (release_tx, release_rx) = bounded::<()>(1);
+        let release_rx = Arc::new(Mutex::new(release_rx));
+        let chain = Chain::new(
+            1,
+            vec![(
+                "stuck",
+                stage(move |j| {
+                    if j == 1 {
+                        let _ = release_rx.lock().unwrap().recv();
+                    }
+                    Ok(j)
+                }),
+            )],
+        )
+        .unwrap();
+        for seq in 0..4u64 {
+            chain.input.send(Ticket { seq, job: Ok(seq) }).unwrap();
+            if seq == 1 {
+                // Wait until job 1 is in the stuck stage, then abandon it.
+                let t0 = std::time::Instant::now();
+                while chain.control.abandon(1) != Some("stuck") {
+                    assert!(
+                        t0.elapsed() < Duration::from_secs(10),
+                        "job 1 never reached a stage"
+                    );
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            }
+        }
+        let got: Vec<u64> = (0..3)
+            .map(|_| {
+                chain
+                    .output
+                    .recv_timeout(Duration::from_secs(10))
+                    .unwrap()
+                    .seq
+            })
+            .collect();
+        assert_eq!(got, vec![0, 2, 3]);
+        release_tx.send(()).unwrap();
+        assert!(
+            chain
+                .output
+                .recv_timeout(Duration::from_millis(300))
+                .is_err(),
+            "the abandoned job's result came out"
         );
     }
 

@@ -94,6 +94,25 @@ pub fn begin_commit() -> bool {
     })
 }
 
+/// A stage that fails the next scan to reach it, once (`ctl inject fail STAGE`).
+static FAIL: Mutex<Option<String>> = Mutex::new(None);
+
+/// Injects (or with `None` clears) a one-shot failure of a stage.
+pub fn set_failure(stage: Option<&str>) {
+    *FAIL.lock().unwrap_or_else(|e| e.into_inner()) = stage.map(String::from);
+}
+
+/// Whether a failure was injected for `stage` (and clears it: it fails one scan).
+pub fn take_failure(stage: &str) -> bool {
+    let mut f = FAIL.lock().unwrap_or_else(|e| e.into_inner());
+    if f.as_deref() == Some(stage) {
+        *f = None;
+        true
+    } else {
+        false
+    }
+}
+
 /// Injects (or with `None` clears) a stall of a stage, for tests of the processing budget.
 pub fn set_stall(stall: Option<(String, Duration)>) {
     *STALL.lock().unwrap_or_else(|e| e.into_inner()) = stall;

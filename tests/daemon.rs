@@ -1132,3 +1132,51 @@ fn a_calibration_from_calibrate_runs_the_daemon_end_to_end() {
         "{e}"
     );
 }
+
+/// Continuous triggering through the staged processing: every trigger becomes a scan, the
+/// outcomes come in trigger order with none lost, and a stage that fails fails only its scan
+/// (the injected one-shot failure in `merge` takes scan 1; scans 2–4 commit and match truth).
+#[test]
+fn continuous_triggers_commit_in_order_and_a_failing_stage_fails_only_its_scan() {
+    let mut d = Daemon::start("stream", "queue = 4", "");
+    d.inject(&["fail", "merge"]);
+    for _ in 0..4 {
+        let (ok, v) = d.ctl(&["trigger"]);
+        assert!(ok, "{v}");
+    }
+    let s = wait_for("four outcomes", &d, |s| {
+        s["scans_ok"].as_u64().unwrap_or(0) + s["scans_failed"].as_u64().unwrap_or(0) >= 4
+    });
+    assert_eq!(
+        (s["scans_ok"].as_u64(), s["scans_failed"].as_u64()),
+        (Some(3), Some(1)),
+        "{s}"
+    );
+    let log = d.log();
+    let outcomes: Vec<(u64, bool)> = log
+        .lines()
+        .filter_map(|l| {
+            let rest = l.split("scan ").nth(1)?;
+            let (n, tail) = rest.split_once(' ')?;
+            let n: u64 = n.parse().ok()?;
+            if tail.starts_with("ok:") {
+                Some((n, true))
+            } else if tail.starts_with("failed:") {
+                assert!(tail.contains("stage merge: injected failure"), "{l}");
+                Some((n, false))
+            } else {
+                None
+            }
+        })
+        .collect();
+    assert_eq!(
+        outcomes,
+        vec![(1, false), (2, true), (3, true), (4, true)],
+        "outcomes in the log:\n{log}"
+    );
+    let folders = whole_scan_folders(&d.spool);
+    assert_eq!(folders.len(), 3, "{folders:?}");
+    check_against_truth(&folders[2]);
+    let (code, log) = d.terminate();
+    assert_eq!(code, Some(0), "{log}");
+}

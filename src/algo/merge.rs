@@ -122,35 +122,32 @@ fn smooth_view_cosines(n: &mut [[f32; 4]], w: usize, r: usize) {
             out[x] = (s, c);
         }
     });
-    // Column pass on the row sums, written back where the pixel itself is valid.
-    let cols: Vec<Vec<f32>> = (0..w)
-        .into_par_iter()
-        .map(|x| {
-            let (mut s, mut c) = (0f32, 0f32);
-            let mut out = vec![f32::NAN; h];
-            for y in 0..r.min(h) {
-                s += tmp[y * w + x].0;
-                c += tmp[y * w + x].1;
+    // Column pass on the row sums, every column's running sum advanced a row at a time (the
+    // same additions per column, in the same order, as walking each column down — but over
+    // contiguous rows), written back where the pixel itself is valid.
+    let (mut s, mut c) = (vec![0f32; w], vec![0f32; w]);
+    for y in 0..r.min(h) {
+        for (x, t) in tmp[y * w..(y + 1) * w].iter().enumerate() {
+            s[x] += t.0;
+            c[x] += t.1;
+        }
+    }
+    for y in 0..h {
+        if y + r < h {
+            for (x, t) in tmp[(y + r) * w..(y + r + 1) * w].iter().enumerate() {
+                s[x] += t.0;
+                c[x] += t.1;
             }
-            for (y, o) in out.iter_mut().enumerate() {
-                if y + r < h {
-                    s += tmp[(y + r) * w + x].0;
-                    c += tmp[(y + r) * w + x].1;
-                }
-                if y > r {
-                    s -= tmp[(y - r - 1) * w + x].0;
-                    c -= tmp[(y - r - 1) * w + x].1;
-                }
-                *o = if c > 0.5 { s / c } else { f32::NAN };
+        }
+        if y > r {
+            for (x, t) in tmp[(y - r - 1) * w..(y - r) * w].iter().enumerate() {
+                s[x] -= t.0;
+                c[x] -= t.1;
             }
-            out
-        })
-        .collect();
-    for (x, col) in cols.iter().enumerate() {
-        for (y, v) in col.iter().enumerate() {
-            let p = &mut n[y * w + x];
+        }
+        for (x, p) in n[y * w..(y + 1) * w].iter_mut().enumerate() {
             if p[3].is_finite() {
-                p[3] = *v;
+                p[3] = if c[x] > 0.5 { s[x] / c[x] } else { f32::NAN };
             }
         }
     }
@@ -174,6 +171,7 @@ pub struct MergeCounts {
 /// Merges the views into one cloud with normals, gray colours and per-point origins; also returns
 /// each view's counts, so no point is dropped without a cause.
 pub fn merge_views(views: &[MergeView], params: &MergeParams) -> (PointCloud, Vec<MergeCounts>) {
+    let t0 = std::time::Instant::now();
     // The views at once: each view's smoothing has serial stretches the others can fill.
     let normals: Vec<Vec<[f32; 4]>> = views
         .par_iter()
@@ -187,6 +185,8 @@ pub fn merge_views(views: &[MergeView], params: &MergeParams) -> (PointCloud, Ve
             n
         })
         .collect();
+    let t_normals = t0.elapsed();
+    let (mut t_rank, mut t_gather) = (std::time::Duration::ZERO, std::time::Duration::ZERO);
     let stride = params.stride.max(1) as usize;
     let tol2 = (params.overlap_tolerance_mm * params.overlap_tolerance_mm) as f32;
     let mut cloud = PointCloud {
@@ -196,12 +196,14 @@ pub fn merge_views(views: &[MergeView], params: &MergeParams) -> (PointCloud, Ve
         ..PointCloud::default()
     };
     let mut counts = Vec::with_capacity(views.len());
+    let mut kept_all: Vec<(u16, u32)> = Vec::new();
     for (ci, view) in views.iter().enumerate() {
         let w = view.points.width as usize;
         let mut c = MergeCounts {
             offered: view.points.valid(),
             ..MergeCounts::default()
         };
+        let t1 = std::time::Instant::now();
         // One pass per row: the kept pixels and the two counted causes.
         let per_row: Vec<(Vec<u32>, usize, usize)> = (0..view.points.height as usize)
             .into_par_iter()
@@ -233,18 +235,50 @@ pub fn merge_views(views: &[MergeView], params: &MergeParams) -> (PointCloud, Ve
         c.kept = kept.iter().map(Vec::len).sum();
         c.stride = c.offered - c.kept - c.no_normal_stencil - c.seen_better_elsewhere;
         counts.push(c);
-        for i in kept.into_iter().flatten() {
-            let iu = i as usize;
-            let n = normals[ci][iu];
-            let g = (view.texture[iu] / view.full_scale * 255.0)
-                .round()
-                .clamp(0.0, 255.0) as u8;
-            cloud.points.push(view.points.points[iu]);
-            cloud.normals.as_mut().unwrap().push([n[0], n[1], n[2]]);
-            cloud.colors.as_mut().unwrap().push([g, g, g]);
-            cloud.origin.as_mut().unwrap().push((ci as u16, i));
-        }
+        t_rank += t1.elapsed();
+        kept_all.extend(kept.into_iter().flatten().map(|i| (ci as u16, i)));
     }
+    // Every kept point's attributes, in view then pixel order, filled in parallel.
+    let t1 = std::time::Instant::now();
+    let view_of = |o: &(u16, u32)| (&views[o.0 as usize], o.1 as usize);
+    cloud.points = kept_all
+        .par_iter()
+        .map(|o| {
+            let (v, i) = view_of(o);
+            v.points.points[i]
+        })
+        .collect();
+    cloud.normals = Some(
+        kept_all
+            .par_iter()
+            .map(|o| {
+                let n = normals[o.0 as usize][o.1 as usize];
+                [n[0], n[1], n[2]]
+            })
+            .collect(),
+    );
+    cloud.colors = Some(
+        kept_all
+            .par_iter()
+            .map(|o| {
+                let (v, i) = view_of(o);
+                let g = (v.texture[i] / v.full_scale * 255.0)
+                    .round()
+                    .clamp(0.0, 255.0) as u8;
+                [g, g, g]
+            })
+            .collect(),
+    );
+    cloud.origin = Some(kept_all);
+    t_gather += t1.elapsed();
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+    tracing::debug!(
+        "merge {} views: normals and cosine smoothing {:.1} ms, ranking {:.1} ms, gathering {:.1} ms",
+        views.len(),
+        ms(t_normals),
+        ms(t_rank),
+        ms(t_gather)
+    );
     (cloud, counts)
 }
 
