@@ -2,12 +2,15 @@
 //!
 //! ```text
 //! cargo bench --bench daemon [-- SCANS]     # SCANS for the memory run, default 200
+//! ROLLSCAN_BENCH_THREADS=4 cargo bench --bench daemon -- 30   # the daemon's pool at 4 threads
 //! ```
 //!
-//! Starts the built `rollscan daemon` (built-in config, its own socket and spool), then
+//! Starts the built `rollscan daemon` (built-in config with `sim.prerendered_captures = 3`, so
+//! the simulated cameras serve frames rendered once at start, at the projector's pace, and the
+//! renderer is not what is measured; `daemon.queue = 4`; its own socket and spool), then
 //! 1. latency: 20 scans one after another, trigger to committed scan folder (print.png included)
 //!    against the capture time of each;
-//! 2. throughput under continuous triggering: two clients (daemon.queue) keep both stages busy for 30 scans;
+//! 2. throughput under continuous triggering: four clients (daemon.queue) keep every stage busy for 30 scans;
 //! 3. memory: SCANS consecutive scans under continuous triggering, resident set sampled every 10.
 //!
 //! Scan folders are removed as they arrive. Figures are wall-clock on a shared machine: run it
@@ -91,8 +94,25 @@ fn main() {
     let dir = std::env::temp_dir().join(format!("rollscan-bench-daemon-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let socket: PathBuf = dir.join("control.sock");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_rollscan"))
-        .args(["-q", "daemon", "--socket", socket.to_str().unwrap()])
+    let config = dir.join("bench.toml");
+    std::fs::write(
+        &config,
+        "[sim]\nprerendered_captures = 3\n\n[daemon]\nqueue = 4\n",
+    )
+    .unwrap();
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_rollscan"));
+    if let Ok(t) = std::env::var("ROLLSCAN_BENCH_THREADS") {
+        cmd.env("RAYON_NUM_THREADS", t);
+    }
+    let mut child = cmd
+        .args([
+            "-q",
+            "--config",
+            config.to_str().unwrap(),
+            "daemon",
+            "--socket",
+            socket.to_str().unwrap(),
+        ])
         .current_dir(&dir)
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
@@ -136,15 +156,15 @@ fn main() {
         max_over
     );
 
-    let (secs, _) = continuous(&socket, 30, 2);
+    let (secs, _) = continuous(&socket, 30, 4);
     println!(
-        "throughput, continuous triggering (2 clients, both stages busy): 30 scans in {secs:.1} s = \
+        "throughput, continuous triggering (4 clients, every stage busy): 30 scans in {secs:.1} s = \
          {:.2} scans/s ({:.0} ms per scan)",
         30.0 / secs,
         secs * 1e3 / 30.0
     );
 
-    let (secs, samples) = continuous(&socket, scans, 2);
+    let (secs, samples) = continuous(&socket, scans, 4);
     println!(
         "memory, {scans} consecutive scans in {secs:.0} s: after n scans, resident set and live \
          heap (KiB; sampled mid-pipeline, so the heap includes the scans in flight):"

@@ -429,11 +429,124 @@ fn latency(
     );
     println!();
     println!("heap peak above the frames: {:.1} MB", heap as f64 / MB);
+    // Unwrap + render against point count: the scan's cloud thinned evenly.
+    let full = pipeline::process(&fs, prepared, &cfg.process_params())?.cloud;
+    println!();
+    println!("| points | unwrap ms (best) | render ms (best) | total ms (best) | heap peak MB |");
+    println!("|---|---|---|---|---|");
+    for want in [55_000usize, 110_000, 220_000, 440_000, full.len()] {
+        let want = want.min(full.len());
+        let pts: Vec<[f32; 3]> = (0..want)
+            .map(|i| full.points[i * full.len() / want])
+            .collect();
+        let (mut un, mut re, mut tot, mut hp) = (Vec::new(), Vec::new(), Vec::new(), 0);
+        for _ in 0..repeat.min(5) {
+            let base = heap_reset_peak();
+            let mut stages = Vec::new();
+            crate::app::unwrap_and_render(&pts, &cfg.file.unwrap, None, &mut stages)?;
+            hp = hp.max(heap_peak() - base);
+            let (u, r) = (stage_ms(&stages, "unwrap"), stage_ms(&stages, "render"));
+            un.push(u);
+            re.push(r);
+            tot.push(u + r);
+        }
+        println!(
+            "| {want} | {:.0} ({:.0}) | {:.0} ({:.0}) | {:.0} ({:.0}) | {:.1} |",
+            median(un.clone()),
+            min(&un),
+            median(re.clone()),
+            min(&re),
+            median(tot.clone()),
+            min(&tot),
+            hp as f64 / MB
+        );
+    }
     if let Some(rss) = peak_rss() {
         println!(
             "peak resident set (simulator included): {:.1} MB",
             rss as f64 / MB
         );
     }
+    Ok(())
+}
+
+/// Median and best of `repeat` timings of `f`, ms.
+fn time_ms(repeat: usize, mut f: impl FnMut()) -> serde_json::Value {
+    let v: Vec<f64> = (0..repeat.max(1))
+        .map(|_| {
+            let t0 = Instant::now();
+            f();
+            t0.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    serde_json::json!({"median_ms": median(v.clone()), "best_ms": min(&v)})
+}
+
+/// `rollscan bench --peers DIR`: rollscan's side of scripts/bench/peers.py, on the inputs the
+/// script also gives the peers: one camera's decode on one thread, and the whole frame set's
+/// decode and triangulation on every thread (DIR/set); kNN (k = `unwrap.knn.k`), normals and
+/// the convex hull of DIR/cloud.ply's points. One JSON object on stdout.
+pub fn peers(cfg: &Config, dir: &std::path::Path, repeat: usize) -> Result<()> {
+    use crate::algo::{knn, normals};
+    let set = crate::hw::replay::read_frameset(&dir.join("set"))
+        .map_err(|e| anyhow::anyhow!("{}: {e}", dir.join("set").display()))?;
+    let fs = set.frames;
+    let prepared = pipeline::Prepared::new(&fs.calibration, fs.schedule.orientation);
+    let params = cfg.process_params();
+    let cam = fs.calibration.cameras.len() / 2;
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let mut err = None;
+    let decode_one = time_ms(repeat, || {
+        let r =
+            one.install(|| pipeline::decode_camera(&fs, &prepared, cam, &params, &mut Vec::new()));
+        if let Err(e) = r {
+            err = Some(e);
+        }
+    });
+    if let Some(e) = err {
+        anyhow::bail!("decoding {}: {e}", dir.join("set").display());
+    }
+    let decode_all = time_ms(repeat, || {
+        let _ = pipeline::decode_all(&fs, &prepared, &params);
+    });
+    let ply = dir.join("cloud.ply");
+    let bytes = crate::limits::read_bounded(&ply, crate::limits::MAX_PLY_BYTES)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", ply.display()))?;
+    let cloud =
+        crate::ply::read_ply(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", ply.display()))?;
+    let k = cfg.file.unwrap.knn;
+    let nb = knn::find_neighbours(&cloud.points, &k)?;
+    let knn_t = time_ms(repeat, || {
+        let _ = knn::find_neighbours(&cloud.points, &k);
+    });
+    let normals_t = time_ms(repeat, || {
+        let _ = normals::estimate_normals(&cloud.points, &nb, &normals::NormalParams::default());
+    });
+    let pts: Vec<Vec<f64>> = cloud
+        .points
+        .iter()
+        .map(|p| p.iter().map(|&v| v as f64).collect())
+        .collect();
+    let mut hull_faces = 0;
+    let hull_t = time_ms(repeat.min(3), || {
+        if let Ok(h) = chull::ConvexHull::try_new(&pts, 1e-7, None) {
+            hull_faces = h.vertices_indices().1.len() / 3;
+        }
+    });
+    let out = serde_json::json!({
+        "simd": crate::simd::detected().name(),
+        "threads": rayon::current_num_threads(),
+        "camera": fs.calibration.cameras[cam].id,
+        "frames_per_camera": fs.frames[cam].len(),
+        "decode_one_camera_1_thread": decode_one,
+        "decode_triangulate_all_cameras": decode_all,
+        "points": cloud.points.len(),
+        "k": k.k,
+        "knn": knn_t,
+        "normals": normals_t,
+        "hull": hull_t,
+        "hull_faces": hull_faces,
+    });
+    println!("{out}");
     Ok(())
 }

@@ -661,6 +661,7 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("unwrap.springs.step", 1e-3, 1.0),
     ("unwrap.springs.damping", 0.0, 1.0),
     ("sim.seed", 0.0, 9.007_199_254_740_992e15),
+    ("sim.prerendered_captures", 0.0, 8.0),
     ("sim.finger.half_width_mm", 3.0, 15.0),
     ("sim.finger.half_thickness_mm", 3.0, 15.0),
     ("sim.finger.tip_length_mm", 3.0, 20.0),

@@ -5,12 +5,13 @@
 //!
 //! ```text
 //!  control socket ─┐                  capture thread
-//!  finger present ─┴─► scan queue ─► (projector + cameras) ─(1)─► dispatcher ─(1)─► decode
-//!                     (daemon.queue)  acquire with retries                            │ (1)
-//!       reply, log ◄── collector ◄─(1)── write ◄─(1)── render ◄─(1)── unwrap ◄─(1)── merge
+//!  finger present ─┴─► scan queue ─► (projector + cameras) ─(1)─► dispatcher ─(0)─► decode
+//!                     (daemon.queue)  acquire with retries                            │ (0)
+//!       reply, log ◄── collector ◄─(0)── write ◄─(0)── render ◄─(0)── unwrap ◄─(0)── merge
 //!                     (trigger order, budget)
 //! ```
 //!
+//! (n): channel capacity; 0 is a rendezvous, the scan passes when the next stage takes it.
 //! Each stage ([`crate::app::ScanStage`]) holds one scan at a time, so on a host with more cores
 //! consecutive scans overlap stage by stage (scan N+1 decodes while scan N unwraps); a full
 //! channel blocks the stage before it, up to the capture thread, and a trigger beyond
@@ -252,6 +253,15 @@ pub fn run(cfg: Config, config_path: Option<PathBuf>, socket: Option<PathBuf>) -
         RigKind::Sim => {
             let scanner = Arc::new(SimScanner::new(&cfg, None)?);
             let rig = scanner.rig.clone();
+            if cfg.file.sim.prerendered_captures > 0 {
+                let t0 = Instant::now();
+                let n = rig.prerender();
+                tracing::info!(
+                    "pre-rendered {n} frames of sim.prerendered_captures = {} in {:.1} s",
+                    cfg.file.sim.prerendered_captures,
+                    t0.elapsed().as_secs_f64()
+                );
+            }
             (Processor::Sim(scanner), Some(rig))
         }
         RigKind::Hardware => (
@@ -751,7 +761,7 @@ struct InFlight {
 }
 
 /// Feeds captures into the chain of processing stages (decode → merge → unwrap → render →
-/// write, one thread each, bounded channels of one scan), and hands each scan to the collector,
+/// write, one thread each, rendezvous channels), and hands each scan to the collector,
 /// which reports the outcomes in trigger order. A full chain blocks this thread, and so the
 /// capture thread behind it: back-pressure up to the scan queue.
 fn process_loop(
@@ -770,7 +780,9 @@ fn process_loop(
             (stage.name(), f)
         })
         .collect();
-    let chain = match crate::pipeline::Chain::new(1, stages) {
+    // Rendezvous channels (capacity 0): a scan moves on only when the next stage takes it, so
+    // at most one scan per stage is in flight (each holds its frames, ~45 MB on the default rig).
+    let chain = match crate::pipeline::Chain::new(0, stages) {
         Ok(c) => c,
         Err(e) => {
             tracing::error!("cannot start the processing stages: {e}");

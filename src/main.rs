@@ -208,6 +208,10 @@ enum Mode {
         /// stage by stage, with no simulator metrics; skips the other tables.
         #[arg(long)]
         latency: bool,
+        /// Time rollscan on a peer benchmark's inputs (scripts/bench/peers.py): DIR/set (a
+        /// frame set) and DIR/cloud.ply; prints one JSON object of medians and bests.
+        #[arg(long, value_name = "DIR")]
+        peers: Option<PathBuf>,
     },
 }
 
@@ -464,7 +468,14 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 return Ok(ExitCode::FAILURE);
             }
         }
-        Mode::Bench { repeat, latency } => rollscan::bench::run(&cfg, repeat, latency)?,
+        Mode::Bench {
+            repeat,
+            latency,
+            peers,
+        } => match peers {
+            Some(dir) => rollscan::bench::peers(&cfg, &dir, repeat)?,
+            None => rollscan::bench::run(&cfg, repeat, latency)?,
+        },
         Mode::Wsq {
             input,
             out,

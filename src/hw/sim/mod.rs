@@ -69,6 +69,8 @@ pub struct SimRig {
     /// While a target capture runs (`ctl calibrate-capture`): the printed target the cameras see
     /// instead of the finger.
     target_scene: Mutex<Option<Arc<TargetScene>>>,
+    /// With `prerendered_captures`: frames by (capture mod that, camera, pattern).
+    prerendered: Mutex<std::collections::HashMap<(u64, usize, Option<usize>), Frame>>,
 }
 
 /// The printed target at one pose, as every camera sees it, and the projector's table.
@@ -246,6 +248,7 @@ impl SimRig {
         });
         Ok(SimRig {
             target_scene: Mutex::new(None),
+            prerendered: Mutex::new(Default::default()),
             defocus,
             skin,
             motion,
@@ -323,6 +326,68 @@ impl SimRig {
     /// One frame of camera `camera` while the projector shows `pattern` (None: blank), with the
     /// noise of capture `scan`; frame `sequence` of the camera.
     pub fn render(&self, camera: usize, pattern: Option<usize>, scan: u64, sequence: u64) -> Frame {
+        let n = self.params.prerendered_captures as u64;
+        let target = self
+            .target_scene
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .is_some();
+        if n == 0 || target {
+            return self.render_live(camera, pattern, scan, sequence);
+        }
+        let key = (scan % n, camera, pattern);
+        let cached = self
+            .prerendered
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(&key)
+            .cloned();
+        let mut f = match cached {
+            Some(f) => f,
+            None => {
+                let f = self.render_live(camera, pattern, scan % n, sequence);
+                self.prerendered
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .insert(key, f.clone());
+                f
+            }
+        };
+        f.sequence = sequence;
+        f.timestamp_us = sequence * self.params.render.frame_period_us;
+        f
+    }
+
+    /// Renders the `prerendered_captures` captures' frames (every camera, every pattern), so
+    /// the cameras serve them at once from then on. Returns how many frames.
+    pub fn prerender(&self) -> usize {
+        use rayon::prelude::*;
+        let n = self.params.prerendered_captures as u64;
+        let patterns = self.schedule.frame_count();
+        let jobs: Vec<(u64, usize, usize)> = (0..n)
+            .flat_map(|s| {
+                (0..self.casts.len()).flat_map(move |c| (0..patterns).map(move |k| (s, c, k)))
+            })
+            .collect();
+        let frames: Vec<_> = jobs
+            .par_iter()
+            .map(|&(s, c, k)| ((s, c, Some(k)), self.render_live(c, Some(k), s, 0)))
+            .collect();
+        let count = frames.len();
+        self.prerendered
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .extend(frames);
+        count
+    }
+
+    fn render_live(
+        &self,
+        camera: usize,
+        pattern: Option<usize>,
+        scan: u64,
+        sequence: u64,
+    ) -> Frame {
         let r = &self.params.render;
         let scene = self
             .target_scene

@@ -14,6 +14,11 @@ pub struct SimParams {
     pub preset: Option<String>,
     /// Seeds the finger (ridges, minutiae, pose, albedo) and the sensor noise.
     pub seed: u64,
+    /// Render this many captures' frames once (at the daemon's start) and serve capture n as
+    /// capture n mod this, so the simulated cameras deliver at the hardware's pace and the
+    /// daemon's throughput is not the renderer's (0 = render every capture; ≤ 8, ~45 MB each on
+    /// the default rig).
+    pub prerendered_captures: u32,
     pub finger: FingerParams,
     pub print: PrintParams,
     pub render: RenderParams,
@@ -73,6 +78,7 @@ impl Default for SimParams {
         SimParams {
             preset: None,
             seed: 1,
+            prerendered_captures: 0,
             finger: FingerParams::default(),
             print: PrintParams::default(),
             render: RenderParams::default(),
