@@ -70,8 +70,11 @@ pub struct SimRig {
     /// instead of the finger.
     target_scene: Mutex<Option<Arc<TargetScene>>>,
     /// With `prerendered_captures`: frames by (capture mod that, camera, pattern).
-    prerendered: Mutex<std::collections::HashMap<(u64, usize, Option<usize>), Frame>>,
+    prerendered: Mutex<std::collections::HashMap<FrameKey, Frame>>,
 }
+
+/// A pre-rendered frame's key: (capture mod `prerendered_captures`, camera, pattern).
+type FrameKey = (u64, usize, Option<usize>);
 
 /// The printed target at one pose, as every camera sees it, and the projector's table.
 pub struct TargetScene {
