@@ -101,8 +101,9 @@ pub fn flatten_mesh(
         .collect();
     // Depth below the scan's rim (geodesic distance to the mesh boundary): landmarks come from
     // deeper than `rim_mm`, and pairs shallower are down-weighted.
+    let corners = super::geodesic::Corners::new(mesh);
     let depth: Option<Vec<f64>> = (rim_mm > 0.0).then(|| {
-        FastMarching::new(mesh)
+        FastMarching::sharing(mesh, &corners)
             .distances(&mesh.boundary_vertices())
             .to_vec()
     });
@@ -126,7 +127,11 @@ pub fn flatten_mesh(
     let landmarks = farthest_points(mesh, &candidates, p.landmarks.min(candidates.len()));
     let rows: Vec<Vec<f64>> = landmarks
         .par_iter()
-        .map(|&l| FastMarching::new(mesh).distances(&[l]).to_vec())
+        .map(|&l| {
+            FastMarching::sharing(mesh, &corners)
+                .distances(&[l])
+                .to_vec()
+        })
         .collect();
     if rows
         .iter()

@@ -39,9 +39,45 @@ impl PartialOrd for Entry {
     }
 }
 
+/// Per triangle corner C (of triangle t, at index k: entry 3t + k), what an update of C through
+/// the opposite edge needs from the geometry, computed once per mesh: the other two vertices A, B
+/// (in [`others`]' order) in C's 2D frame (C at the origin, A on +x) and the edge lengths |CA|,
+/// |CB|. The same expressions as computing them in each update, so the distances are the same
+/// bit for bit; a degenerate triangle has NaN coordinates.
+#[derive(Clone, Debug)]
+pub struct Corners(Vec<[f64; 6]>);
+
+impl Corners {
+    pub fn new(mesh: &TriMesh) -> Corners {
+        use rayon::prelude::*;
+        Corners(
+            (0..mesh.tris.len() * 3)
+                .into_par_iter()
+                .map(|i| {
+                    let tri = mesh.tris[i / 3];
+                    let c = tri[i % 3];
+                    let (a, b) = others(tri, c);
+                    let (pc, pa, pb) = (mesh.vertex(c), mesh.vertex(a), mesh.vertex(b));
+                    let (la, lb) = ((pa - pc).norm(), (pb - pc).norm());
+                    let ex = (pa - pc).normalize();
+                    let nrm = (pa - pc).cross(&(pb - pc));
+                    if nrm.norm() < 1e-300 {
+                        return [f64::NAN, f64::NAN, f64::NAN, f64::NAN, la, lb];
+                    }
+                    let ey = nrm.normalize().cross(&ex);
+                    let to2 = |p: &Vector3<f64>| [(p - pc).dot(&ex), (p - pc).dot(&ey)];
+                    let (qa, qb) = (to2(&pa), to2(&pb));
+                    [qa[0], qa[1], qb[0], qb[1], la, lb]
+                })
+                .collect(),
+        )
+    }
+}
+
 /// A reusable solver for repeated distance queries on one mesh.
 pub struct FastMarching<'m> {
     mesh: &'m TriMesh,
+    corners: std::borrow::Cow<'m, Corners>,
     dist: Vec<f64>,
     accepted: Vec<bool>,
     heap: BinaryHeap<Entry>,
@@ -49,8 +85,18 @@ pub struct FastMarching<'m> {
 
 impl<'m> FastMarching<'m> {
     pub fn new(mesh: &'m TriMesh) -> FastMarching<'m> {
+        Self::with(mesh, std::borrow::Cow::Owned(Corners::new(mesh)))
+    }
+
+    /// A solver using `corners` (of this `mesh`), shared by the solvers of one mesh.
+    pub fn sharing(mesh: &'m TriMesh, corners: &'m Corners) -> FastMarching<'m> {
+        Self::with(mesh, std::borrow::Cow::Borrowed(corners))
+    }
+
+    fn with(mesh: &'m TriMesh, corners: std::borrow::Cow<'m, Corners>) -> FastMarching<'m> {
         FastMarching {
             mesh,
+            corners,
             dist: vec![f64::INFINITY; mesh.verts.len()],
             accepted: vec![false; mesh.verts.len()],
             heap: BinaryHeap::new(),
@@ -106,12 +152,12 @@ impl<'m> FastMarching<'m> {
             self.accepted[v as usize] = true;
             for &t in &self.mesh.vert_tris[v as usize] {
                 let tri = self.mesh.tris[t as usize];
-                for &c in &tri {
+                for (k, &c) in tri.iter().enumerate() {
                     if self.accepted[c as usize] {
                         continue;
                     }
                     let (a, b) = others(tri, c);
-                    let new = self.update(c, a, b, t);
+                    let new = self.update(c, a, b, t, k);
                     if new < self.dist[c as usize] {
                         self.dist[c as usize] = new;
                         self.heap.push(Entry(new, c));
@@ -142,8 +188,27 @@ impl<'m> FastMarching<'m> {
         out
     }
 
-    /// Best arrival time at C through triangle t = (A, B, C).
-    fn update(&self, c: u32, a: u32, b: u32, t: u32) -> f64 {
+    /// Best arrival time at C (corner k) through triangle t = (A, B, C).
+    fn update(&self, c: u32, a: u32, b: u32, t: u32, k: usize) -> f64 {
+        let (ta, tb) = (self.dist[a as usize], self.dist[b as usize]);
+        let q = &self.corners.0[t as usize * 3 + k];
+        let mut best = (ta + q[4]).min(tb + q[5]);
+        if !(ta.is_finite() && tb.is_finite()) || q[0].is_nan() {
+            return best;
+        }
+        let (qa, qb) = (Vector2::new(q[0], q[1]), Vector2::new(q[2], q[3]));
+        if qa.dot(&qb) >= 0.0 {
+            best = best.min(wave(qa, ta, qb, tb));
+        } else if let Some((qd, td)) = self.unfold(c, a, b, t, qa, qb) {
+            best = best.min(wave(qa, ta, qd, td)).min(wave(qd, td, qb, tb));
+        }
+        best
+    }
+
+    /// The update as first written, from the 3D geometry each time (what [`Corners`] must
+    /// reproduce bit for bit).
+    #[cfg(test)]
+    fn update_reference(&self, c: u32, a: u32, b: u32, t: u32) -> f64 {
         let (ta, tb) = (self.dist[a as usize], self.dist[b as usize]);
         let m = self.mesh;
         let (pc, pa, pb) = (m.vertex(c), m.vertex(a), m.vertex(b));
@@ -151,7 +216,6 @@ impl<'m> FastMarching<'m> {
         if !(ta.is_finite() && tb.is_finite()) {
             return best;
         }
-        // 2D frame of the triangle with C at the origin and A on the +x axis.
         let ex = (pa - pc).normalize();
         let nrm = (pa - pc).cross(&(pb - pc));
         if nrm.norm() < 1e-300 {
@@ -314,6 +378,36 @@ mod tests {
             .map(|k| f((k % n) as f64 * h, (k / n) as f64 * h))
             .collect();
         TriMesh::grid(n, n, verts)
+    }
+
+    /// The tabulated corner geometry gives every update the same value, bit for bit, as
+    /// computing it from the 3D vertices (a sheared, curved grid, so obtuse corners unfold).
+    #[test]
+    fn tabulated_updates_equal_the_geometric_ones_bit_for_bit() {
+        let m = grid(41, 0.25, |x, y| {
+            let (u, v) = (x + 0.6 * y, y);
+            [u, v, 0.02 * (u * u + 0.5 * v * v)]
+        });
+        let mut fm = FastMarching::new(&m);
+        fm.distances(&[20 * 41 + 20]);
+        let (mut checked, mut unfolded) = (0, 0);
+        for (t, tri) in m.tris.iter().enumerate() {
+            for (k, &c) in tri.iter().enumerate() {
+                let (a, b) = others(*tri, c);
+                let fast = fm.update(c, a, b, t as u32, k);
+                let slow = fm.update_reference(c, a, b, t as u32);
+                assert_eq!(fast.to_bits(), slow.to_bits(), "triangle {t} corner {k}");
+                checked += 1;
+                let q = &fm.corners.0[t * 3 + k];
+                if q[0] * q[2] + q[1] * q[3] < 0.0 {
+                    unfolded += 1;
+                }
+            }
+        }
+        assert!(
+            checked > 9000 && unfolded > 100,
+            "{checked} corners, {unfolded} obtuse"
+        );
     }
 
     #[test]
