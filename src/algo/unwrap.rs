@@ -463,23 +463,38 @@ impl FineGrid {
         &self,
         points: &[[f32; 3]],
         base: &BaseSurface,
-        value: impl Fn(usize) -> Option<f64>,
+        value: impl Fn(usize) -> Option<f64> + Sync,
     ) -> Vec<f64> {
         let (g, frame) = (&base.grid, &base.frame);
+        // Each point's cell in parallel (the frame transform is the cost), then the sums in
+        // point order, so they are the same as a serial pass's bit for bit.
+        let cells: Vec<u32> = points
+            .par_iter()
+            .enumerate()
+            .map(|(k, q)| {
+                if !value(k).is_some_and(|h| h.is_finite()) {
+                    return u32::MAX;
+                }
+                let c = frame.to_base(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
+                let (i, j) = (
+                    ((c[0] - g.theta0) / self.dtheta).round(),
+                    ((c[1] - g.y0) / self.cell_mm).round(),
+                );
+                if i >= 0.0 && j >= 0.0 && (i as usize) < self.nu && (j as usize) < self.nv {
+                    (j as usize * self.nu + i as usize) as u32
+                } else {
+                    u32::MAX
+                }
+            })
+            .collect();
         let (mut sum, mut cnt) = (vec![0.0; self.nu * self.nv], vec![0.0; self.nu * self.nv]);
-        for (k, q) in points.iter().enumerate() {
-            let Some(h) = value(k).filter(|h| h.is_finite()) else {
+        for (k, &cell) in cells.iter().enumerate() {
+            if cell == u32::MAX {
                 continue;
-            };
-            let c = frame.to_base(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
-            let (i, j) = (
-                ((c[0] - g.theta0) / self.dtheta).round(),
-                ((c[1] - g.y0) / self.cell_mm).round(),
-            );
-            if i >= 0.0 && j >= 0.0 && (i as usize) < self.nu && (j as usize) < self.nv {
-                let k = j as usize * self.nu + i as usize;
-                sum[k] += h;
-                cnt[k] += 1.0;
+            }
+            if let Some(h) = value(k) {
+                sum[cell as usize] += h;
+                cnt[cell as usize] += 1.0;
             }
         }
         self.smooth(&sum, &cnt, base, 0.7, 0.05)
@@ -576,9 +591,19 @@ impl FineGrid {
 /// points, so the print has no holes where the scan has none; then contrast is normalised over
 /// ~1 mm and ridges (positive height) drawn dark.
 pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Print, AlgoError> {
+    let t0 = std::time::Instant::now();
     let fine = FineGrid::of(points.len(), &un.base)?;
     let map = fine.bin(points, &un.base, |k| Some(un.ridge_mm[k] as f64));
-    render_map(un, &fine, &map, ppi)
+    let t_bin = t0.elapsed();
+    let print = render_map(un, &fine, &map, ppi);
+    tracing::debug!(
+        "render: ridge map {}×{} binned and smoothed in {:.1} ms, print in {:.1} ms",
+        fine.nu,
+        fine.nv,
+        t_bin.as_secs_f64() * 1e3,
+        (t0.elapsed() - t_bin).as_secs_f64() * 1e3
+    );
+    print
 }
 
 /// Renders a signal given on the fine grid (positive on ridges; NaN where there is none) as a
