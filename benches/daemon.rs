@@ -3,6 +3,7 @@
 //! ```text
 //! cargo bench --bench daemon [-- SCANS]     # SCANS for the memory run, default 200
 //! ROLLSCAN_BENCH_THREADS=4 cargo bench --bench daemon -- 30   # the daemon's pool at 4 threads
+//! ROLLSCAN_BENCH_DEPTH=5 cargo bench --bench daemon -- 30     # daemon.pipeline_depth (default 2)
 //! ```
 //!
 //! Starts the built `rollscan daemon` (built-in config with `sim.prerendered_captures = 3`, so

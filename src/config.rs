@@ -86,6 +86,10 @@ pub struct DaemonParams {
     pub socket: PathBuf,
     /// Scans that may wait for the scanner; a trigger beyond this is refused, not dropped.
     pub queue: usize,
+    /// Scans in the processing stages at once (1 = one scan at a time; up to the 5 stages):
+    /// deeper overlaps more scans on a host with more cores, each holding its frames and
+    /// intermediate results (~200 MB on the default rig).
+    pub pipeline_depth: usize,
     /// Scan when the projector's presence sensor reports a finger.
     pub finger_trigger: bool,
     /// Ignore further finger-present events this long after one triggered a scan, ms.
@@ -105,6 +109,7 @@ impl Default for DaemonParams {
         DaemonParams {
             socket: PathBuf::from("/run/rollscan/control.sock"),
             queue: 2,
+            pipeline_depth: 2,
             finger_trigger: true,
             finger_holdoff_ms: 2000,
             record_frames: false,
@@ -611,6 +616,7 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("projector.reply_timeout_ms", 1.0, 60_000.0),
     ("projector.retries", 0.0, 10.0),
     ("daemon.queue", 1.0, 64.0),
+    ("daemon.pipeline_depth", 1.0, 5.0),
     ("daemon.finger_holdoff_ms", 0.0, 600_000.0),
     ("daemon.health_interval_ms", 0.0, 3_600_000.0),
     ("daemon.processing_budget_ms", 100.0, 3_600_000.0),

@@ -795,11 +795,19 @@ fn process_loop(
         control,
     } = chain;
     let (meta_tx, meta_rx) = crossbeam_channel::unbounded::<InFlight>();
+    // One token per scan in the stages: at most `daemon.pipeline_depth` (read at start).
+    let depth = sh
+        .config()
+        .file
+        .daemon
+        .pipeline_depth
+        .clamp(1, ScanStage::ALL.len());
+    let (token_tx, token_rx) = bounded::<()>(depth);
     let collector = {
         let (sh, retry_tx) = (sh.clone(), retry_tx.clone());
         std::thread::Builder::new()
             .name("collector".into())
-            .spawn(move || collect(&sh, &control, &output, &meta_rx, &retry_tx))
+            .spawn(move || collect(&sh, &control, &output, &meta_rx, &token_rx, &retry_tx))
     };
     let collector = match collector {
         Ok(c) => c,
@@ -829,6 +837,9 @@ fn process_loop(
                 cfg.file.daemon.record_frames,
             ),
         };
+        if token_tx.send(()).is_err() {
+            break;
+        }
         sh.in_flight.fetch_add(1, Ordering::SeqCst);
         sh.set(|s| s.processing = true);
         let _ = meta_tx.send(InFlight {
@@ -901,6 +912,7 @@ fn collect(
     control: &crate::pipeline::ChainControl<Job>,
     output: &Receiver<crate::pipeline::Ticket<Job>>,
     meta: &Receiver<InFlight>,
+    tokens: &Receiver<()>,
     retry_tx: &Sender<ScanRequest>,
 ) {
     let mut arrived: std::collections::BTreeMap<u64, Result<Job>> = Default::default();
@@ -963,6 +975,7 @@ fn collect(
         // An abandoned scan's result, should it still come, is not wanted.
         arrived.retain(|s, _| *s > seq);
         last_done = Instant::now();
+        let _ = tokens.try_recv();
         if sh.in_flight.fetch_sub(1, Ordering::SeqCst) == 1 {
             sh.set(|s| s.processing = false);
         }
