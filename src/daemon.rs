@@ -729,10 +729,10 @@ fn capture_one(
                 s.projector_ok = true;
             });
             sh.beat();
-            // Blocks while the processor is a capture behind: backpressure, not a drop.
+            // Blocks while the processing stages are full: backpressure, not a drop.
             if let Err(e) = proc_tx.send((req, c, cfg.clone())) {
                 let (req, _, _) = e.into_inner();
-                fail(sh, req, "the processing thread stopped".into(), 0);
+                fail(sh, req, "the processing stages stopped".into(), 0);
             }
         }
         Err((e, attempts)) => fail(sh, req, e, attempts),
