@@ -11,6 +11,7 @@
 //! residual, and a 200 mm object is too long. Everything is O(n) with a 3 × 3 eigenproblem.
 
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// Limits of what counts as a finger (config `[finger]`).
@@ -147,8 +148,10 @@ pub fn check_finger(points: &[[f32; 3]], p: &FingerParams) -> FingerCheck {
         return out;
     }
     // Kåsa fit in the cross-section plane: x² + y² + D·x + E·y + F = 0, least squares.
+    // The per-point maps run in parallel (the sums stay serial, in point order: the same
+    // figures bit for bit as one thread's).
     let xy: Vec<(f64, f64)> = points
-        .iter()
+        .par_iter()
         .map(|q| {
             let d = v(q) - mean;
             (d.dot(&axes[1]), d.dot(&axes[2]))
@@ -173,16 +176,30 @@ pub fn check_finger(points: &[[f32; 3]], p: &FingerParams) -> FingerCheck {
     let r = r2.sqrt();
     out.radius_mm = r;
     let mut res: Vec<f64> = xy
-        .iter()
+        .par_iter()
         .map(|&(x, y)| ((x - cx).hypot(y - cy) - r).abs())
         .collect();
     let mid = res.len() / 2;
     out.residual_ratio = *res.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1 / r;
-    let mut bins = [false; 72];
-    for &(x, y) in &xy {
-        let t = (y - cy).atan2(x - cx) + std::f64::consts::PI;
-        bins[((t / std::f64::consts::TAU * 72.0) as usize).min(71)] = true;
-    }
+    let bins = xy
+        .par_iter()
+        .fold(
+            || [false; 72],
+            |mut bins, &(x, y)| {
+                let t = (y - cy).atan2(x - cx) + std::f64::consts::PI;
+                bins[((t / std::f64::consts::TAU * 72.0) as usize).min(71)] = true;
+                bins
+            },
+        )
+        .reduce(
+            || [false; 72],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x |= y;
+                }
+                a
+            },
+        );
     out.coverage_deg = bins.iter().filter(|&&b| b).count() as f64 * 5.0;
     out.reason = if r < p.min_radius_mm || r > p.max_radius_mm {
         Some(format!(
