@@ -2,10 +2,12 @@
 //!
 //! The release build targets baseline x86-64 (SSE2), so it runs on any scanner host. The few
 //! loops that dominate a scan (the decoder's per-level row sums, the SMACOF sweep) are also
-//! compiled for AVX2 and picked at run time. Both versions are the *same* Rust code compiled
-//! twice, without FMA (LLVM never contracts `a * b + c` into a fused multiply-add unless told
-//! to), and every lane is an IEEE-754 operation that rounds the same at any width: the paths give
-//! identical results bit for bit, which the tests check on simulated scans.
+//! compiled for AVX2 and picked at run time: the decoder's as the *same* Rust code compiled twice
+//! ([`dispatch`]), the sweep as SSE2 and AVX2 intrinsics doing the same operations lane for lane.
+//! Neither uses FMA (LLVM never contracts `a * b + c` into a fused multiply-add unless told to),
+//! and every lane is an IEEE-754 operation that rounds the same at any width: the paths give
+//! identical results bit for bit, which the tests check (each loop's unit test, and a replay of
+//! a simulated scan at both levels in tests/cli/simd.rs).
 //!
 //! `ROLLSCAN_SIMD=baseline` in the environment forces the baseline path (to compare speed, or to
 //! rule the wider path out); any other value, or none, uses what the CPU has.

@@ -462,27 +462,29 @@ fn sweep_row(
     {
         let _ = level;
         for k in 0..body {
-            let l = k % 4;
-            let q = uv[other[k] as usize];
-            let (dx, dy) = (xi[0] - q[0], xi[1] - q[1]);
-            let r = (dx * dx + dy * dy).sqrt().max(1e-12);
-            let f = wd[k] / r;
-            ax[l] += w[k] * q[0] + f * dx;
-            ay[l] += w[k] * q[1] + f * dy;
+            let (x, y) = pair_term(uv[other[k] as usize], xi, w[k], wd[k]);
+            ax[k % 4] += x;
+            ay[k % 4] += y;
         }
     }
     for k in body..n {
-        let q = uv[other[k] as usize];
-        let (dx, dy) = (xi[0] - q[0], xi[1] - q[1]);
-        let r = (dx * dx + dy * dy).sqrt().max(1e-12);
-        let f = wd[k] / r;
-        ax[0] += w[k] * q[0] + f * dx;
-        ay[0] += w[k] * q[1] + f * dy;
+        let (x, y) = pair_term(uv[other[k] as usize], xi, w[k], wd[k]);
+        ax[0] += x;
+        ay[0] += y;
     }
     (
         (ax[0] + ax[1]) + (ax[2] + ax[3]),
         (ay[0] + ay[1]) + (ay[2] + ay[3]),
     )
+}
+
+/// One pair's term w·xⱼ + (w·d/r)·(xᵢ − xⱼ), as each vector lane computes it.
+#[inline(always)]
+fn pair_term(q: [f64; 2], xi: [f64; 2], w: f64, wd: f64) -> (f64, f64) {
+    let (dx, dy) = (xi[0] - q[0], xi[1] - q[1]);
+    let r = (dx * dx + dy * dy).sqrt().max(1e-12);
+    let f = wd / r;
+    (w * q[0] + f * dx, w * q[1] + f * dy)
 }
 
 /// The four lanes as two SSE2 pairs (lanes 0–1, 2–3). `other.len()` is a multiple of 4.

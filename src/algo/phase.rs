@@ -512,6 +512,59 @@ mod tests {
     }
 
     /// A few pixels are no region the neighbour check could confirm: its region rule is off.
+    /// The decoder's row loops at every SIMD level this CPU runs decode a noisy, partly dark
+    /// image to the same map bit for bit (coordinates, modulation, texture, counts, noise).
+    #[test]
+    fn every_simd_level_decodes_bit_for_bit_alike() {
+        let schedule = PatternSchedule::default();
+        let (w, h, extent) = (301u32, 23u32, 912.0);
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let frames: Vec<Vec<u16>> = schedule
+            .patterns()
+            .iter()
+            .map(|p| {
+                (0..w * h)
+                    .map(|i| {
+                        seed ^= seed << 13;
+                        seed ^= seed >> 7;
+                        seed ^= seed << 17;
+                        let (c, r) = (i % w, i / w);
+                        let lit = if (c + 3 * r) % 97 < 80 { 1.0 } else { 0.02 };
+                        let v = 3000.0
+                            + lit * 40000.0 * p.intensity(40.0 + c as f64 * 2.1 + r as f64, extent)
+                            + (seed % 700) as f64;
+                        v.round().min(65535.0) as u16
+                    })
+                    .collect()
+            })
+            .collect();
+        let refs: Vec<&[u16]> = frames.iter().map(|f| f.as_slice()).collect();
+        let maps: Vec<PhaseMap> = crate::simd::available()
+            .into_iter()
+            .map(|level| {
+                super::super::decode::decode_phase_at(
+                    level,
+                    &refs,
+                    w,
+                    h,
+                    65535.0,
+                    &schedule,
+                    extent,
+                    &DecodeParams::default(),
+                )
+                .unwrap()
+            })
+            .collect();
+        assert!(maps[0].decoded() > 1000, "{} decoded", maps[0].decoded());
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for m in &maps[1..] {
+            assert_eq!(bits(&m.coord), bits(&maps[0].coord));
+            assert_eq!(bits(&m.modulation), bits(&maps[0].modulation));
+            assert_eq!(bits(&m.texture), bits(&maps[0].texture));
+            assert_eq!(format!("{:?}", m.stats), format!("{:?}", maps[0].stats));
+        }
+    }
+
     fn tiny_image_params() -> DecodeParams {
         DecodeParams {
             min_region_px: 1,
