@@ -131,23 +131,43 @@ pub struct UnwrapOut {
     pub fused: Option<FusedParts>,
 }
 
-/// The texture signal's inputs beside the points: each point's mean image level (the cloud's
-/// gray colour) and where the light came from (the projector's centre), world mm.
-pub struct Shading<'a> {
+/// What a scan knows beside its points, for the unwrap: for the texture signal each point's
+/// mean image level (the cloud's gray colour) and where the light came from (the projector's
+/// centre, world mm); for the curvature signal where each point lies on its camera's pixel grid
+/// (its neighbours are found there instead of in a k-d tree: [`crate::algo::knn::grid_neighbours`]).
+pub struct ScanContext<'a> {
     pub colors: &'a [[u8; 3]],
     pub light_mm: [f64; 3],
+    /// Each point's (camera, pixel), when the cloud came from a scan.
+    pub origin: Option<&'a [(u16, u32)]>,
+    /// Each camera's grid size (width, height), pixels.
+    pub grid_sizes: Vec<(u32, u32)>,
 }
 
-impl<'a> Shading<'a> {
-    /// A scan's shading: its cloud's colours lit by the calibrated projector (`None` for a
-    /// cloud without colours).
+impl<'a> ScanContext<'a> {
+    /// A scan's context: its cloud's colours lit by the calibrated projector, and its points'
+    /// pixels on the calibrated cameras (`None` for a cloud without colours).
     pub fn of_scan(
         cloud: &'a crate::types::PointCloud,
         calibration: &crate::types::RigCalibration,
-    ) -> Option<Shading<'a>> {
-        Some(Shading {
+    ) -> Option<ScanContext<'a>> {
+        Some(ScanContext {
             colors: cloud.colors.as_deref()?,
             light_mm: calibration.projector.model.centre_mm().into(),
+            origin: cloud.origin.as_deref(),
+            grid_sizes: calibration
+                .cameras
+                .iter()
+                .map(|c| (c.model.width, c.model.height))
+                .collect(),
+        })
+    }
+
+    /// The points' pixel grid, if the cloud came from a scan.
+    pub fn pixel_grid(&self) -> Option<crate::algo::knn::PixelGrid<'_>> {
+        self.origin.map(|origin| crate::algo::knn::PixelGrid {
+            origin,
+            sizes: &self.grid_sizes,
         })
     }
 }
@@ -292,15 +312,15 @@ pub fn textured_mesh(un: &Unwrapped, p: &Print) -> (Vec<u8>, Vec<u8>) {
 }
 
 /// Runs the unwrap stages on a cloud, timing them into `stages`. The `texture` and `fused`
-/// signals need the scan's `shading`.
+/// signals need the scan's `ctx`.
 pub fn unwrap_and_render(
     points: &[[f32; 3]],
     p: &UnwrapParams,
-    shading: Option<&Shading>,
+    ctx: Option<&ScanContext>,
     stages: &mut Vec<StageTime>,
 ) -> Result<UnwrapOut> {
-    let unwrapped = unwrap_only(points, p, shading, stages)?;
-    render_unwrapped(points, unwrapped, p, shading, stages)
+    let unwrapped = unwrap_only(points, p, ctx, stages)?;
+    render_unwrapped(points, unwrapped, p, ctx, stages)
 }
 
 /// The unwrap half of [`unwrap_and_render`]: the flattening (and, for the curvature signal,
@@ -308,11 +328,11 @@ pub fn unwrap_and_render(
 pub fn unwrap_only(
     points: &[[f32; 3]],
     p: &UnwrapParams,
-    shading: Option<&Shading>,
+    ctx: Option<&ScanContext>,
     stages: &mut Vec<StageTime>,
 ) -> Result<Unwrapped> {
     let needs_texture = matches!(p.ridge_signal, RidgeSignal::Texture | RidgeSignal::Fused);
-    match shading {
+    match ctx {
         Some(s) if needs_texture && s.colors.len() != points.len() => anyhow::bail!(
             "the cloud has {} colours for {} points",
             s.colors.len(),
@@ -330,7 +350,8 @@ pub fn unwrap_only(
     let mut unwrapped = unwrap_cloud(points, p).context("unwrapping the cloud")?;
     let t1 = Instant::now();
     if p.ridge_signal == RidgeSignal::Curvature {
-        let c = curvature_signal(points, &p.knn).context("estimating curvature")?;
+        let grid = ctx.and_then(ScanContext::pixel_grid);
+        let c = curvature_signal(points, &p.knn, grid.as_ref()).context("estimating curvature")?;
         unwrapped.ridge_mm = c.mean_curvature;
         for (stage, wall_ms) in ["knn", "normals", "curvature"].into_iter().zip(c.stage_ms) {
             stages.push(StageTime {
@@ -358,18 +379,18 @@ pub fn render_unwrapped(
     points: &[[f32; 3]],
     unwrapped: Unwrapped,
     p: &UnwrapParams,
-    shading: Option<&Shading>,
+    ctx: Option<&ScanContext>,
     stages: &mut Vec<StageTime>,
 ) -> Result<UnwrapOut> {
-    let shading = if matches!(p.ridge_signal, RidgeSignal::Texture | RidgeSignal::Fused) {
-        shading
+    let ctx = if matches!(p.ridge_signal, RidgeSignal::Texture | RidgeSignal::Fused) {
+        ctx
     } else {
         None
     };
     crate::progress::enter("render");
     let t1r = Instant::now();
     let mut fused = None;
-    let print = match (p.ridge_signal, shading) {
+    let print = match (p.ridge_signal, ctx) {
         (RidgeSignal::Texture | RidgeSignal::Fused, Some(sh)) => {
             let fine =
                 FineGrid::of(points.len(), &unwrapped.base).context("rendering the print")?;
@@ -457,11 +478,11 @@ pub fn print_stage(
     cfg: &Config,
     unwrap: &UnwrapParams,
     print: bool,
-    shading: Option<&Shading>,
+    ctx: Option<&ScanContext>,
     stages: &mut Vec<StageTime>,
 ) -> Result<PrintStage> {
-    let half = print_unwrap(points, cfg, unwrap, print, shading, stages)?;
-    print_render(points, half, unwrap, shading, stages)
+    let half = print_unwrap(points, cfg, unwrap, print, ctx, stages)?;
+    print_render(points, half, unwrap, ctx, stages)
 }
 
 /// The first half of [`print_stage`]: the finger check and the unwrap.
@@ -478,7 +499,7 @@ pub fn print_unwrap(
     cfg: &Config,
     unwrap: &UnwrapParams,
     print: bool,
-    shading: Option<&Shading>,
+    ctx: Option<&ScanContext>,
     stages: &mut Vec<StageTime>,
 ) -> Result<PrintHalf> {
     if let Some(i) = points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
@@ -509,7 +530,7 @@ pub fn print_unwrap(
             no_print: Some("no print asked for (--no-unwrap or output.print = false)".into()),
         });
     }
-    let unwrapped = unwrap_only(points, unwrap, shading, stages)?;
+    let unwrapped = unwrap_only(points, unwrap, ctx, stages)?;
     Ok(PrintHalf {
         finger,
         unwrapped: Some(unwrapped),
@@ -522,11 +543,11 @@ pub fn print_render(
     points: &[[f32; 3]],
     half: PrintHalf,
     unwrap: &UnwrapParams,
-    shading: Option<&Shading>,
+    ctx: Option<&ScanContext>,
     stages: &mut Vec<StageTime>,
 ) -> Result<PrintStage> {
     let out = match half.unwrapped {
-        Some(u) => Some(render_unwrapped(points, u, unwrap, shading, stages)?),
+        Some(u) => Some(render_unwrapped(points, u, unwrap, ctx, stages)?),
         None => None,
     };
     Ok(PrintStage {
@@ -1034,7 +1055,7 @@ impl SimScanner {
                         cfg,
                         &cfg.file.unwrap,
                         cfg.file.output.print,
-                        Shading::of_scan(&result.cloud, &fs.calibration).as_ref(),
+                        ScanContext::of_scan(&result.cloud, &fs.calibration).as_ref(),
                         &mut stages,
                     )
                 })
@@ -1066,7 +1087,7 @@ impl SimScanner {
             &result.cloud.points,
             half,
             &cfg.file.unwrap,
-            Shading::of_scan(&result.cloud, &fs.calibration).as_ref(),
+            ScanContext::of_scan(&result.cloud, &fs.calibration).as_ref(),
             &mut result.stages,
         )?;
         let mut unwrap = ps.report();
@@ -1267,7 +1288,7 @@ pub fn replay_one(cfg: &Config, dir: &Path, spool: &Path, print: bool) -> Result
         cfg,
         &cfg.file.unwrap,
         print && cfg.file.output.print,
-        Shading::of_scan(&result.cloud, &fs.calibration).as_ref(),
+        ScanContext::of_scan(&result.cloud, &fs.calibration).as_ref(),
         &mut result.stages,
     )
     .with_context(|| format!("{}: unwrapping failed", dir.display()))?;
@@ -1495,7 +1516,7 @@ pub fn run_stage(stage: ScanStage, processor: &Processor, mut job: ScanJob) -> R
                         &cfg,
                         &cfg.file.unwrap,
                         cfg.file.output.print,
-                        Shading::of_scan(&result.cloud, &fs.calibration).as_ref(),
+                        ScanContext::of_scan(&result.cloud, &fs.calibration).as_ref(),
                         &mut result.stages,
                     )
                     .context("unwrapping failed")?;
@@ -1518,7 +1539,7 @@ pub fn run_stage(stage: ScanStage, processor: &Processor, mut job: ScanJob) -> R
                         &result.cloud.points,
                         half,
                         &cfg.file.unwrap,
-                        Shading::of_scan(&result.cloud, &fs.calibration).as_ref(),
+                        ScanContext::of_scan(&result.cloud, &fs.calibration).as_ref(),
                         &mut result.stages,
                     )
                     .context("unwrapping failed")?;

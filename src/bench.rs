@@ -181,7 +181,7 @@ pub fn run(cfg: &Config, repeat: usize, latency_only: bool) -> Result<()> {
             let out = crate::app::unwrap_and_render(
                 &cloud.points,
                 &cfg.file.unwrap,
-                crate::app::Shading::of_scan(&cloud, &fs.calibration).as_ref(),
+                crate::app::ScanContext::of_scan(&cloud, &fs.calibration).as_ref(),
                 &mut stages,
             )?;
             heap = heap.max(heap_peak() - base);

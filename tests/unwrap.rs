@@ -578,3 +578,60 @@ fn the_print_ends_at_the_first_joint_crease() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A scan's neighbours found on its cameras' pixel grids are the k-d tree's except along the
+/// seams between cameras, and the curvature they give follows the true ridges as well as the
+/// tree's does: the mean curvature's correlation with the simulator's ridge height at each point
+/// (a crest of height h on a ridge of period λ bends by ≈ (2π/λ)²·h).
+#[test]
+fn grid_neighbours_of_a_scan_are_its_nearest_and_find_the_true_ridges() {
+    use rollscan::algo::knn::{KnnParams, PixelGrid, find_neighbours, grid_neighbours};
+    use rollscan::algo::unwrap::curvature_signal;
+    let (_, rig, cloud) = scanned_finger();
+    let origin = cloud.origin.as_ref().unwrap();
+    let sizes: Vec<(u32, u32)> = rig.casts.iter().map(|c| (c.width, c.height)).collect();
+    let grid = PixelGrid {
+        origin,
+        sizes: &sizes,
+    };
+    let k = KnnParams::default();
+    let tree = find_neighbours(&cloud.points, &k).unwrap();
+    let on_grid = grid_neighbours(&cloud.points, &grid, &k).unwrap();
+    let same = (0..cloud.len())
+        .filter(|&i| {
+            let (mut a, mut b) = (tree.of(i).to_vec(), on_grid.of(i).to_vec());
+            a.sort_unstable();
+            b.sort_unstable();
+            a == b
+        })
+        .count();
+    let same = same as f64 / cloud.len() as f64;
+    // Ridge height at each point, and the two curvature signals' correlation with it.
+    let truth: Vec<f64> = origin
+        .iter()
+        .map(|o| rig.casts[o.0 as usize].ridge_mm[o.1 as usize] as f64)
+        .collect();
+    let corr = |h: &[f32]| {
+        let h: Vec<f64> = h.iter().map(|&v| v as f64).collect();
+        rollscan::algo::metrics::ncc(&h, &truth)
+    };
+    let with_tree = corr(
+        &curvature_signal(&cloud.points, &k, None)
+            .unwrap()
+            .mean_curvature,
+    );
+    let with_grid = corr(
+        &curvature_signal(&cloud.points, &k, Some(&grid))
+            .unwrap()
+            .mean_curvature,
+    );
+    eprintln!(
+        "{} points: {:.2}% with the k-d tree's neighbours; mean curvature vs ridge height: \
+         NCC {with_tree:.4} (k-d tree), {with_grid:.4} (grid)",
+        cloud.len(),
+        100.0 * same
+    );
+    assert!(same > 0.95, "{same}");
+    assert!(with_grid > 0.45, "{with_grid}");
+    assert!(with_grid > with_tree - 0.01, "{with_grid} vs {with_tree}");
+}

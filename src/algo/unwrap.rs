@@ -770,13 +770,18 @@ pub struct CurvatureSignal {
     pub stage_ms: [f64; 3],
 }
 
-/// k nearest neighbours, PCA normals (outward), quadric curvature.
+/// k nearest neighbours (on the cameras' pixel grids when `grid` places the points there, else
+/// by k-d tree), PCA normals (outward), quadric curvature.
 pub fn curvature_signal(
     points: &[[f32; 3]],
     knn: &super::knn::KnnParams,
+    grid: Option<&super::knn::PixelGrid>,
 ) -> Result<CurvatureSignal, AlgoError> {
     let t0 = std::time::Instant::now();
-    let nb = super::knn::find_neighbours(points, knn)?;
+    let nb = match grid {
+        Some(g) => super::knn::grid_neighbours(points, g, knn)?,
+        None => super::knn::find_neighbours(points, knn)?,
+    };
     let t1 = std::time::Instant::now();
     let normals =
         super::normals::estimate_normals(points, &nb, &super::normals::NormalParams::default())?;
