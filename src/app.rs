@@ -821,10 +821,13 @@ pub fn write_scan(
         Some((x, y)) => vec![("print_u", x.as_slice()), ("print_v", y.as_slice())],
         None => Vec::new(),
     };
-    let ply = crate::ply::ply_bytes_with(&result.cloud, cfg.file.output.ply, &extra);
+    let t0 = Instant::now();
     stage
-        .write("cloud.ply", &ply)
+        .write_with("cloud.ply", |f| {
+            crate::ply::write_ply_with(f, &result.cloud, cfg.file.output.ply, &extra)
+        })
         .context("writing cloud.ply")?;
+    let t1 = Instant::now();
     if let Some(u) = unwrapped {
         u.write(&stage, cfg, &result.cloud.points, &report.scan_id)?;
     }
@@ -832,9 +835,19 @@ pub fn write_scan(
     stage
         .write("report.json", &json)
         .context("writing report.json")?;
-    stage
+    let t2 = Instant::now();
+    let dir = stage
         .commit()
-        .with_context(|| format!("committing {}", target.display()))
+        .with_context(|| format!("committing {}", target.display()))?;
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+    tracing::debug!(
+        "write: cloud.ply encoded and written in {:.1} ms; print files and report {:.1} ms; \
+         fsyncs and commit {:.1} ms",
+        ms(t1 - t0),
+        ms(t2 - t1),
+        ms(t2.elapsed())
+    );
+    Ok(dir)
 }
 
 fn camera_reports(result: &ScanResult) -> Vec<CameraReport> {

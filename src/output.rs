@@ -134,6 +134,10 @@ pub struct StagingDir {
     staging: PathBuf,
     target: PathBuf,
     committed: bool,
+    /// Each written file's fsync, running on its own thread while the next file is encoded
+    /// (a scan's 22 MB cloud.ply takes ~40 ms to reach the disk); [`StagingDir::commit`] waits
+    /// for them all.
+    syncs: std::sync::Mutex<Vec<(String, std::thread::JoinHandle<io::Result<()>>)>>,
 }
 
 impl StagingDir {
@@ -167,6 +171,7 @@ impl StagingDir {
             staging,
             target: target.to_path_buf(),
             committed: false,
+            syncs: std::sync::Mutex::new(Vec::new()),
         })
     }
 
@@ -178,8 +183,18 @@ impl StagingDir {
         &self.target
     }
 
-    /// Writes one file (relative path; sub-folders are created) and fsyncs it.
+    /// Writes one file (relative path; sub-folders are created) and starts its fsync, which
+    /// [`StagingDir::commit`] waits for.
     pub fn write(&self, rel: &str, bytes: &[u8]) -> io::Result<()> {
+        self.write_with(rel, |f| f.write_all(bytes))
+    }
+
+    /// [`StagingDir::write`] with the contents written by `fill` as it makes them.
+    pub fn write_with(
+        &self,
+        rel: &str,
+        fill: impl FnOnce(&mut File) -> io::Result<()>,
+    ) -> io::Result<()> {
         // Only plain relative names: a device id or file name taken from a foreign file must not
         // write outside the folder.
         let p = Path::new(rel);
@@ -203,12 +218,37 @@ impl StagingDir {
             .create_new(true)
             .mode(FILE_MODE)
             .open(&path)?;
-        f.write_all(bytes)?;
-        f.sync_all()
+        fill(&mut f)?;
+        let sync = std::thread::Builder::new()
+            .name("rollscan-fsync".into())
+            .spawn(move || f.sync_all());
+        match sync {
+            Ok(h) => self.syncs.lock().unwrap().push((rel.to_string(), h)),
+            // No thread to be had: sync here (the file closed with the closure that was not
+            // run; fsync through a new descriptor flushes the same file).
+            Err(_) => File::open(&path)?.sync_all()?,
+        }
+        Ok(())
     }
 
-    /// Renames the staged folder to its target.
+    /// Waits for every written file's fsync; the first failure is the error, naming its file.
+    fn wait_for_syncs(&self) -> io::Result<()> {
+        let syncs = std::mem::take(&mut *self.syncs.lock().unwrap());
+        let mut first = Ok(());
+        for (rel, h) in syncs {
+            let r = h
+                .join()
+                .unwrap_or_else(|_| Err(io::Error::other("the fsync thread panicked")));
+            if let (Err(e), true) = (r, first.is_ok()) {
+                first = Err(io::Error::new(e.kind(), format!("fsync of {rel}: {e}")));
+            }
+        }
+        first
+    }
+
+    /// Waits for the files to reach the disk, then renames the staged folder to its target.
     pub fn commit(mut self) -> io::Result<PathBuf> {
+        self.wait_for_syncs()?;
         File::open(&self.staging)?.sync_all()?;
         fs::rename(&self.staging, &self.target)?;
         if let Some(p) = self.target.parent() {
@@ -226,6 +266,7 @@ impl StagingDir {
 
 impl Drop for StagingDir {
     fn drop(&mut self) {
+        let _ = self.wait_for_syncs();
         if !self.committed {
             let _ = fs::remove_dir_all(&self.staging);
         }

@@ -28,8 +28,24 @@ pub fn ply_bytes_with(
     encoding: PlyEncoding,
     extra: &[(&str, &[f32])],
 ) -> Vec<u8> {
+    let mut out = Vec::with_capacity(cloud.len() * 27 + 300);
+    // Writing into a Vec cannot fail.
+    let _ = write_ply_with(&mut out, cloud, encoding, extra);
+    out
+}
+
+/// Points per block of the binary writer: encoded in parallel into a reused buffer (~1 MB for a
+/// scan's records) and written, so a scan's 26 MB cloud is never held whole a second time.
+const BLOCK_POINTS: usize = 32 * 1024;
+
+/// Writes [`ply_bytes_with`]'s bytes to `w`, the binary records block by block.
+pub fn write_ply_with(
+    w: &mut impl Write,
+    cloud: &PointCloud,
+    encoding: PlyEncoding,
+    extra: &[(&str, &[f32])],
+) -> std::io::Result<()> {
     let extra: Vec<&(&str, &[f32])> = extra.iter().filter(|e| e.1.len() == cloud.len()).collect();
-    let mut out: Vec<u8> = Vec::with_capacity(cloud.len() * 27 + 300);
     let fmt = match encoding {
         PlyEncoding::Binary => "binary_little_endian",
         PlyEncoding::Ascii => "ascii",
@@ -52,7 +68,55 @@ pub fn ply_bytes_with(
         header.push_str(&format!("property float {name}\n"));
     }
     header.push_str("end_header\n");
-    out.extend_from_slice(header.as_bytes());
+    w.write_all(header.as_bytes())?;
+    if encoding == PlyEncoding::Ascii {
+        let mut out = Vec::new();
+        append_records(&mut out, encoding, cloud, normals, colors, &extra);
+        return w.write_all(&out);
+    }
+    // Fixed-size records at fixed offsets, filled in parallel: the same bytes as appending them
+    // in turn (the unit test compares).
+    use rayon::prelude::*;
+    let rec =
+        12 + 12 * normals.is_some() as usize + 3 * colors.is_some() as usize + 4 * extra.len();
+    let mut buf = vec![0u8; rec * BLOCK_POINTS.min(cloud.len())];
+    for first in (0..cloud.len()).step_by(BLOCK_POINTS) {
+        let n = BLOCK_POINTS.min(cloud.len() - first);
+        buf[..rec * n]
+            .par_chunks_mut(rec)
+            .enumerate()
+            .for_each(|(k, r)| {
+                let i = first + k;
+                let mut o = 0;
+                let mut put = |b: &[u8]| {
+                    r[o..o + b.len()].copy_from_slice(b);
+                    o += b.len();
+                };
+                cloud.points[i].iter().for_each(|v| put(&v.to_le_bytes()));
+                if let Some(n) = normals {
+                    n[i].iter().for_each(|v| put(&v.to_le_bytes()));
+                }
+                if let Some(c) = colors {
+                    put(&c[i]);
+                }
+                for (_, v) in &extra {
+                    put(&v[i].to_le_bytes());
+                }
+            });
+        w.write_all(&buf[..rec * n])?;
+    }
+    Ok(())
+}
+
+/// The vertex records one after the other (the ASCII writer, and the binary one's definition).
+fn append_records(
+    out: &mut Vec<u8>,
+    encoding: PlyEncoding,
+    cloud: &PointCloud,
+    normals: Option<&Vec<[f32; 3]>>,
+    colors: Option<&Vec<[u8; 3]>>,
+    extra: &[&(&str, &[f32])],
+) {
     for (i, p) in cloud.points.iter().enumerate() {
         match encoding {
             PlyEncoding::Binary => {
@@ -65,7 +129,7 @@ pub fn ply_bytes_with(
                 if let Some(c) = colors {
                     out.extend_from_slice(&c[i]);
                 }
-                for (_, v) in &extra {
+                for (_, v) in extra {
                     out.extend_from_slice(&v[i].to_le_bytes());
                 }
             }
@@ -78,14 +142,13 @@ pub fn ply_bytes_with(
                 if let Some(c) = colors {
                     let _ = write!(out, " {} {} {}", c[i][0], c[i][1], c[i][2]);
                 }
-                for (_, v) in &extra {
+                for (_, v) in extra {
                     let _ = write!(out, " {}", v[i]);
                 }
                 out.push(b'\n');
             }
         }
     }
-    out
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -363,6 +426,48 @@ mod tests {
         let text = String::from_utf8_lossy(&b);
         let end = text.find("end_header\n").unwrap() + 11;
         assert_eq!(b.len() - end, 3 * (24 + 3));
+    }
+
+    /// The parallel binary writer against the records appended one after the other, for every
+    /// combination of attributes, on a cloud large enough to be split across threads.
+    #[test]
+    fn binary_records_in_parallel_are_the_records_in_turn() {
+        let n = 50_003;
+        let f = |i: usize, k: usize| ((i * 7 + k * 13) % 1000) as f32 * 0.37 - 100.0;
+        let full = PointCloud {
+            points: (0..n).map(|i| [f(i, 0), f(i, 1), f(i, 2)]).collect(),
+            normals: Some((0..n).map(|i| [f(i, 3), f(i, 4), f(i, 5)]).collect()),
+            colors: Some((0..n).map(|i| [i as u8, (i >> 8) as u8, 7]).collect()),
+            origin: None,
+        };
+        let (u, v): (Vec<f32>, Vec<f32>) = (0..n).map(|i| (f(i, 6), f(i, 7))).unzip();
+        for mask in 0..8 {
+            let mut c = full.clone();
+            if mask & 1 == 0 {
+                c.normals = None;
+            }
+            if mask & 2 == 0 {
+                c.colors = None;
+            }
+            let extra: Vec<(&str, &[f32])> = if mask & 4 != 0 {
+                vec![("print_u", &u), ("print_v", &v)]
+            } else {
+                Vec::new()
+            };
+            let got = ply_bytes_with(&c, PlyEncoding::Binary, &extra);
+            let head = find(&got, b"end_header\n").unwrap() + 11;
+            let mut want = got[..head].to_vec();
+            let refs: Vec<&(&str, &[f32])> = extra.iter().collect();
+            append_records(
+                &mut want,
+                PlyEncoding::Binary,
+                &c,
+                c.normals.as_ref(),
+                c.colors.as_ref(),
+                &refs,
+            );
+            assert!(got == want, "attributes {mask:03b}");
+        }
     }
 
     #[test]

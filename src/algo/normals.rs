@@ -75,6 +75,49 @@ fn sorted_eigen(cov: Matrix3<f64>, centroid: Vector3<f64>) -> Pca {
     }
 }
 
+/// The smallest eigenvalue of a symmetric 3 × 3 matrix with its unit eigenvector, and the
+/// middle eigenvalue, in closed form: the eigenvalues by Smith's trigonometric solution of the
+/// characteristic cubic ("Eigenvalues of a symmetric 3 × 3 matrix", CACM 4(4), 1961), the
+/// eigenvector as the longest cross product of two rows of A − λ₀I. Several times faster than
+/// the iterative [`SymmetricEigen`], and within 1e-9 of it (the unit test) wherever it answers:
+/// `None` — take the iterative solver — where the closed form loses digits, that is where λ₀ and
+/// λ₁ are within 1e-6 of the matrix's spread (the eigenvector is ill-conditioned there), where
+/// λ₁ is within 1e-6 of the spread of [`PLANARITY`]·λ₀ (so the planarity test cannot flip
+/// between the two), or where the spread is under 1e-3 of the mean eigenvalue (nearly a multiple
+/// of the identity).
+fn smallest_eigen(a: &Matrix3<f64>) -> Option<(Vector3<f64>, f64, f64)> {
+    let q = a.trace() / 3.0;
+    let off = a[(0, 1)].powi(2) + a[(0, 2)].powi(2) + a[(1, 2)].powi(2);
+    let p2 =
+        (a[(0, 0)] - q).powi(2) + (a[(1, 1)] - q).powi(2) + (a[(2, 2)] - q).powi(2) + 2.0 * off;
+    let p = (p2 / 6.0).sqrt();
+    // Nearly a multiple of the identity (or not finite): A − qI would be mostly rounding.
+    if p.is_nan() || p <= 1e-3 * q.abs() || p == 0.0 {
+        return None;
+    }
+    let b = (a - Matrix3::identity() * q) / p;
+    let r = (0.5 * b.determinant()).clamp(-1.0, 1.0);
+    let phi = r.acos() / 3.0;
+    let l_max = q + 2.0 * p * phi.cos();
+    let l0 = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    let l1 = 3.0 * q - l_max - l0;
+    let tol = 1e-6 * p;
+    if l1 - l0 < tol || (l1 - PLANARITY * l0).abs() < tol {
+        return None;
+    }
+    let m = a - Matrix3::identity() * l0;
+    let (r0, r1, r2) = (
+        m.row(0).transpose(),
+        m.row(1).transpose(),
+        m.row(2).transpose(),
+    );
+    let v = [r0.cross(&r1), r0.cross(&r2), r1.cross(&r2)]
+        .into_iter()
+        .max_by(|x, y| x.norm_squared().total_cmp(&y.norm_squared()))?;
+    let n = v.try_normalize(1e-300)?;
+    Some((n, l0, l1))
+}
+
 /// The finger axis: a line through the centroid along the principal direction, and the part of
 /// it that lies at least one mean radius inside the cloud's ends.
 #[derive(Clone, Copy, Debug)]
@@ -161,8 +204,10 @@ pub fn estimate_normals(
                 let d = v(j as usize) - c;
                 cov += d * d.transpose();
             }
-            let e = sorted_eigen(cov, c);
-            let mut n = e.axes[0];
+            let (mut n, l0, l1) = smallest_eigen(&cov).unwrap_or_else(|| {
+                let e = sorted_eigen(cov, c);
+                (e.axes[0], e.eigenvalues[0], e.eigenvalues[1])
+            });
             let flip = match p.orientation {
                 Orientation::Outward => n.dot(&axis.outward(&pi)) < 0.0,
                 Orientation::Viewpoint { point_mm, away } => {
@@ -172,7 +217,7 @@ pub fn estimate_normals(
             if flip {
                 n = -n;
             }
-            let planar = e.eigenvalues[1] > PLANARITY * e.eigenvalues[0];
+            let planar = l1 > PLANARITY * l0;
             ([n.x as f32, n.y as f32, n.z as f32], planar)
         })
         .collect();
@@ -248,6 +293,81 @@ pub fn normal_variation(normals: &[[f32; 3]], nb: &Neighbours) -> f64 {
 mod tests {
     use super::*;
     use crate::algo::knn::{KnnParams, find_neighbours};
+
+    /// The closed-form eigen-solution against nalgebra's iterative one, on the covariances of
+    /// neighbourhoods of every kind: flat, noisy, curved, stripe-like, isotropic, far from the
+    /// origin, tiny and huge.
+    #[test]
+    fn closed_form_eigen_follows_the_iterative_solver() {
+        let mut seed = 0x9e3779b97f4a7c15u64;
+        let mut rnd = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let (mut answered, mut fell_back) = (0, 0);
+        for case in 0..20000 {
+            // Axes' spreads: flat patches, stripes, near-isotropic blobs, near-planar ties.
+            let spread = match case % 5 {
+                0 => [1.0, 0.8, 1e-3],
+                1 => [1.0, 1.0, 1e-6],
+                2 => [1.0, 0.05, 0.04],
+                3 => [1.0, 0.999, 0.998],
+                _ => [1.0, 0.5 + rnd(), 0.3 * (0.5 + rnd())],
+            };
+            let scale = 10f64.powf(8.0 * rnd());
+            let rot = nalgebra::Rotation3::from_euler_angles(7.0 * rnd(), 7.0 * rnd(), 7.0 * rnd());
+            let centre = Vector3::new(rnd(), rnd(), rnd()) * 100.0 * scale;
+            let pts: Vec<[f64; 3]> = (0..10)
+                .map(|_| {
+                    let local =
+                        Vector3::new(spread[0] * rnd(), spread[1] * rnd(), spread[2] * rnd());
+                    let p = rot * local * scale + centre;
+                    [p.x, p.y, p.z]
+                })
+                .collect();
+            let c = pts
+                .iter()
+                .fold(Vector3::zeros(), |a, p| a + Vector3::from(*p))
+                / 10.0;
+            let mut cov = Matrix3::zeros();
+            for p in &pts {
+                let d = Vector3::from(*p) - c;
+                cov += d * d.transpose();
+            }
+            let want = sorted_eigen(cov, c);
+            let Some((n, l0, l1)) = smallest_eigen(&cov) else {
+                fell_back += 1;
+                continue;
+            };
+            answered += 1;
+            let top = want.eigenvalues[2];
+            assert!(
+                (l0 - want.eigenvalues[0]).abs() <= 1e-9 * top,
+                "case {case}"
+            );
+            assert!(
+                (l1 - want.eigenvalues[1]).abs() <= 1e-9 * top,
+                "case {case}"
+            );
+            assert!(
+                (n.dot(&want.axes[0]).abs() - 1.0).abs() < 1e-9 && (n.norm() - 1.0).abs() < 1e-12,
+                "case {case}: {n:?} vs {:?}",
+                want.axes[0]
+            );
+            assert_eq!(
+                l1 > PLANARITY * l0,
+                want.eigenvalues[1] > PLANARITY * want.eigenvalues[0],
+                "case {case}"
+            );
+        }
+        // The ties (case 3) fall back; the rest are answered in closed form.
+        assert!(
+            answered > 14000 && fell_back > 0,
+            "{answered} answered, {fell_back} not"
+        );
+    }
 
     #[test]
     fn plane_gives_a_constant_normal() {
