@@ -81,6 +81,14 @@ pub struct FastMarching<'m> {
     dist: Vec<f64>,
     accepted: Vec<bool>,
     heap: BinaryHeap<Entry>,
+    /// Per triangle corner (as in [`Corners`]), the two distances its last update was computed
+    /// from: the same two again give the same arrival time, which cannot improve on what the
+    /// first one set (a vertex's distance only falls), so the update is skipped — except at an
+    /// obtuse corner, whose unfolding reads a third vertex. Bit for bit the march without the
+    /// skip (unit test); about half the updates, which are most of a march's time.
+    last: Vec<[f64; 2]>,
+    /// Off: every update is computed (the reference for the test).
+    skip_repeats: bool,
 }
 
 impl<'m> FastMarching<'m> {
@@ -100,6 +108,8 @@ impl<'m> FastMarching<'m> {
             dist: vec![f64::INFINITY; mesh.verts.len()],
             accepted: vec![false; mesh.verts.len()],
             heap: BinaryHeap::new(),
+            last: vec![[f64::NAN; 2]; mesh.tris.len() * 3],
+            skip_repeats: true,
         }
     }
 
@@ -127,6 +137,7 @@ impl<'m> FastMarching<'m> {
     fn reset(&mut self) {
         self.dist.iter_mut().for_each(|d| *d = f64::INFINITY);
         self.accepted.iter_mut().for_each(|a| *a = false);
+        self.last.iter_mut().for_each(|l| *l = [f64::NAN; 2]);
         self.heap.clear();
     }
 
@@ -157,6 +168,16 @@ impl<'m> FastMarching<'m> {
                         continue;
                     }
                     let (a, b) = others(tri, c);
+                    let slot = t as usize * 3 + k;
+                    let inputs = [self.dist[a as usize], self.dist[b as usize]];
+                    if self.skip_repeats {
+                        let q = &self.corners.0[slot];
+                        let obtuse = q[0] * q[2] + q[1] * q[3] < 0.0;
+                        if !obtuse && self.last[slot] == inputs {
+                            continue;
+                        }
+                        self.last[slot] = inputs;
+                    }
                     let new = self.update(c, a, b, t, k);
                     if new < self.dist[c as usize] {
                         self.dist[c as usize] = new;
@@ -408,6 +429,25 @@ mod tests {
             checked > 9000 && unfolded > 100,
             "{checked} corners, {unfolded} obtuse"
         );
+    }
+
+    /// Skipping the updates whose inputs repeat changes no distance, not even in the last bit
+    /// (the sheared, curved grid with obtuse corners; sources inside, on the edge, several).
+    #[test]
+    fn skipping_repeated_updates_changes_nothing() {
+        let m = grid(41, 0.25, |x, y| {
+            let (u, v) = (x + 0.6 * y, y);
+            [u, v, 0.02 * (u * u + 0.5 * v * v)]
+        });
+        let (mut fast, mut slow) = (FastMarching::new(&m), FastMarching::new(&m));
+        slow.skip_repeats = false;
+        for sources in [vec![20 * 41 + 20], vec![0], vec![5, 41 * 40 + 3, 900]] {
+            let (a, b) = (fast.distances(&sources).to_vec(), slow.distances(&sources));
+            assert!(
+                a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "sources {sources:?}"
+            );
+        }
     }
 
     #[test]
