@@ -36,58 +36,91 @@ pub fn print_foreground(covered: &[bool], w: usize, h: usize, smooth_px: f64) ->
 
 /// Squared Euclidean distance (pixels) from every pixel to the nearest `source` pixel of the
 /// raster (1e20 where there is none): the exact separable transform, a lower envelope of
-/// parabolas per row, then per column.
+/// parabolas per row, then per column (the columns as rows of the transposed raster, so both
+/// passes read contiguous memory; each pixel's arithmetic is the same in either layout).
 fn edt_sq(source: &[bool], w: usize, h: usize) -> Vec<f64> {
     const FAR: f64 = 1e20;
     let mut g: Vec<f64> = source.iter().map(|&b| if b { 0.0 } else { FAR }).collect();
-    g.par_chunks_mut(w).for_each(|row| {
-        let d = dt1d(row);
-        row.copy_from_slice(&d);
-    });
-    let cols: Vec<Vec<f64>> = (0..w)
-        .into_par_iter()
-        .map(|x| dt1d(&(0..h).map(|y| g[y * w + x]).collect::<Vec<_>>()))
-        .collect();
-    for (x, col) in cols.iter().enumerate() {
-        for (y, v) in col.iter().enumerate() {
-            g[y * w + x] = *v;
-        }
-    }
-    g
+    let pass = |rows: &mut [f64], n: usize| {
+        rows.par_chunks_mut(n)
+            .for_each_init(|| Dt1d::new(n), |dt, row| dt.transform(row));
+    };
+    pass(&mut g, w);
+    let mut t = transpose(&g, w, h);
+    pass(&mut t, h);
+    transpose(&t, h, w)
 }
 
-/// One dimension of [`edt_sq`]: d(p) = min_q (p − q)² + f(q).
-fn dt1d(f: &[f64]) -> Vec<f64> {
-    let n = f.len();
-    let mut d = vec![0.0; n];
-    let mut v = vec![0usize; n];
-    let mut z = vec![0.0; n + 1];
-    let mut k = 0usize;
-    z[0] = f64::NEG_INFINITY;
-    z[1] = f64::INFINITY;
-    let meet = |q: usize, p: usize| {
-        ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64)) / (2.0 * q as f64 - 2.0 * p as f64)
-    };
-    for q in 1..n {
-        let mut s = meet(q, v[k]);
-        while s <= z[k] {
-            k -= 1;
-            s = meet(q, v[k]);
+/// The `w × h` row-major raster `a` as `h × w`, in tiles (rows of tiles in parallel).
+fn transpose(a: &[f64], w: usize, h: usize) -> Vec<f64> {
+    const TILE: usize = 32;
+    let mut out = vec![0.0; a.len()];
+    // Output rows x0..x0 + TILE (input columns) per task.
+    out.par_chunks_mut(TILE * h)
+        .enumerate()
+        .for_each(|(tx, block)| {
+            let x0 = tx * TILE;
+            let xs = block.len() / h.max(1);
+            for y0 in (0..h).step_by(TILE) {
+                for y in y0..(y0 + TILE).min(h) {
+                    for dx in 0..xs {
+                        block[dx * h + y] = a[y * w + x0 + dx];
+                    }
+                }
+            }
+        });
+    out
+}
+
+/// One dimension of [`edt_sq`]: d(p) = min_q (p − q)² + f(q), with its buffers kept between
+/// rows.
+struct Dt1d {
+    d: Vec<f64>,
+    v: Vec<usize>,
+    z: Vec<f64>,
+}
+
+impl Dt1d {
+    fn new(n: usize) -> Dt1d {
+        Dt1d {
+            d: vec![0.0; n],
+            v: vec![0; n],
+            z: vec![0.0; n + 1],
         }
-        k += 1;
-        v[k] = q;
-        z[k] = s;
-        z[k + 1] = f64::INFINITY;
     }
-    k = 0;
-    for (q, dq) in d.iter_mut().enumerate() {
-        while z[k + 1] < q as f64 {
+
+    /// Replaces `f` by its transform.
+    fn transform(&mut self, f: &mut [f64]) {
+        let n = f.len();
+        let (d, v, z) = (&mut self.d[..n], &mut self.v[..n], &mut self.z[..n + 1]);
+        let mut k = 0usize;
+        v[0] = 0;
+        z[0] = f64::NEG_INFINITY;
+        z[1] = f64::INFINITY;
+        let meet = |q: usize, p: usize| {
+            ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64)) / (2.0 * q as f64 - 2.0 * p as f64)
+        };
+        for q in 1..n {
+            let mut s = meet(q, v[k]);
+            while s <= z[k] {
+                k -= 1;
+                s = meet(q, v[k]);
+            }
             k += 1;
+            v[k] = q;
+            z[k] = s;
+            z[k + 1] = f64::INFINITY;
         }
-        let p = v[k];
-        *dq = (q as f64 - p as f64).powi(2) + f[p];
+        k = 0;
+        for (q, dq) in d.iter_mut().enumerate() {
+            while z[k + 1] < q as f64 {
+                k += 1;
+            }
+            let p = v[k];
+            *dq = (q as f64 - p as f64).powi(2) + f[p];
+        }
+        f.copy_from_slice(d);
     }
-    d
 }
 
 /// Keeps the largest 4-connected region of `true` pixels.

@@ -647,6 +647,7 @@ pub fn render_map(
         ((u1 - u0) * k).ceil() as usize + 1,
         ((w1 - w0) * k).ceil() as usize + 1,
     );
+    let t0 = std::time::Instant::now();
     let mut raw = vec![f64::NAN; width * height];
     // Rasterise each base cell's two triangles, interpolating (θ, y).
     for ids in g.cells() {
@@ -671,6 +672,7 @@ pub fn render_map(
             });
         }
     }
+    let t_raster = t0.elapsed();
     // Local contrast normalisation over σ ≈ 0.5 mm.
     let valid: Vec<f64> = raw
         .iter()
@@ -688,6 +690,7 @@ pub fn render_map(
         .map(|(v, m)| if v.is_finite() { (v - m).powi(2) } else { 0.0 })
         .collect();
     let var = normalised_smooth(&sq, &valid, width, height, sig, 0.01);
+    let t_smooth = t0.elapsed();
     // The foreground (one region, smooth boundary, holes filled: algo::foreground), with the
     // measured signal kept where it exists and the holes filled with their surroundings' level,
     // so print.png has no white holes and a plain white background.
@@ -704,8 +707,18 @@ pub fn render_map(
             }
         })
         .collect();
+    let t_mask = t0.elapsed();
     let mut level: Vec<f64> = signal.iter().map(|&s| s as f64).collect();
     super::foreground::fill_in(&mut level, &mask, width, height, 0.1 * k);
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+    tracing::debug!(
+        "print {width}×{height}: raster {:.1} ms, contrast {:.1} ms, foreground {:.1} ms, \
+         fill {:.1} ms",
+        ms(t_raster),
+        ms(t_smooth - t_raster),
+        ms(t_mask - t_smooth),
+        ms(t0.elapsed() - t_mask)
+    );
     let gray = level
         .iter()
         .zip(&mask)
