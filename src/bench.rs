@@ -387,15 +387,18 @@ fn latency(
         std::sync::Arc::new(fs.clone()),
     );
     let mut per_stage: Vec<(String, Vec<f64>)> = Vec::new();
-    let (mut total, mut heap) = (Vec::new(), 0usize);
+    let (mut total, mut write, mut heap) = (Vec::new(), Vec::new(), 0usize);
     for _ in 0..repeat {
         let base = heap_reset_peak();
         let t0 = Instant::now();
         let dir = crate::app::process_capture(&cfg, &processor, &fs, 0.0, &spool, false)?;
-        total.push(t0.elapsed().as_secs_f64() * 1e3);
+        let all = t0.elapsed().as_secs_f64() * 1e3;
+        total.push(all);
         heap = heap.max(heap_peak() - base);
         let report: serde_json::Value =
             serde_json::from_slice(&std::fs::read(dir.join("report.json"))?)?;
+        // What the stages do not time: the folder written and committed (and the hand-offs).
+        let mut rest = all;
         for s in report["stages"].as_array().into_iter().flatten() {
             let (name, ms) = (
                 s["stage"].as_str().unwrap_or("?").to_string(),
@@ -404,11 +407,13 @@ fn latency(
             if name == "capture" {
                 continue;
             }
+            rest -= ms;
             match per_stage.iter_mut().find(|(n, _)| *n == name) {
                 Some((_, v)) => v.push(ms),
                 None => per_stage.push((name, vec![ms])),
             }
         }
+        write.push(rest);
         std::fs::remove_dir_all(&dir)?;
     }
     let _ = std::fs::remove_dir_all(&spool);
@@ -422,6 +427,11 @@ fn latency(
     for (name, v) in &per_stage {
         println!("| {name} | {:.1} | {:.1} |", median(v.clone()), min(v));
     }
+    println!(
+        "| write (the rest: folder written, fsynced, committed) | {:.1} | {:.1} |",
+        median(write.clone()),
+        min(&write)
+    );
     println!(
         "| **total (capture end → folder committed)** | **{:.1}** | **{:.1}** |",
         median(total.clone()),
