@@ -312,7 +312,7 @@ pub fn textured_mesh(un: &Unwrapped, p: &Print) -> (Vec<u8>, Vec<u8>) {
 }
 
 /// Runs the unwrap stages on a cloud, timing them into `stages`. The `texture` and `fused`
-/// signals need the scan's `ctx`.
+/// signals need the scan's context (`ctx`); the curvature signal uses its pixel grids if given.
 pub fn unwrap_and_render(
     points: &[[f32; 3]],
     p: &UnwrapParams,

@@ -748,7 +748,7 @@ fn collect_samples(sc: &RowScratch, levels: &[LevelTable], full_scale: f32, floo
             let a = absolute_phase(sc, levels, col, nl - 2);
             let ln = &levels[nl - 1];
             let mut e = a * ln.ratio_to_previous - sc.phase[nl - 1][col];
-            e -= TAU * (e / TAU).round();
+            e -= TAU * super::round_f32(e / TAU);
             let (bk, bn) = (b(nl - 2), b(nl - 1));
             order_residual = e;
             order_g = ln.ratio_to_previous.powi(2) * levels[nl - 2].two_over_n / (bk * bk)
@@ -778,7 +778,7 @@ fn absolute_phase(sc: &RowScratch, levels: &[LevelTable], col: usize, k: usize) 
     for (j, l) in levels.iter().enumerate().take(k + 1).skip(1) {
         let p = sc.phase[j][col];
         let pred = a * l.ratio_to_previous;
-        a = p + TAU * ((pred - p) / TAU).round();
+        a = p + TAU * super::round_f32((pred - p) / TAU);
     }
     a
 }

@@ -116,11 +116,11 @@ pub struct PixelGrid<'a> {
 pub const GRID_MAX_RINGS: i64 = 12;
 
 /// Every point's `k` nearest other points *of its own camera's grid*, nearest first (ties by
-/// index), by searching square rings of grid pixels around its pixel, ring 1, 2, … — two rings
-/// in a row whose points are all farther than the k-th nearest so far end the search (a smooth
-/// surface's grid maps rings to nested closed curves, so the rings beyond are farther still;
-/// two, not one, so that a ring whose nearest pixels are holes does not end it), at most
-/// [`GRID_MAX_RINGS`] rings. The grid's step is the greatest common divisor of
+/// index), by searching square rings of grid pixels around its pixel, ring 1, 2, … — a ring
+/// with every pixel present whose points are all farther than the k-th nearest so far ends the
+/// search (a smooth surface's grid maps rings to nested closed curves, so the rings beyond are
+/// farther still), as do two such rings in a row with holes (a hole where a ring's nearest pixel
+/// would be could hide a nearer point beyond it), at most [`GRID_MAX_RINGS`] rings. The grid's step is the greatest common divisor of
 /// the points' rows and columns (a merge with `stride` s keeps every s-th pixel).
 ///
 /// Against the k-d tree over the same cloud the difference is only where the cameras meet: a
@@ -206,8 +206,8 @@ pub fn grid_neighbours(
     })
 }
 
-/// The ring search of [`grid_neighbours`] around pixel `at` of a `size` grid whose pixel → point
-/// table is `slot`, for point `q`: the `k` nearest into `best`, as keys (squared distance's bits
+/// The ring search of [`grid_neighbours`] around pixel (`col`, `row`) of a `w × h` grid whose
+/// pixel → point table is `slot`, for point `q`: the `k` nearest into `best`, as keys (squared distance's bits
 /// above the index: a non-negative float's bits order as the float does, so the keys order by
 /// distance, then index).
 #[allow(clippy::too_many_arguments)]

@@ -300,7 +300,7 @@ fn better_elsewhere(
         let Some([u, v]) = other.camera.project(&pv) else {
             return false;
         };
-        let (col, row) = (u.round(), v.round());
+        let (col, row) = (super::round_f64(u), super::round_f64(v));
         if col < 0.0
             || row < 0.0
             || col >= other.points.width as f64
