@@ -135,7 +135,7 @@ pub struct StagingDir {
     target: PathBuf,
     committed: bool,
     /// Each written file's fsync, running on its own thread while the next file is encoded
-    /// (a scan's 22 MB cloud.ply takes ~40 ms to reach the disk); [`StagingDir::commit`] waits
+    /// (a scan's 26 MB cloud.ply takes 25–40 ms to reach the disk); [`StagingDir::commit`] waits
     /// for them all.
     syncs: std::sync::Mutex<Vec<(String, std::thread::JoinHandle<io::Result<()>>)>>,
 }

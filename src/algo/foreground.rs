@@ -41,6 +41,9 @@ pub fn print_foreground(covered: &[bool], w: usize, h: usize, smooth_px: f64) ->
 fn edt_sq(source: &[bool], w: usize, h: usize) -> Vec<f64> {
     const FAR: f64 = 1e20;
     let mut g: Vec<f64> = source.iter().map(|&b| if b { 0.0 } else { FAR }).collect();
+    if w == 0 || h == 0 {
+        return g;
+    }
     let pass = |rows: &mut [f64], n: usize| {
         rows.par_chunks_mut(n)
             .for_each_init(|| Dt1d::new(n), |dt, row| dt.transform(row));

@@ -92,7 +92,7 @@ fn smallest_eigen(a: &Matrix3<f64>) -> Option<(Vector3<f64>, f64, f64)> {
         (a[(0, 0)] - q).powi(2) + (a[(1, 1)] - q).powi(2) + (a[(2, 2)] - q).powi(2) + 2.0 * off;
     let p = (p2 / 6.0).sqrt();
     // Nearly a multiple of the identity (or not finite): A − qI would be mostly rounding.
-    if p.is_nan() || p <= 1e-3 * q.abs() || p == 0.0 {
+    if !p.is_finite() || p <= 1e-3 * q.abs() {
         return None;
     }
     let b = (a - Matrix3::identity() * q) / p;
@@ -102,7 +102,7 @@ fn smallest_eigen(a: &Matrix3<f64>) -> Option<(Vector3<f64>, f64, f64)> {
     let l0 = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
     let l1 = 3.0 * q - l_max - l0;
     let tol = 1e-6 * p;
-    if l1 - l0 < tol || (l1 - PLANARITY * l0).abs() < tol {
+    if !(l0.is_finite() && l1.is_finite()) || l1 - l0 < tol || (l1 - PLANARITY * l0).abs() < tol {
         return None;
     }
     let m = a - Matrix3::identity() * l0;
