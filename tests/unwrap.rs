@@ -585,9 +585,19 @@ fn the_print_ends_at_the_first_joint_crease() {
 /// (a crest of height h on a ridge of period λ bends by ≈ (2π/λ)²·h).
 #[test]
 fn grid_neighbours_of_a_scan_are_its_nearest_and_find_the_true_ridges() {
+    grid_neighbours_against_the_tree_and_truth("ideal", scanned_finger(), 0.45);
+    // Skin scattering, a sheen, room light, defocus and motion: noisier points, more holes.
+    let typical = Config::parse("[sim]\npreset = \"typical\"\n", "typical.toml").unwrap();
+    grid_neighbours_against_the_tree_and_truth("typical", scanned(typical), 0.15);
+}
+
+fn grid_neighbours_against_the_tree_and_truth(
+    name: &str,
+    (_, rig, cloud): (Config, SimRig, rollscan::types::PointCloud),
+    min_ncc: f64,
+) {
     use rollscan::algo::knn::{KnnParams, PixelGrid, find_neighbours, grid_neighbours};
     use rollscan::algo::unwrap::curvature_signal;
-    let (_, rig, cloud) = scanned_finger();
     let origin = cloud.origin.as_ref().unwrap();
     let sizes: Vec<(u32, u32)> = rig.casts.iter().map(|c| (c.width, c.height)).collect();
     let grid = PixelGrid {
@@ -626,12 +636,15 @@ fn grid_neighbours_of_a_scan_are_its_nearest_and_find_the_true_ridges() {
             .mean_curvature,
     );
     eprintln!(
-        "{} points: {:.2}% with the k-d tree's neighbours; mean curvature vs ridge height: \
-         NCC {with_tree:.4} (k-d tree), {with_grid:.4} (grid)",
+        "{name}: {} points: {:.2}% with the k-d tree's neighbours; mean curvature vs ridge \
+         height: NCC {with_tree:.4} (k-d tree), {with_grid:.4} (grid)",
         cloud.len(),
         100.0 * same
     );
-    assert!(same > 0.95, "{same}");
-    assert!(with_grid > 0.45, "{with_grid}");
-    assert!(with_grid > with_tree - 0.01, "{with_grid} vs {with_tree}");
+    assert!(same > 0.95, "{name}: {same}");
+    assert!(with_grid > min_ncc, "{name}: {with_grid}");
+    assert!(
+        with_grid > with_tree - 0.01,
+        "{name}: {with_grid} vs {with_tree}"
+    );
 }

@@ -73,19 +73,14 @@ impl KnnIndex {
 
 /// Finds every point's `k` nearest neighbours (excluding itself).
 pub fn find_neighbours(points: &[[f32; 3]], p: &KnnParams) -> Result<Neighbours, AlgoError> {
-    if p.k == 0 {
-        return Err(AlgoError::Degenerate("k must be at least 1".into()));
-    }
-    check_cloud(points, p.k)?;
+    check_query(points, p)?;
     let index = KnnIndex::new(points)?;
-    let k = p.k;
-    let mut idx = vec![0u32; points.len() * k];
-    let mut d2 = vec![0f32; points.len() * k];
-    idx.par_chunks_mut(k)
-        .zip(d2.par_chunks_mut(k))
-        .enumerate()
-        .for_each(|(i, (oi, od))| {
-            let found = index.nearest(&points[i], k + 1);
+    Ok(fill_neighbours(
+        points.len(),
+        p.k,
+        || (),
+        |_, i, oi, od| {
+            let found = index.nearest(&points[i], p.k + 1);
             // Drop the point itself (or one exact duplicate of it, which is equivalent).
             let mut it = found.into_iter().filter(|(j, _)| *j as usize != i);
             for (a, b) in oi.iter_mut().zip(od.iter_mut()) {
@@ -93,12 +88,34 @@ pub fn find_neighbours(points: &[[f32; 3]], p: &KnnParams) -> Result<Neighbours,
                 *a = j;
                 *b = d;
             }
-        });
-    Ok(Neighbours {
-        k,
-        index: idx,
-        dist2: d2,
-    })
+        },
+    ))
+}
+
+/// What every neighbour query requires: k ≥ 1 and a usable cloud of more than k points.
+fn check_query(points: &[[f32; 3]], p: &KnnParams) -> Result<(), AlgoError> {
+    if p.k == 0 {
+        return Err(AlgoError::Degenerate("k must be at least 1".into()));
+    }
+    check_cloud(points, p.k)
+}
+
+/// The neighbour lists of `n` points, each point's `k` indices and squared distances filled by
+/// `fill(state, point, indices, distances)` in parallel (`init` makes each thread's state).
+fn fill_neighbours<S>(
+    n: usize,
+    k: usize,
+    init: impl Fn() -> S + Sync + Send,
+    fill: impl Fn(&mut S, usize, &mut [u32], &mut [f32]) + Sync + Send,
+) -> Neighbours {
+    let mut index = vec![0u32; n * k];
+    let mut dist2 = vec![0f32; n * k];
+    index
+        .par_chunks_mut(k)
+        .zip(dist2.par_chunks_mut(k))
+        .enumerate()
+        .for_each_init(init, |s, (i, (oi, od))| fill(s, i, oi, od));
+    Neighbours { k, index, dist2 }
 }
 
 /// Where a scan's points lie on their cameras' pixel grids: each point's (camera, pixel index),
@@ -111,8 +128,7 @@ pub struct PixelGrid<'a> {
 }
 
 /// Rings of the grid searched at most around a point (a point with fewer than k neighbours
-/// within them keeps what it found, padded with itself at distance 0 as [`find_neighbours`]
-/// pads).
+/// within them takes its k nearest of the whole cloud instead).
 pub const GRID_MAX_RINGS: i64 = 12;
 
 /// Every point's `k` nearest other points *of its own camera's grid*, nearest first (ties by
@@ -132,10 +148,7 @@ pub fn grid_neighbours(
     grid: &PixelGrid,
     p: &KnnParams,
 ) -> Result<Neighbours, AlgoError> {
-    if p.k == 0 {
-        return Err(AlgoError::Degenerate("k must be at least 1".into()));
-    }
-    check_cloud(points, p.k)?;
+    check_query(points, p)?;
     if grid.origin.len() != points.len() {
         return Err(AlgoError::Degenerate(format!(
             "{} pixel origins for {} points",
@@ -175,35 +188,88 @@ pub fn grid_neighbours(
     }
     let step = step.max(1) as i64;
     let k = p.k;
-    let mut idx = vec![0u32; points.len() * k];
-    let mut d2 = vec![0f32; points.len() * k];
-    idx.par_chunks_mut(k)
-        .zip(d2.par_chunks_mut(k))
-        .enumerate()
-        .for_each_init(
-            || Vec::with_capacity(k.max(24) + 1),
-            |best: &mut Vec<u64>, (i, (oi, od))| {
-                best.clear();
-                let (c, px) = grid.origin[i];
-                let (w, h) = grid.sizes[c as usize];
-                let (w, h) = (w as i64, h as i64);
-                let (col, row) = (px as i64 % w, px as i64 / w);
-                let slot = &slot[c as usize];
-                let q = points[i];
-                grid_search(points, slot, (w, h), (col, row), step, q, k, best);
-                for (n, (a, b)) in oi.iter_mut().zip(od.iter_mut()).enumerate() {
-                    (*b, *a) = match best.get(n) {
-                        Some(&key) => (f32::from_bits((key >> 32) as u32), key as u32),
-                        None => (0.0, i as u32),
-                    };
-                }
-            },
-        );
-    Ok(Neighbours {
+    let mut nb = fill_neighbours(
+        points.len(),
         k,
-        index: idx,
-        dist2: d2,
-    })
+        || Vec::with_capacity(k.max(24) + 1),
+        |best: &mut Vec<u64>, i, oi, od| {
+            best.clear();
+            let (c, px) = grid.origin[i];
+            let (w, h) = grid.sizes[c as usize];
+            let (w, h) = (w as i64, h as i64);
+            let (col, row) = (px as i64 % w, px as i64 / w);
+            grid_search(
+                points,
+                &slot[c as usize],
+                (w, h),
+                (col, row),
+                step,
+                points[i],
+                k,
+                best,
+            );
+            for (n, (a, b)) in oi.iter_mut().zip(od.iter_mut()).enumerate() {
+                (*b, *a) = match best.get(n) {
+                    Some(&key) => (f32::from_bits((key >> 32) as u32), key as u32),
+                    None => (0.0, i as u32),
+                };
+            }
+        },
+    );
+    // A point with fewer than k points of its own camera within the rings (an island, a sliver
+    // at the rim) takes its k nearest of the whole cloud instead: the tree's answer, by brute
+    // force when few are short (~100 of a scan's points), else from a tree.
+    let short: Vec<usize> = (0..points.len())
+        .filter(|&i| nb.index[(i + 1) * k - 1] == i as u32)
+        .collect();
+    if !short.is_empty() {
+        let nearest: Vec<Vec<(u32, f32)>> = if short.len() as u64 * points.len() as u64 <= 1 << 27 {
+            short
+                .par_iter()
+                .map(|&i| {
+                    let q = points[i];
+                    let mut best: Vec<u64> = Vec::with_capacity(k + 1);
+                    for (j, o) in points.iter().enumerate() {
+                        if j == i {
+                            continue;
+                        }
+                        let d =
+                            (o[0] - q[0]).powi(2) + (o[1] - q[1]).powi(2) + (o[2] - q[2]).powi(2);
+                        let key = ((d.to_bits() as u64) << 32) | j as u64;
+                        if best.len() == k && key >= best[k - 1] {
+                            continue;
+                        }
+                        let at = best.partition_point(|&b| b < key);
+                        best.insert(at, key);
+                        best.truncate(k);
+                    }
+                    best.iter()
+                        .map(|&key| (key as u32, f32::from_bits((key >> 32) as u32)))
+                        .collect()
+                })
+                .collect()
+        } else {
+            let index = KnnIndex::new(points)?;
+            short
+                .par_iter()
+                .map(|&i| {
+                    let found = index.nearest(&points[i], k + 1);
+                    found
+                        .into_iter()
+                        .filter(|(j, _)| *j as usize != i)
+                        .take(k)
+                        .collect()
+                })
+                .collect()
+        };
+        for (&i, found) in short.iter().zip(nearest) {
+            for (n, (j, d)) in found.into_iter().enumerate() {
+                nb.index[i * k + n] = j;
+                nb.dist2[i * k + n] = d;
+            }
+        }
+    }
+    Ok(nb)
 }
 
 /// The ring search of [`grid_neighbours`] around pixel (`col`, `row`) of a `w × h` grid whose
@@ -419,6 +485,28 @@ mod tests {
             let tree = find_neighbours(&pts, &KnnParams { k }).unwrap();
             assert_eq!(tree.dist2, got.dist2, "stride {stride}, k {k}");
         }
+    }
+
+    /// A point alone on its camera's grid (a second camera's single pixel, lying on the first
+    /// camera's sheet) has no grid neighbours: it gets its k nearest of the whole cloud.
+    #[test]
+    fn a_point_alone_on_its_grid_gets_the_whole_clouds_nearest() {
+        let (mut pts, mut origin, size) = sheet(1);
+        pts.push([1.23, 2.34, 0.4 * (1.3f32 * 1.23).sin() + 0.1 * 2.34 * 2.34]);
+        origin.push((1, 0));
+        let sizes = [size, (4, 4)];
+        let grid = PixelGrid {
+            origin: &origin,
+            sizes: &sizes,
+        };
+        let k = 9;
+        let got = grid_neighbours(&pts, &grid, &KnnParams { k }).unwrap();
+        let last = pts.len() - 1;
+        let want = &brute(&pts, k)[last];
+        let g: Vec<(f32, u32)> = (0..k)
+            .map(|n| (got.dist2[last * k + n], got.index[last * k + n]))
+            .collect();
+        assert_eq!(&g, want);
     }
 
     #[test]
