@@ -131,7 +131,14 @@ fn motion_truth_round_trips() {
 /// small rig's 36 frames hash (FNV-1a over the samples) to the digest in
 /// tests/data/still-small-rig.fnv, taken after `rollscan simulate` with this code and with commit
 /// 24c80e2's binary (the last without `[sim.skin]`/`[sim.motion]`) wrote byte-identical PNGs
-/// (and truth arrays) for the small rig, 2026-12-18.
+/// (and truth arrays) for the small rig, 2026-12-18. Re-taken 2026-12-22 when the ridge field's
+/// spiral terms became one complex product (`RidgeField::phase`, equal to the sum of angles
+/// modulo 2π within 1e-11 rad: its unit test): 82 of the 3,060,630 samples changed, all in one
+/// 3×3 spot of cam-right around column 262, row 138, the blur of one ray whose Newton iteration
+/// wanders and was within 1.5e-8 mm of converging after its 12 steps — it converged by chance
+/// before and misses now. Every other sample of every frame is unchanged; the truth moves by
+/// rounding only (grid surface points by ≤ 1 ulp, one base normal by 2e-9, minutia directions
+/// by 1e-16 rad).
 #[test]
 fn a_still_ideal_finger_renders_todays_frames_bit_for_bit() {
     let cfg = small_config("");
