@@ -320,7 +320,7 @@ pub fn unwrap_and_render(
     stages: &mut Vec<StageTime>,
 ) -> Result<UnwrapOut> {
     let unwrapped = unwrap_only(points, p, ctx, stages)?;
-    render_unwrapped(points, unwrapped, p, ctx, stages)
+    render_unwrapped(unwrapped, p, ctx, stages)
 }
 
 /// The unwrap half of [`unwrap_and_render`]: the flattening (and, for the curvature signal,
@@ -376,7 +376,6 @@ pub fn unwrap_only(
 /// The render half of [`unwrap_and_render`]: the print (and the texture and fusion maps it is
 /// drawn from, for those signals) and the stretch map.
 pub fn render_unwrapped(
-    points: &[[f32; 3]],
     unwrapped: Unwrapped,
     p: &UnwrapParams,
     ctx: Option<&ScanContext>,
@@ -392,12 +391,11 @@ pub fn render_unwrapped(
     let mut fused = None;
     let print = match (p.ridge_signal, ctx) {
         (RidgeSignal::Texture | RidgeSignal::Fused, Some(sh)) => {
-            let fine =
-                FineGrid::of(points.len(), &unwrapped.base).context("rendering the print")?;
+            let (fine, cells) = unwrapped.fine().context("rendering the print")?;
             let t0 = Instant::now();
             let gray: Vec<u8> = sh.colors.iter().map(|c| c[0]).collect();
             let lighting = Lighting::new(&fine, &unwrapped.base, sh.light_mm);
-            let texture = texture_map(points, &gray, &lighting, &unwrapped.base, &fine);
+            let texture = texture_map(cells, &gray, &lighting, &unwrapped.base, &fine);
             stages.push(StageTime {
                 stage: "texture".into(),
                 wall_ms: t0.elapsed().as_secs_f64() * 1e3,
@@ -406,7 +404,7 @@ pub fn render_unwrapped(
                 render_map(&unwrapped, &fine, &texture, p.ppi)
             } else {
                 let t0 = Instant::now();
-                let height = fine.bin(points, &unwrapped.base, |k| {
+                let height = fine.bin(cells, &unwrapped.base, |k| {
                     Some(unwrapped.ridge_mm[k] as f64)
                 });
                 let (map, fusion) = fuse(&height, &texture, &lighting, &unwrapped.base, &fine);
@@ -424,7 +422,7 @@ pub fn render_unwrapped(
                 print
             }
         }
-        _ => render_print(points, &unwrapped, p.ppi),
+        _ => render_print(&unwrapped, p.ppi),
     }
     .context("rendering the print")?;
     let stretch = render_stretch(&unwrapped, &print);
@@ -482,7 +480,7 @@ pub fn print_stage(
     stages: &mut Vec<StageTime>,
 ) -> Result<PrintStage> {
     let half = print_unwrap(points, cfg, unwrap, print, ctx, stages)?;
-    print_render(points, half, unwrap, ctx, stages)
+    print_render(half, unwrap, ctx, stages)
 }
 
 /// The first half of [`print_stage`]: the finger check and the unwrap.
@@ -540,14 +538,13 @@ pub fn print_unwrap(
 
 /// The second half of [`print_stage`]: the render, when there is an unwrap.
 pub fn print_render(
-    points: &[[f32; 3]],
     half: PrintHalf,
     unwrap: &UnwrapParams,
     ctx: Option<&ScanContext>,
     stages: &mut Vec<StageTime>,
 ) -> Result<PrintStage> {
     let out = match half.unwrapped {
-        Some(u) => Some(render_unwrapped(points, u, unwrap, ctx, stages)?),
+        Some(u) => Some(render_unwrapped(u, unwrap, ctx, stages)?),
         None => None,
     };
     Ok(PrintStage {
@@ -1097,7 +1094,6 @@ impl SimScanner {
         (decode, decode_ms): (DecodeReport, f64),
     ) -> Result<(ScanResult, PrintStage, Report)> {
         let ps = print_render(
-            &result.cloud.points,
             half,
             &cfg.file.unwrap,
             ScanContext::of_scan(&result.cloud, &fs.calibration).as_ref(),
@@ -1549,7 +1545,6 @@ pub fn run_stage(stage: ScanStage, processor: &Processor, mut job: ScanJob) -> R
                 Processor::Hardware(_) => {
                     let mut result = result;
                     let ps = print_render(
-                        &result.cloud.points,
                         half,
                         &cfg.file.unwrap,
                         ScanContext::of_scan(&result.cloud, &fs.calibration).as_ref(),

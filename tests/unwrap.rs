@@ -59,7 +59,7 @@ fn unwraps_meet_their_targets_and_keep_handedness() {
         assert_eq!(d.unmapped_points, 0, "{method:?}: {d:?}");
         // Print fidelity: the truth print carried through the known correspondence (each
         // point's true (s, t) and its print position) against print.png's signal.
-        let print = render_print(&cloud.points, &un, 500.0).unwrap();
+        let print = render_print(&un, 500.0).unwrap();
         let origin = cloud.origin.as_ref().unwrap();
         let (mut got, mut want, mut mirrored, mut tile) = (vec![], vec![], vec![], vec![]);
         for (k, o) in origin.iter().enumerate() {
@@ -126,11 +126,29 @@ fn unwraps_meet_their_targets_and_keep_handedness() {
 fn print_ridge_period_matches_the_truth_print() {
     let (_, rig, cloud) = scanned_finger();
     let un = unwrap_cloud(&cloud.points, &UnwrapParams::default()).unwrap();
-    let print = render_print(&cloud.points, &un, 500.0).unwrap();
+    // The points' cells the unwrap stores for the print are those of each point's own frame
+    // transform (what the render computed before it kept them), bit for bit.
+    let (fine, cells) = un.fine().unwrap();
+    assert_eq!(cells.len(), cloud.points.len());
+    let mut inside = 0;
+    for (q, &cell) in cloud.points.iter().zip(cells) {
+        let c = un.base.frame.to_base(&nalgebra::Vector3::new(
+            q[0] as f64,
+            q[1] as f64,
+            q[2] as f64,
+        ));
+        assert_eq!(cell, fine.cell_of(c[0], c[1], &un.base), "{q:?}");
+        inside += usize::from(cell != u32::MAX);
+    }
+    assert!(
+        inside * 10 > cloud.points.len() * 9,
+        "{inside} points on the grid"
+    );
+    let print = render_print(&un, 500.0).unwrap();
     // A resolution whose raster could not be held (10¹² pixels for this finger) is refused
     // before anything is sized by it (the config's range stops at 2000 ppi; this is the guard).
     let t0 = std::time::Instant::now();
-    let e = match render_print(&cloud.points, &un, 1e6) {
+    let e = match render_print(&un, 1e6) {
         Ok(p) => panic!("rendered {} × {}", p.width, p.height),
         Err(e) => e.to_string(),
     };
@@ -391,7 +409,7 @@ fn developable_patches_unwrap_isometrically() {
 fn the_tip_renders_as_well_as_the_pad() {
     let (cfg, rig, cloud) = scanned_finger();
     let un = unwrap_cloud(&cloud.points, &UnwrapParams::default()).unwrap();
-    let print = render_print(&cloud.points, &un, 500.0).unwrap();
+    let print = render_print(&un, 500.0).unwrap();
     let area = &cfg.file.sim.print;
     let (mut tip, mut pad) = ((vec![], vec![]), (vec![], vec![]));
     for (k, o) in cloud.origin.as_ref().unwrap().iter().enumerate() {

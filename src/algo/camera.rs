@@ -38,8 +38,13 @@ impl Distortion {
     /// Maps undistorted normalised coordinates to distorted ones.
     pub fn apply(&self, x: f64, y: f64) -> (f64, f64) {
         let r2 = x * x + y * y;
-        let radial = (1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3)))
-            / (1.0 + r2 * (self.k4 + r2 * (self.k5 + r2 * self.k6)));
+        let mut radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3));
+        // Without rational terms the denominator is exactly 1 for every finite r² and the
+        // division changes nothing: skipped (the five-term model of most calibrations; the
+        // merge projects every point into every other camera).
+        if self.k4 != 0.0 || self.k5 != 0.0 || self.k6 != 0.0 || !r2.is_finite() {
+            radial /= 1.0 + r2 * (self.k4 + r2 * (self.k5 + r2 * self.k6));
+        }
         let xd = x * radial + 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x);
         let yd = y * radial + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y;
         (xd, yd)

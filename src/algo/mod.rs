@@ -41,11 +41,10 @@ pub fn round_f64(x: f64) -> f64 {
         return x;
     }
     let t = (x as i64 as f64).copysign(x);
-    if (x - t).abs() >= 0.5 {
-        t + 1f64.copysign(x)
-    } else {
-        t
-    }
+    // The half step without a branch: the test is a coin toss for pixel coordinates, and a
+    // mispredicted branch cost more than the rest of the rounding (t + ±0 is t, signed zeros
+    // included).
+    t + f64::from(u8::from((x - t).abs() >= 0.5)).copysign(x)
 }
 
 /// [`round_f64`] for `f32` (integers from 2²³ on).
@@ -55,11 +54,7 @@ pub fn round_f32(x: f32) -> f32 {
         return x;
     }
     let t = (x as i32 as f32).copysign(x);
-    if (x - t).abs() >= 0.5 {
-        t + 1f32.copysign(x)
-    } else {
-        t
-    }
+    t + f32::from(u8::from((x - t).abs() >= 0.5)).copysign(x)
 }
 
 #[cfg(test)]

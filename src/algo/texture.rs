@@ -118,16 +118,17 @@ fn cell_lights(
 
 /// The texture's ridge signal on the fine grid, as a height in mm (NaN where the skin is not
 /// lit or has no texture): `gray[k]` is point k's mean image level (0 and 255 — black and
-/// saturated — carry no shading).
+/// saturated — carry no shading); `cells` are the points' cells in `fine`
+/// ([`Unwrapped::fine`](super::unwrap::Unwrapped::fine)).
 pub fn texture_map(
-    points: &[[f32; 3]],
+    cells: &[u32],
     gray: &[u8],
     lighting: &Lighting,
     base: &BaseSurface,
     fine: &FineGrid,
 ) -> Vec<f64> {
     let (nu, nv) = (fine.nu, fine.nv);
-    let log = fine.bin(points, base, |k| {
+    let log = fine.bin(cells, base, |k| {
         let g = gray[k];
         (g > 0 && g < 255).then(|| (g as f64).ln())
     });
@@ -405,10 +406,10 @@ mod tests {
     fn signals(axial: bool, noise_mm: f64, keep: impl Fn(f64) -> bool) -> [f64; 3] {
         let (pts, gray, truth, theta) = ridged_patch(axial, noise_mm);
         let un = unwrap_cloud(&pts, &UnwrapParams::default()).unwrap();
-        let fine = FineGrid::of(pts.len(), &un.base).unwrap();
+        let (fine, cells) = un.fine().unwrap();
         let lighting = Lighting::new(&fine, &un.base, LIGHT);
-        let height = fine.bin(&pts, &un.base, |k| Some(un.ridge_mm[k] as f64));
-        let texture = texture_map(&pts, &gray, &lighting, &un.base, &fine);
+        let height = fine.bin(cells, &un.base, |k| Some(un.ridge_mm[k] as f64));
+        let texture = texture_map(cells, &gray, &lighting, &un.base, &fine);
         let (fused, _) = fuse(&height, &texture, &lighting, &un.base, &fine);
         [height, texture, fused].map(|map| {
             let print = render_map(&un, &fine, &map, 500.0).unwrap();

@@ -17,7 +17,7 @@
 
 use super::base::{
     BaseParams, BaseSurface, FrameShape, bilinear, bilinear_by, normalised_smooth,
-    normalised_smooth_rows, surface_base,
+    normalised_smooth_rows, surface_base_and_coords,
 };
 use super::error::AlgoError;
 use super::flatten::{FlattenParams, Flattening, flatten_mesh};
@@ -118,6 +118,10 @@ pub struct Unwrapped {
     pub vertex_uw: Vec<[f64; 2]>,
     /// Print-frame position of every cloud point, mm.
     pub point_uw: Vec<[f32; 2]>,
+    /// The print's fine grid and every cloud point's cell in it (`u32::MAX` outside), from the
+    /// base coordinates the unwrap computed, so binning a signal does not transform the points
+    /// again; `None` when the grid cannot be built ([`Unwrapped::fine`] says why).
+    pub point_cells: Option<PointCells>,
     /// Ridge signal of every point: height above the base along its rays (mm; `CylFrame::to_base`), or H (1/mm) once
     /// [`curvature_signal`] has replaced it.
     pub ridge_mm: Vec<f32>,
@@ -131,7 +135,25 @@ pub struct Unwrapped {
     pub crease_mm: Option<f64>,
 }
 
+/// The fine grid of a scan and each point's cell in it ([`Unwrapped::point_cells`]).
+#[derive(Clone, Debug)]
+pub struct PointCells {
+    pub grid: FineGrid,
+    pub cells: Vec<u32>,
+}
+
 impl Unwrapped {
+    /// The print's fine grid and the points' cells in it; the grid's error when it has none.
+    pub fn fine(&self) -> Result<(FineGrid, &[u32]), AlgoError> {
+        match &self.point_cells {
+            Some(pc) => Ok((pc.grid, &pc.cells)),
+            // Only a grid that could not be built is missing: its error.
+            None => Err(FineGrid::of(self.point_uw.len(), &self.base)
+                .err()
+                .unwrap_or_else(|| AlgoError::Degenerate("the scan has no fine grid".into()))),
+        }
+    }
+
     /// Print-frame (u, w) of a world point on or near the surface (NaN off the scan).
     pub fn map_world(&self, p: &Vector3<f64>) -> [f64; 2] {
         let c = self.base.frame.to_base(p);
@@ -149,14 +171,16 @@ impl Unwrapped {
 /// Unwraps a cloud with the chosen method.
 pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, AlgoError> {
     super::error::check_cloud(points, 6)?;
+    let t0 = std::time::Instant::now();
     // The capsule frame for `surface`; the baselines keep the cylinder they were measured with.
     let frame = if p.method == Method::Surface {
         FrameShape::Capsule
     } else {
         FrameShape::Cylinder
     };
-    let mut base = surface_base(points, &p.base, frame)?;
+    let (mut base, mut based) = surface_base_and_coords(points, &p.base, frame)?;
     base.mesh = base.mesh.largest_component();
+    let t_base = t0.elapsed();
     let g = base.grid.clone();
     let on_mesh: Vec<bool> = base.mesh.vert_tris.iter().map(|t| !t.is_empty()).collect();
     // Raw 2D per base vertex, and the reference frame (−R·θ, −y) it must be oriented to.
@@ -215,6 +239,7 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
             (uv, None)
         }
     };
+    let t_flat = t0.elapsed();
     let r = base.frame.radius_mm;
     let reference = |k: usize| {
         Vector2::new(
@@ -234,16 +259,12 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         .filter(|&k| on_mesh[k] && raw[k][0].is_finite())
         .map(|k| base.frame.to_cyl(&Vector3::from(base.mesh.verts[k]))[1])
         .fold(f64::NEG_INFINITY, f64::max);
-    // Every point's base coordinates and its height above the base: its ridge signal.
-    let based: Vec<[f64; 3]> = points
-        .par_iter()
-        .map(|q| {
-            let c = base
-                .frame
-                .to_base(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
-            [c[0], c[1], c[2] - base.radius_at(c[0], c[1])]
-        })
-        .collect();
+    // Every point's base coordinates (the base's own, in the same frame) and its height above
+    // the base: its ridge signal.
+    based
+        .par_iter_mut()
+        .for_each(|c| c[2] -= base.radius_at(c[0], c[1]));
+    let t_based = t0.elapsed();
     let crease = if p.crease {
         find_crease(&base, &based, y_tip)
     } else {
@@ -254,6 +275,7 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         None if p.print_length_radii > 0.0 => y_tip - p.print_length_radii * base.frame.radius_mm,
         None => f64::NEG_INFINITY,
     };
+    let t_crease = t0.elapsed();
     let vertex_uw: Vec<[f64; 2]> = (0..raw.len())
         .map(|k| {
             if !(on_mesh[k] && raw[k][0].is_finite()) || row_y(k) < y_end {
@@ -268,6 +290,7 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         base,
         vertex_uw,
         point_uw: Vec::new(),
+        point_cells: None,
         ridge_mm: Vec::new(),
         flattening,
         sphere,
@@ -282,6 +305,27 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         })
         .collect();
     (out.point_uw, out.ridge_mm) = mapped.into_iter().unzip();
+    out.point_cells = FineGrid::of(points.len(), &out.base)
+        .ok()
+        .map(|grid| PointCells {
+            cells: based
+                .par_iter()
+                .map(|c| grid.cell_of(c[0], c[1], &out.base))
+                .collect(),
+            grid,
+        });
+    drop(based);
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+    tracing::debug!(
+        "unwrap {} points: base {:.1} ms, flattening {:.1} ms, points to base {:.1} ms, crease \
+         {:.1} ms, points mapped {:.1} ms",
+        points.len(),
+        ms(t_base),
+        ms(t_flat - t_base),
+        ms(t_based - t_flat),
+        ms(t_crease - t_based),
+        ms(t0.elapsed() - t_crease)
+    );
     Ok(out)
 }
 
@@ -457,42 +501,35 @@ impl FineGrid {
         )
     }
 
+    /// The cell of base coordinates (θ, v), or `u32::MAX` outside the grid.
+    pub fn cell_of(&self, theta: f64, v: f64, base: &BaseSurface) -> u32 {
+        let g = &base.grid;
+        let (i, j) = (
+            ((theta - g.theta0) / self.dtheta).round(),
+            ((v - g.y0) / self.cell_mm).round(),
+        );
+        if i >= 0.0 && j >= 0.0 && (i as usize) < self.nu && (j as usize) < self.nv {
+            (j as usize * self.nu + i as usize) as u32
+        } else {
+            u32::MAX
+        }
+    }
+
     /// Bins one value per point (`None`: no value) into the grid and smooths it over 0.7 cells
-    /// (wider in θ where the tip's rows shrink): NaN where no point is near.
+    /// (wider in θ where the tip's rows shrink): NaN where no point is near. `cells` are the
+    /// points' cells in this grid ([`Unwrapped::fine`]); the sums run in point order.
     pub fn bin(
         &self,
-        points: &[[f32; 3]],
+        cells: &[u32],
         base: &BaseSurface,
-        value: impl Fn(usize) -> Option<f64> + Sync,
+        value: impl Fn(usize) -> Option<f64>,
     ) -> Vec<f64> {
-        let (g, frame) = (&base.grid, &base.frame);
-        // Each point's cell in parallel (the frame transform is the cost), then the sums in
-        // point order, so they are the same as a serial pass's bit for bit.
-        let cells: Vec<u32> = points
-            .par_iter()
-            .enumerate()
-            .map(|(k, q)| {
-                if !value(k).is_some_and(|h| h.is_finite()) {
-                    return u32::MAX;
-                }
-                let c = frame.to_base(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
-                let (i, j) = (
-                    ((c[0] - g.theta0) / self.dtheta).round(),
-                    ((c[1] - g.y0) / self.cell_mm).round(),
-                );
-                if i >= 0.0 && j >= 0.0 && (i as usize) < self.nu && (j as usize) < self.nv {
-                    (j as usize * self.nu + i as usize) as u32
-                } else {
-                    u32::MAX
-                }
-            })
-            .collect();
         let (mut sum, mut cnt) = (vec![0.0; self.nu * self.nv], vec![0.0; self.nu * self.nv]);
         for (k, &cell) in cells.iter().enumerate() {
             if cell == u32::MAX {
                 continue;
             }
-            if let Some(h) = value(k) {
+            if let Some(h) = value(k).filter(|h| h.is_finite()) {
                 sum[cell as usize] += h;
                 cnt[cell as usize] += 1.0;
             }
@@ -590,10 +627,10 @@ impl FineGrid {
 /// back through the base grid's cells to (θ, y) and samples a ridge-height map binned from the
 /// points, so the print has no holes where the scan has none; then contrast is normalised over
 /// ~1 mm and ridges (positive height) drawn dark.
-pub fn render_print(points: &[[f32; 3]], un: &Unwrapped, ppi: f64) -> Result<Print, AlgoError> {
+pub fn render_print(un: &Unwrapped, ppi: f64) -> Result<Print, AlgoError> {
     let t0 = std::time::Instant::now();
-    let fine = FineGrid::of(points.len(), &un.base)?;
-    let map = fine.bin(points, &un.base, |k| Some(un.ridge_mm[k] as f64));
+    let (fine, cells) = un.fine()?;
+    let map = fine.bin(cells, &un.base, |k| Some(un.ridge_mm[k] as f64));
     let t_bin = t0.elapsed();
     let print = render_map(un, &fine, &map, ppi);
     tracing::debug!(
