@@ -11,7 +11,7 @@ use crate::algo::metrics::{
 use crate::algo::texture::{Fusion, Lighting, fuse, texture_map};
 use crate::algo::unwrap::{
     FineGrid, Method, Print, RidgeSignal, StretchMap, UnwrapParams, Unwrapped, curvature_signal,
-    render_map, render_print, render_stretch, unwrap_cloud,
+    render_map, render_stretch, ridge_map, unwrap_cloud,
 };
 use crate::config::Config;
 use crate::hw::replay::{self, CameraTruthRef, TruthFiles};
@@ -376,7 +376,7 @@ pub fn unwrap_only(
 /// The render half of [`unwrap_and_render`]: the print (and the texture and fusion maps it is
 /// drawn from, for those signals) and the stretch map.
 pub fn render_unwrapped(
-    unwrapped: Unwrapped,
+    mut unwrapped: Unwrapped,
     p: &UnwrapParams,
     ctx: Option<&ScanContext>,
     stages: &mut Vec<StageTime>,
@@ -396,17 +396,20 @@ pub fn render_unwrapped(
             let gray: Vec<u8> = sh.colors.iter().map(|c| c[0]).collect();
             let lighting = Lighting::new(&fine, &unwrapped.base, sh.light_mm);
             let texture = texture_map(cells, &gray, &lighting, &unwrapped.base, &fine);
+            let height = (p.ridge_signal == RidgeSignal::Fused).then(|| {
+                fine.bin(cells, &unwrapped.base, |k| {
+                    Some(unwrapped.ridge_mm[k] as f64)
+                })
+            });
+            // The points' cells are not needed past the binning: freed before the raster (the
+            // render's heap peak).
+            unwrapped.point_cells = None;
             stages.push(StageTime {
                 stage: "texture".into(),
                 wall_ms: t0.elapsed().as_secs_f64() * 1e3,
             });
-            if p.ridge_signal == RidgeSignal::Texture {
-                render_map(&unwrapped, &fine, &texture, p.ppi)
-            } else {
+            if let Some(height) = height {
                 let t0 = Instant::now();
-                let height = fine.bin(cells, &unwrapped.base, |k| {
-                    Some(unwrapped.ridge_mm[k] as f64)
-                });
                 let (map, fusion) = fuse(&height, &texture, &lighting, &unwrapped.base, &fine);
                 stages.push(StageTime {
                     stage: "fusion".into(),
@@ -420,9 +423,21 @@ pub fn render_unwrapped(
                     fusion,
                 });
                 print
+            } else {
+                render_map(&unwrapped, &fine, &texture, p.ppi)
             }
         }
-        _ => render_print(&unwrapped, p.ppi),
+        _ => {
+            let (fine, map) = ridge_map(&unwrapped)?;
+            unwrapped.point_cells = None;
+            let t0 = Instant::now();
+            let print = render_map(&unwrapped, &fine, &map, p.ppi);
+            tracing::debug!(
+                "render: print in {:.1} ms",
+                t0.elapsed().as_secs_f64() * 1e3
+            );
+            print
+        }
     }
     .context("rendering the print")?;
     let stretch = render_stretch(&unwrapped, &print);

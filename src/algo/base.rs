@@ -393,16 +393,6 @@ pub fn surface_base(
     p: &BaseParams,
     shape: FrameShape,
 ) -> Result<BaseSurface, AlgoError> {
-    surface_base_and_coords(points, p, shape).map(|(base, _)| base)
-}
-
-/// [`surface_base`] and every point's base coordinates in its frame (`CylFrame::to_base`, the
-/// per-point `atan2`/`hypot` the unwrap would otherwise compute again).
-pub fn surface_base_and_coords(
-    points: &[[f32; 3]],
-    p: &BaseParams,
-    shape: FrameShape,
-) -> Result<(BaseSurface, Vec<[f64; 3]>), AlgoError> {
     let mut frame = CylFrame::fit(points)?;
     if shape == FrameShape::Cylinder {
         frame.cap_y = f64::INFINITY;
@@ -486,15 +476,12 @@ pub fn surface_base_and_coords(
         })
         .collect();
     let mesh = TriMesh::grid(grid.nu, grid.nv, verts);
-    Ok((
-        BaseSurface {
-            frame,
-            grid,
-            radius,
-            mesh,
-        },
-        cyl,
-    ))
+    Ok(BaseSurface {
+        frame,
+        grid,
+        radius,
+        mesh,
+    })
 }
 
 #[cfg(test)]

@@ -17,7 +17,7 @@
 
 use super::base::{
     BaseParams, BaseSurface, FrameShape, bilinear, bilinear_by, normalised_smooth,
-    normalised_smooth_rows, surface_base_and_coords,
+    normalised_smooth_rows, surface_base,
 };
 use super::error::AlgoError;
 use super::flatten::{FlattenParams, Flattening, flatten_mesh};
@@ -178,7 +178,7 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
     } else {
         FrameShape::Cylinder
     };
-    let (mut base, mut based) = surface_base_and_coords(points, &p.base, frame)?;
+    let mut base = surface_base(points, &p.base, frame)?;
     base.mesh = base.mesh.largest_component();
     let t_base = t0.elapsed();
     let g = base.grid.clone();
@@ -259,11 +259,18 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         .filter(|&k| on_mesh[k] && raw[k][0].is_finite())
         .map(|k| base.frame.to_cyl(&Vector3::from(base.mesh.verts[k]))[1])
         .fold(f64::NEG_INFINITY, f64::max);
-    // Every point's base coordinates (the base's own, in the same frame) and its height above
-    // the base: its ridge signal.
-    based
-        .par_iter_mut()
-        .for_each(|c| c[2] -= base.radius_at(c[0], c[1]));
+    // Every point's base coordinates and its height above the base: its ridge signal. (The base
+    // fit transformed the points too, but holding its coordinates through the flattening raised
+    // the heap peak by 24 bytes a point: transformed again.)
+    let based: Vec<[f64; 3]> = points
+        .par_iter()
+        .map(|q| {
+            let c = base
+                .frame
+                .to_base(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
+            [c[0], c[1], c[2] - base.radius_at(c[0], c[1])]
+        })
+        .collect();
     let t_based = t0.elapsed();
     let crease = if p.crease {
         find_crease(&base, &based, y_tip)
@@ -628,19 +635,23 @@ impl FineGrid {
 /// points, so the print has no holes where the scan has none; then contrast is normalised over
 /// ~1 mm and ridges (positive height) drawn dark.
 pub fn render_print(un: &Unwrapped, ppi: f64) -> Result<Print, AlgoError> {
+    let (fine, map) = ridge_map(un)?;
+    render_map(un, &fine, &map, ppi)
+}
+
+/// The first half of [`render_print`]: the points' ridge signal binned and smoothed on the
+/// fine grid. Whoever owns the [`Unwrapped`] can drop its `point_cells` before the raster.
+pub fn ridge_map(un: &Unwrapped) -> Result<(FineGrid, Vec<f64>), AlgoError> {
     let t0 = std::time::Instant::now();
     let (fine, cells) = un.fine()?;
     let map = fine.bin(cells, &un.base, |k| Some(un.ridge_mm[k] as f64));
-    let t_bin = t0.elapsed();
-    let print = render_map(un, &fine, &map, ppi);
     tracing::debug!(
-        "render: ridge map {}×{} binned and smoothed in {:.1} ms, print in {:.1} ms",
+        "render: ridge map {}×{} binned and smoothed in {:.1} ms",
         fine.nu,
         fine.nv,
-        t_bin.as_secs_f64() * 1e3,
-        (t0.elapsed() - t_bin).as_secs_f64() * 1e3
+        t0.elapsed().as_secs_f64() * 1e3
     );
-    print
+    Ok((fine, map))
 }
 
 /// Renders a signal given on the fine grid (positive on ridges; NaN where there is none) as a
