@@ -120,7 +120,8 @@ pub struct Unwrapped {
     pub point_uw: Vec<[f32; 2]>,
     /// The print's fine grid and every cloud point's cell in it (`u32::MAX` outside), from the
     /// base coordinates the unwrap computed, so binning a signal does not transform the points
-    /// again; `None` when the grid cannot be built ([`Unwrapped::fine`] says why).
+    /// again; `None` when the grid cannot be built ([`Unwrapped::fine`] says why) and once
+    /// `app::render_unwrapped` has binned what it needs (it frees them before the raster).
     pub point_cells: Option<PointCells>,
     /// Ridge signal of every point: height above the base along its rays (mm; `CylFrame::to_base`), or H (1/mm) once
     /// [`curvature_signal`] has replaced it.
@@ -147,10 +148,14 @@ impl Unwrapped {
     pub fn fine(&self) -> Result<(FineGrid, &[u32]), AlgoError> {
         match &self.point_cells {
             Some(pc) => Ok((pc.grid, &pc.cells)),
-            // Only a grid that could not be built is missing: its error.
+            // A grid that could not be built: its error; else the cells were freed.
             None => Err(FineGrid::of(self.point_uw.len(), &self.base)
                 .err()
-                .unwrap_or_else(|| AlgoError::Degenerate("the scan has no fine grid".into()))),
+                .unwrap_or_else(|| {
+                    AlgoError::Degenerate(
+                        "the points' fine-grid cells were freed once the print was rendered".into(),
+                    )
+                })),
         }
     }
 
