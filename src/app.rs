@@ -396,6 +396,11 @@ pub fn render_unwrapped(
             let gray: Vec<u8> = sh.colors.iter().map(|c| c[0]).collect();
             let lighting = Lighting::new(&fine, &unwrapped.base, sh.light_mm);
             let texture = texture_map(cells, &gray, &lighting, &unwrapped.base, &fine);
+            stages.push(StageTime {
+                stage: "texture".into(),
+                wall_ms: t0.elapsed().as_secs_f64() * 1e3,
+            });
+            let t0 = Instant::now();
             let height = (p.ridge_signal == RidgeSignal::Fused).then(|| {
                 fine.bin(cells, &unwrapped.base, |k| {
                     Some(unwrapped.ridge_mm[k] as f64)
@@ -404,12 +409,7 @@ pub fn render_unwrapped(
             // The points' cells are not needed past the binning: freed before the raster (the
             // render's heap peak).
             unwrapped.point_cells = None;
-            stages.push(StageTime {
-                stage: "texture".into(),
-                wall_ms: t0.elapsed().as_secs_f64() * 1e3,
-            });
             if let Some(height) = height {
-                let t0 = Instant::now();
                 let (map, fusion) = fuse(&height, &texture, &lighting, &unwrapped.base, &fine);
                 stages.push(StageTime {
                     stage: "fusion".into(),
