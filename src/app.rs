@@ -428,7 +428,7 @@ pub fn render_unwrapped(
             }
         }
         _ => {
-            let (fine, map) = ridge_map(&unwrapped)?;
+            let (fine, map) = ridge_map(&unwrapped).context("rendering the print")?;
             unwrapped.point_cells = None;
             let t0 = Instant::now();
             let print = render_map(&unwrapped, &fine, &map, p.ppi);
