@@ -35,6 +35,9 @@ pub struct FlattenParams {
     /// the least reliable — is this many finger radii deep: landmarks are chosen deeper, and
     /// stress pairs within it are weighted down linearly toward the rim (0 = trust the rim).
     pub rim_radii: f64,
+    /// Flatten a grid mesh on every `coarsen`-th vertex in both directions and interpolate the
+    /// rest (1 flattens every vertex; [`flatten_grid`]).
+    pub coarsen: usize,
 }
 
 /// Weight of a stress pair at the very rim, relative to one in the interior.
@@ -46,6 +49,7 @@ impl Default for FlattenParams {
             landmarks: 24,
             smacof_sweeps: 90,
             rim_radii: 0.7,
+            coarsen: 1,
         }
     }
 }
@@ -175,6 +179,106 @@ pub fn flatten_mesh(
         landmarks,
         stress_mds,
         stress_final,
+    })
+}
+
+/// Flattens a grid mesh (`nu × nv` vertices, row-major, as [`TriMesh::grid`] builds it) on its
+/// every `p.coarsen`-th vertex in both directions, and places the other vertices by bilinear
+/// interpolation over the coarse cells (the nearest valid one, extended, for a vertex outside
+/// every valid coarse cell).
+///
+/// The meshes the unwrap flattens are a *smoothed* base surface (σ ≥ the cell), so the map to the
+/// plane is smooth at the coarse scale: its bilinear interpolation over a coarse cell of side h
+/// errs by about h²/8 times its second derivative (~1/8 mm⁻¹ on a finger), 0.4 µm at h = 0.5 mm.
+/// The landmark marches and the stress sweeps, most of the flattening's time, run on `coarsen²`
+/// times fewer vertices. What is lost is the solve's own resolution: fast marching on the coarse
+/// mesh errs more, and on small fingers that shows (docs/algorithms.md: +0.2 points of all-pairs
+/// distortion on the child's finger at 2), which is why the default is 1.
+/// A vertex more than one coarse cell from any valid one gets NaN (it is left unmapped).
+/// `landmarks` are returned as fine vertex indices, the stresses are those of the coarse pairs.
+pub fn flatten_grid(
+    mesh: &TriMesh,
+    nu: usize,
+    nv: usize,
+    p: &FlattenParams,
+    rim_mm: f64,
+) -> Result<Flattening, AlgoError> {
+    let s = p.coarsen.max(1);
+    if s == 1 || nu < 2 || nv < 2 {
+        return flatten_mesh(mesh, p, rim_mm);
+    }
+    debug_assert_eq!(mesh.verts.len(), nu * nv);
+    let (nuc, nvc) = ((nu - 1) / s + 1, (nv - 1) / s + 1);
+    let fine = |i: usize, j: usize| j * nu + i;
+    let verts: Vec<[f64; 3]> = (0..nuc * nvc)
+        .map(|k| {
+            let f = fine(k % nuc * s, k / nuc * s);
+            if mesh.vert_tris[f].is_empty() {
+                [f64::NAN; 3]
+            } else {
+                mesh.verts[f]
+            }
+        })
+        .collect();
+    let coarse = TriMesh::grid(nuc, nvc, verts).largest_component();
+    let fc = flatten_mesh(&coarse, p, rim_mm)?;
+    let on = |i: usize, j: usize| !coarse.vert_tris[j * nuc + i].is_empty();
+    // Each fine vertex's bilinear stencil: the four corners of its coarse cell and their
+    // weights, from the home cell, else the valid cell within one of it whose nearest point is
+    // closest (extended beyond that cell).
+    let stencil: Vec<Option<([usize; 4], [f64; 4])>> = (0..nu * nv)
+        .into_par_iter()
+        .map(|f| {
+            if mesh.vert_tris[f].is_empty() {
+                return None;
+            }
+            let (i, j) = (f % nu, f / nu);
+            // Fine vertex (i, j) in coarse cell units.
+            let (x, y) = (i as f64 / s as f64, j as f64 / s as f64);
+            let home = |c: f64, n: usize| (c.floor() as usize).min(n - 2);
+            let (hi, hj) = (home(x, nuc), home(y, nvc));
+            let gap = |v: f64, lo: usize| (lo as f64 - v).max(v - (lo + 1) as f64).max(0.0);
+            let mut best: Option<(f64, usize, usize)> = None;
+            for cj in hj.saturating_sub(1)..=(hj + 1).min(nvc - 2) {
+                for ci in hi.saturating_sub(1)..=(hi + 1).min(nuc - 2) {
+                    if !(on(ci, cj) && on(ci + 1, cj) && on(ci, cj + 1) && on(ci + 1, cj + 1)) {
+                        continue;
+                    }
+                    let d = gap(x, ci).hypot(gap(y, cj));
+                    if best.is_none_or(|b| d < b.0) {
+                        best = Some((d, ci, cj));
+                    }
+                }
+            }
+            let (_, ci, cj) = best?;
+            let (a, b) = (x - ci as f64, y - cj as f64);
+            let k = cj * nuc + ci;
+            Some((
+                [k, k + 1, k + nuc, k + nuc + 1],
+                [(1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b],
+            ))
+        })
+        .collect();
+    let lerp = |st: &([usize; 4], [f64; 4]), v: &dyn Fn(usize) -> f64| {
+        (0..4).map(|c| st.1[c] * v(st.0[c])).sum::<f64>()
+    };
+    let uv: Vec<[f64; 2]> = stencil
+        .par_iter()
+        .map(|st| match st {
+            Some(st) => [0, 1].map(|k| lerp(st, &|c| fc.uv[c][k])),
+            None => [f64::NAN; 2],
+        })
+        .collect();
+    let landmarks: Vec<u32> = fc
+        .landmarks
+        .iter()
+        .map(|&l| fine(l as usize % nuc * s, l as usize / nuc * s) as u32)
+        .collect();
+    Ok(Flattening {
+        uv,
+        landmarks,
+        stress_mds: fc.stress_mds,
+        stress_final: fc.stress_final,
     })
 }
 
@@ -769,5 +873,69 @@ mod tests {
             "local distortion: refined {l1}, plain MDS {l0}"
         );
         assert!(refined.stress_final < refined.stress_mds);
+    }
+
+    /// Flattening a grid mesh on every 2nd or 3rd vertex and interpolating the rest stays
+    /// near isometric on a cylinder patch, measured on vertices off the coarse grid (62 columns:
+    /// at 3 the last is extrapolated); the coarse solve's error grows with the coarse cell
+    /// (measured 0.0037%, 0.022%, 0.067% at 1, 2, 3). With a hole, every vertex that has a
+    /// triangle is still placed and no other; the geodesics then detour around the hole (0.47% at
+    /// 1 against the unrolled plane, 0.69% at 2 and 3), so only the growth is bounded there.
+    #[test]
+    fn coarsened_grid_flattening_interpolates_isometrically() {
+        let (r, nu, nv) = (7.0, 62, 61);
+        let (dth, dy) = (0.035, 0.3); // 122° × 18 mm
+        let point = |i: f64, j: f64| {
+            let th = (i - 30.0) * dth;
+            [r * th.sin(), j * dy, r * th.cos()]
+        };
+        let truth = |i: usize, j: usize| {
+            let (ai, aj) = ((i % nu) as f64 * dth * r, (j % nu) as f64 * dth * r);
+            let (yi, yj) = ((i / nu) as f64 * dy, (j / nu) as f64 * dy);
+            (ai - aj).hypot(yi - yj)
+        };
+        // Off the stride-2 and stride-3 grids.
+        let sample: Vec<usize> = (0..nu * nv)
+            .filter(|k| k % 6 == 1 && (k / nu) % 6 == 1)
+            .collect();
+        let whole = grid_mesh(nu, nv, point);
+        let holed = grid_mesh(nu, nv, |i, j| {
+            if (i - 20.0).hypot(j - 40.0) < 4.5 {
+                [f64::NAN; 3]
+            } else {
+                point(i, j)
+            }
+        });
+        for coarsen in [1, 2, 3] {
+            let p = FlattenParams {
+                coarsen,
+                ..Default::default()
+            };
+            for (name, m) in [("whole", &whole), ("holed", &holed)] {
+                let f = flatten_grid(m, nu, nv, &p, 0.0).unwrap();
+                for v in 0..nu * nv {
+                    let placed = f.uv[v].iter().all(|c| c.is_finite());
+                    assert_eq!(
+                        placed,
+                        !m.vert_tris[v].is_empty(),
+                        "{name}, coarsen {coarsen}: vertex {v}"
+                    );
+                }
+                let sample: Vec<usize> = sample
+                    .iter()
+                    .copied()
+                    .filter(|&v| !m.vert_tris[v].is_empty())
+                    .collect();
+                let e = distortion(&f, &sample, truth, f64::INFINITY);
+                let bound = if name == "whole" { 0.001 } else { 0.01 };
+                assert!(e < bound, "{name}, coarsen {coarsen}: distortion {e}");
+                assert!(
+                    f.landmarks
+                        .iter()
+                        .all(|&l| !m.vert_tris[l as usize].is_empty()),
+                    "{name}: a landmark off the mesh"
+                );
+            }
+        }
     }
 }

@@ -20,7 +20,7 @@ use super::base::{
     normalised_smooth_rows, surface_base,
 };
 use super::error::AlgoError;
-use super::flatten::{FlattenParams, Flattening, flatten_mesh};
+use super::flatten::{FlattenParams, Flattening, flatten_grid};
 use nalgebra::{Matrix2, Vector2, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -193,7 +193,7 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
     let (raw, flattening): (Vec<[f64; 2]>, Option<Flattening>) = match p.method {
         Method::Surface => {
             let rim = p.flatten.rim_radii * base.frame.radius_mm;
-            let f = flatten_mesh(&base.mesh, &p.flatten, rim)?;
+            let f = flatten_grid(&base.mesh, g.nu, g.nv, &p.flatten, rim)?;
             (f.uv.clone(), Some(f))
         }
         Method::Hull => {
@@ -213,7 +213,7 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
                 .collect();
             let mesh = super::mesh::TriMesh::grid(g.nu, g.nv, verts).largest_component();
             let rim = p.flatten.rim_radii * base.frame.radius_mm;
-            let f = flatten_mesh(&mesh, &p.flatten, rim)?;
+            let f = flatten_grid(&mesh, g.nu, g.nv, &p.flatten, rim)?;
             (f.uv.clone(), Some(f))
         }
         Method::Cylinder => {

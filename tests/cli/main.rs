@@ -717,7 +717,8 @@ fn unwrap_command_takes_a_ply_and_refuses_bad_clouds() {
 
 /// `scan --count 3` runs three captures through the two-stage pipeline: three complete scan
 /// folders, each a different capture (fresh sensor noise), all measured against truth.
-/// Work derived from the cloud and the config (base cells ∝ area / cell², landmarks × vertices;
+/// Work derived from the cloud and the config (base cells ∝ area / cell², landmarks × flattened
+/// vertices, here every base vertex (`coarsen = 1`);
 /// print pixels ∝ ppi² in tests/unwrap.rs) is bounded before a stage allocates: a config that lets a forearm-sized
 /// half-cylinder past the finger check, with the finest base cell, is refused in well under a
 /// second and 100 MB, naming the key to change, and nothing is written.
@@ -744,7 +745,7 @@ fn derived_work_is_bounded_before_a_stage_starts() {
         ),
         (
             "landmarks",
-            "[unwrap.base]\ncell_mm = 0.5\n[unwrap.flatten]\nlandmarks = 200\n",
+            "[unwrap.base]\ncell_mm = 0.5\n[unwrap.flatten]\nlandmarks = 200\ncoarsen = 1\n",
             "unwrap.flatten.landmarks",
         ),
     ] {
