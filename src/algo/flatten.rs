@@ -704,6 +704,28 @@ mod tests {
         TriMesh::grid(nu, nv, verts)
     }
 
+    /// A grid on a cylinder of radius 7 mm, 2° (0.035 rad) × 0.3 mm a cell, `nu` vertices
+    /// around (centred on column 30): each vertex's position, and the true distance between two
+    /// vertices (row-major indices) on the unrolled plane.
+    fn cylinder_patch(
+        nu: usize,
+    ) -> (
+        impl Fn(f64, f64) -> [f64; 3] + Copy,
+        impl Fn(usize, usize) -> f64 + Copy,
+    ) {
+        let (r, dth, dy) = (7.0, 0.035, 0.3);
+        let point = move |i: f64, j: f64| {
+            let th = (i - 30.0) * dth;
+            [r * th.sin(), j * dy, r * th.cos()]
+        };
+        let truth = move |i: usize, j: usize| {
+            let (ai, aj) = ((i % nu) as f64 * dth * r, (j % nu) as f64 * dth * r);
+            let (yi, yj) = ((i / nu) as f64 * dy, (j / nu) as f64 * dy);
+            (ai - aj).hypot(yi - yj)
+        };
+        (point, truth)
+    }
+
     /// Relative error of all-pairs distances between a sample of vertices, against `truth`.
     /// Mean relative error over pairs whose true distance is below `max_mm`.
     fn distortion(
@@ -808,17 +830,9 @@ mod tests {
     /// (measured 0.0033% / 0.0036%; 0.5% with the planar-wavefront fast marching).
     #[test]
     fn cylinder_patch_flattens_near_isometrically() {
-        let (r, nu, nv) = (7.0, 61, 61);
-        let (dth, dy) = (0.035, 0.3); // 120° × 18 mm
-        let m = grid_mesh(nu, nv, |i, j| {
-            let th = (i - 30.0) * dth;
-            [r * th.sin(), j * dy, r * th.cos()]
-        });
-        let truth = |i: usize, j: usize| {
-            let (ai, aj) = ((i % nu) as f64 * dth * r, (j % nu) as f64 * dth * r);
-            let (yi, yj) = ((i / nu) as f64 * dy, (j / nu) as f64 * dy);
-            (ai - aj).hypot(yi - yj)
-        };
+        let (nu, nv) = (61, 61); // 120° × 18 mm
+        let (point, truth) = cylinder_patch(nu);
+        let m = grid_mesh(nu, nv, point);
         let sample: Vec<usize> = (0..nu * nv).step_by(29).collect();
         for sweeps in [0, 90] {
             let f = flatten_mesh(
@@ -883,17 +897,8 @@ mod tests {
     /// 1 against the unrolled plane, 0.69% at 2 and 3), so only the growth is bounded there.
     #[test]
     fn coarsened_grid_flattening_interpolates_isometrically() {
-        let (r, nu, nv) = (7.0, 62, 61);
-        let (dth, dy) = (0.035, 0.3); // 122° × 18 mm
-        let point = |i: f64, j: f64| {
-            let th = (i - 30.0) * dth;
-            [r * th.sin(), j * dy, r * th.cos()]
-        };
-        let truth = |i: usize, j: usize| {
-            let (ai, aj) = ((i % nu) as f64 * dth * r, (j % nu) as f64 * dth * r);
-            let (yi, yj) = ((i / nu) as f64 * dy, (j / nu) as f64 * dy);
-            (ai - aj).hypot(yi - yj)
-        };
+        let (nu, nv) = (62, 61); // 122° × 18 mm
+        let (point, truth) = cylinder_patch(nu);
         // Off the stride-2 and stride-3 grids.
         let sample: Vec<usize> = (0..nu * nv)
             .filter(|k| k % 6 == 1 && (k / nu) % 6 == 1)
