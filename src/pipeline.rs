@@ -400,6 +400,24 @@ pub fn decode_all(
     Ok((cameras, stages))
 }
 
+/// The decoded cameras as the merge takes them.
+pub fn merge_inputs<'a>(fs: &'a FrameSet, cameras: &'a [CameraResult]) -> Vec<MergeView<'a>> {
+    cameras
+        .iter()
+        .zip(&fs.calibration.cameras)
+        .zip(&fs.frames)
+        .map(|((c, dev), frames)| MergeView {
+            camera: &dev.model,
+            points: &c.points,
+            texture: &c.phase.texture,
+            full_scale: match frames.first().map(|f| f.pixels.bit_depth()) {
+                Some(16) => 65535.0,
+                _ => 255.0,
+            },
+        })
+        .collect()
+}
+
 /// The merge half of [`process`]: the decoded cameras' points into one cloud.
 pub fn merge_cameras(
     fs: &FrameSet,
@@ -408,21 +426,7 @@ pub fn merge_cameras(
     params: &MergeParams,
 ) -> ScanResult {
     let (cloud, merge) = timed(&mut stages, "merge".into(), || {
-        let views: Vec<MergeView> = cameras
-            .iter()
-            .zip(&fs.calibration.cameras)
-            .zip(&fs.frames)
-            .map(|((c, dev), frames)| MergeView {
-                camera: &dev.model,
-                points: &c.points,
-                texture: &c.phase.texture,
-                full_scale: match frames.first().map(|f| f.pixels.bit_depth()) {
-                    Some(16) => 65535.0,
-                    _ => 255.0,
-                },
-            })
-            .collect();
-        merge_views(&views, params)
+        merge_views(&merge_inputs(fs, &cameras), params)
     });
     ScanResult {
         cameras,

@@ -267,3 +267,47 @@ fn data_derived_thresholds_across_noise(name: &str, schedule: PatternSchedule) {
         }
     }
 }
+
+/// The merge's cosine-grid pre-filter skips only projections that cannot change the outcome:
+/// on the default rig and on a bent thumb-sized finger rolled 20° (the small rig: the default's
+/// cameras at a quarter of the resolution, so the test stays short), the merged cloud (points,
+/// normals, colours, origins) and every view's counts equal the exhaustive merge's, bit for bit —
+/// and the filter has something to skip (seams exist: points are seen better elsewhere), so the
+/// comparison is not of two untouched paths.
+#[test]
+fn merge_prefilter_equals_the_exhaustive_merge() {
+    use rollscan::algo::merge::{merge_views, merge_views_exhaustive};
+    use rollscan::pipeline::{decode_all, merge_inputs};
+    let small = include_str!("data/small-rig.toml");
+    let bent = "[sim.finger]\nhalf_width_mm = 10.5\nhalf_thickness_mm = 8.5\nbend_deg = 10.0\n\
+                roll_deg = 20.0\npitch_deg = 5.0\n";
+    for (name, text) in [
+        ("default", String::new()),
+        ("bent, rolled", format!("{small}\n{bent}")),
+    ] {
+        let cfg = Config::parse(&text, "merge.toml").unwrap();
+        let rig = SimRig::new(&cfg.file.sim, &cfg.file.patterns).expect("rig");
+        let fs = rig.capture(0);
+        let prepared = Prepared::new(&fs.calibration, fs.schedule.orientation);
+        let params = cfg.process_params();
+        let (cameras, _) = decode_all(&fs, &prepared, &params).expect("decode");
+        let views = merge_inputs(&fs, &cameras);
+        let (fast, fast_counts) = merge_views(&views, &params.merge);
+        let (slow, slow_counts) = merge_views_exhaustive(&views, &params.merge);
+        assert_eq!(fast_counts, slow_counts, "{name}");
+        assert!(
+            slow_counts.iter().all(|c| c.seen_better_elsewhere > 100),
+            "{name}: {slow_counts:?}"
+        );
+        let bits = |v: &[[f32; 3]]| v.iter().flatten().map(|c| c.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&fast.points), bits(&slow.points), "{name}: points");
+        assert_eq!(
+            bits(fast.normals.as_ref().unwrap()),
+            bits(slow.normals.as_ref().unwrap()),
+            "{name}: normals"
+        );
+        assert_eq!(fast.colors, slow.colors, "{name}: colours");
+        assert_eq!(fast.origin, slow.origin, "{name}: origins");
+        eprintln!("{name}: {} points, counts {slow_counts:?}", slow.len());
+    }
+}

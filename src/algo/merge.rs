@@ -7,6 +7,7 @@
 //! surface, not an occluded one) and `j` views that pixel more squarely. The normals used for the
 //! choice are taken over ±`normal_span_px` pixels, wide enough to average out the ridge slopes
 //! (up to ~20°) that would otherwise make the choice flicker at ridge scale along a seam.
+//! Projections that cannot change the outcome are skipped (`CosineGrids`).
 
 use super::camera::Pinhole;
 use super::triangulate::CameraPoints;
@@ -171,6 +172,23 @@ pub struct MergeCounts {
 /// Merges the views into one cloud with normals, gray colours and per-point origins; also returns
 /// each view's counts, so no point is dropped without a cause.
 pub fn merge_views(views: &[MergeView], params: &MergeParams) -> (PointCloud, Vec<MergeCounts>) {
+    merge(views, params, true)
+}
+
+/// [`merge_views`] without its pre-filter: every point is projected into every other camera.
+/// The reference the fast path is tested against (the same cloud, bit for bit).
+pub fn merge_views_exhaustive(
+    views: &[MergeView],
+    params: &MergeParams,
+) -> (PointCloud, Vec<MergeCounts>) {
+    merge(views, params, false)
+}
+
+fn merge(
+    views: &[MergeView],
+    params: &MergeParams,
+    prefilter: bool,
+) -> (PointCloud, Vec<MergeCounts>) {
     let t0 = std::time::Instant::now();
     // The views at once: each view's smoothing has serial stretches the others can fill.
     let normals: Vec<Vec<[f32; 4]>> = views
@@ -185,6 +203,8 @@ pub fn merge_views(views: &[MergeView], params: &MergeParams) -> (PointCloud, Ve
             n
         })
         .collect();
+    let grids: Option<CosineGrids> =
+        prefilter.then(|| CosineGrids::new(views, &normals, params.overlap_tolerance_mm as f32));
     let t_normals = t0.elapsed();
     let (mut t_rank, mut t_gather) = (std::time::Duration::ZERO, std::time::Duration::ZERO);
     let stride = params.stride.max(1) as usize;
@@ -220,7 +240,7 @@ pub fn merge_views(views: &[MergeView], params: &MergeParams) -> (PointCloud, Ve
                     let q = normals[ci][i][3];
                     if !q.is_finite() {
                         no_normal += 1;
-                    } else if better_elsewhere(views, &normals, ci, i, q, tol2) {
+                    } else if better_elsewhere(views, &normals, grids.as_ref(), ci, i, q, tol2) {
                         elsewhere += 1;
                     } else {
                         kept.push(i as u32);
@@ -273,7 +293,8 @@ pub fn merge_views(views: &[MergeView], params: &MergeParams) -> (PointCloud, Ve
     t_gather += t1.elapsed();
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
     tracing::debug!(
-        "merge {} views: normals and cosine smoothing {:.1} ms, ranking {:.1} ms, gathering {:.1} ms",
+        "merge {} views: normals, cosine smoothing and cosine grids {:.1} ms, ranking {:.1} ms, \
+         gathering {:.1} ms",
         views.len(),
         ms(t_normals),
         ms(t_rank),
@@ -282,10 +303,140 @@ pub fn merge_views(views: &[MergeView], params: &MergeParams) -> (PointCloud, Ve
     (cloud, counts)
 }
 
+/// Per view, the greatest view cosine of its points in each cell of a box grid over all views'
+/// points, dilated by one cell: every point of the view within the overlap tolerance of a
+/// position (cells ≥ 2 × the tolerance) is counted in that position's cell. A point whose
+/// cosine is above that maximum, for a view, cannot be seen better by it: the projection into
+/// that view is skipped, and the outcome is the exhaustive one's.
+struct CosineGrids {
+    min: [f32; 3],
+    inv_cell: f32,
+    dims: [usize; 3],
+    /// Per view, `dims` cells, x fastest; −∞ where the view has no point near.
+    max: Vec<Vec<f32>>,
+}
+
+/// Cells per view grid at most (4 MB of f32): a larger extent gets larger cells.
+const MAX_GRID_CELLS: f64 = 1_048_576.0;
+
+impl CosineGrids {
+    fn new(views: &[MergeView], normals: &[Vec<[f32; 4]>], tol_mm: f32) -> CosineGrids {
+        let usable = |v: usize, i: usize| {
+            let p = views[v].points.points[i];
+            (p.iter().all(|c| c.is_finite()) && normals[v][i][3].is_finite()).then_some(p)
+        };
+        // The bounds from every 8th pixel of every 8th row, widened by a cell: the grid need not
+        // hold every point (one outside is counted in the nearest cell, which only widens what
+        // that cell may beat, and a point tested outside the grid is always projected).
+        let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        for (v, view) in views.iter().enumerate() {
+            let w = view.points.width as usize;
+            for row in (0..view.points.height as usize).step_by(8) {
+                for i in (row * w..(row + 1) * w).step_by(8) {
+                    if let Some(p) = usable(v, i) {
+                        for k in 0..3 {
+                            lo[k] = lo[k].min(p[k]);
+                            hi[k] = hi[k].max(p[k]);
+                        }
+                    }
+                }
+            }
+        }
+        if lo[0] > hi[0] {
+            lo = [0.0; 3];
+            hi = [0.0; 3];
+        }
+        let mut cell = 2.0 * tol_mm.max(1e-3) as f64;
+        let lo = lo.map(|c| c - cell as f32);
+        // Extent in f64: a cloud with far outliers must not overflow the cell count.
+        let ext: Vec<f64> = (0..3).map(|k| (hi[k] - lo[k]) as f64 + cell).collect();
+        let count = |c: f64| ext.iter().map(|e| (e / c).floor() + 1.0).product::<f64>();
+        while count(cell) > MAX_GRID_CELLS {
+            cell *= 1.5;
+        }
+        let inv_cell = (1.0 / cell) as f32;
+        let dims = [0, 1, 2].map(|k| ((ext[k] / cell).floor() as usize + 1).max(1));
+        let mut g = CosineGrids {
+            min: lo,
+            inv_cell,
+            dims,
+            max: Vec::new(),
+        };
+        g.max = (0..views.len())
+            .into_par_iter()
+            .map(|v| {
+                let mut m = vec![f32::NEG_INFINITY; dims[0] * dims[1] * dims[2]];
+                for (p, n) in views[v].points.points.iter().zip(&normals[v]) {
+                    if p.iter().all(|c| c.is_finite()) && n[3].is_finite() {
+                        let c = g.clamped_cell(*p);
+                        m[c] = m[c].max(n[3]);
+                    }
+                }
+                dilate(&mut m, dims);
+                m
+            })
+            .collect();
+        g
+    }
+
+    /// The cell holding `p`, None outside the grid.
+    fn cell(&self, p: [f32; 3]) -> Option<usize> {
+        let mut idx = 0;
+        for k in (0..3).rev() {
+            let c = ((p[k] - self.min[k]) * self.inv_cell).floor();
+            if !(c >= 0.0 && (c as usize) < self.dims[k]) {
+                return None;
+            }
+            idx = idx * self.dims[k] + c as usize;
+        }
+        Some(idx)
+    }
+
+    /// The cell holding `p`, or the nearest one.
+    fn clamped_cell(&self, p: [f32; 3]) -> usize {
+        let mut idx = 0;
+        for k in (0..3).rev() {
+            let c = ((p[k] - self.min[k]) * self.inv_cell).floor();
+            idx = idx * self.dims[k] + (c.max(0.0) as usize).min(self.dims[k] - 1);
+        }
+        idx
+    }
+
+    /// Whether view `v` may have a point within the tolerance of `p` whose cosine is ≥ `q`.
+    fn may_beat(&self, v: usize, p: [f32; 3], q: f32) -> bool {
+        self.cell(p).is_none_or(|c| self.max[v][c] >= q)
+    }
+}
+
+/// Greatest value over each cell's 3 × 3 × 3 neighbourhood, in place (three separable passes).
+fn dilate(m: &mut [f32], dims: [usize; 3]) {
+    let stride = [1, dims[0], dims[0] * dims[1]];
+    let mut line = Vec::new();
+    for axis in 0..3 {
+        let (n, s) = (dims[axis], stride[axis]);
+        if n < 2 {
+            continue;
+        }
+        for start in 0..m.len() {
+            // Each line along `axis` once, from its first cell.
+            if (start / s) % n != 0 {
+                continue;
+            }
+            line.clear();
+            line.extend((0..n).map(|t| m[start + t * s]));
+            for t in 0..n {
+                let a = line[t.saturating_sub(1)].max(line[(t + 1).min(n - 1)]);
+                m[start + t * s] = line[t].max(a);
+            }
+        }
+    }
+}
+
 /// Whether another view sees point `i` of view `ci` as the same surface, more squarely.
 fn better_elsewhere(
     views: &[MergeView],
     normals: &[Vec<[f32; 4]>],
+    grids: Option<&CosineGrids>,
     ci: usize,
     i: usize,
     q: f32,
@@ -294,7 +445,7 @@ fn better_elsewhere(
     let p = views[ci].points.points[i];
     let pv = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
     views.iter().enumerate().any(|(cj, other)| {
-        if cj == ci {
+        if cj == ci || grids.is_some_and(|g| !g.may_beat(cj, p, q)) {
             return false;
         }
         let Some([u, v]) = other.camera.project(&pv) else {
@@ -409,5 +560,36 @@ mod tests {
         for n in cloud.normals.as_ref().unwrap() {
             assert!((n[2] - 1.0).abs() < 1e-4, "{n:?}");
         }
+        // The pre-filter's outcome is the exhaustive merge's, also with a stray point a
+        // kilometre off, for which the cosine grids' cells grow to keep their count bounded.
+        let mut grids = grids;
+        grids[0].points[8 * 80 + 8] = [1e6, -1e6, 3e5]; // a pixel the bounds sample
+        let views: Vec<MergeView> = cams
+            .iter()
+            .zip(&grids)
+            .map(|(c, g)| MergeView {
+                camera: c,
+                points: g,
+                texture: &tex,
+                full_scale: 255.0,
+            })
+            .collect();
+        let params = MergeParams {
+            normal_span_px: 2,
+            ..Default::default()
+        };
+        let (fast, fast_counts) = merge_views(&views, &params);
+        let (slow, slow_counts) = merge_views_exhaustive(&views, &params);
+        assert_eq!(fast_counts, slow_counts);
+        assert_eq!(fast.origin, slow.origin);
+        assert!(slow_counts[1].seen_better_elsewhere > 0);
+        let normals: Vec<_> = views
+            .iter()
+            .map(|v| grid_normals(v.points, &v.camera.centre_mm(), 2))
+            .collect();
+        let g = CosineGrids::new(&views, &normals, 0.2);
+        let cells = g.dims.iter().product::<usize>();
+        assert!(cells as f64 <= MAX_GRID_CELLS, "{:?}", g.dims);
+        assert!(g.inv_cell < 0.01, "cells of {} mm", 1.0 / g.inv_cell);
     }
 }
