@@ -494,6 +494,23 @@ mod tests {
         }
     }
 
+    /// The views of `cams` with their point grids and one texture.
+    fn views_of<'a>(
+        cams: &'a [Pinhole],
+        grids: &'a [CameraPoints],
+        tex: &'a [f32],
+    ) -> Vec<MergeView<'a>> {
+        cams.iter()
+            .zip(grids)
+            .map(|(c, g)| MergeView {
+                camera: c,
+                points: g,
+                texture: tex,
+                full_scale: 255.0,
+            })
+            .collect()
+    }
+
     /// Two cameras see the same plane z = 0: every plane point is kept once, from the camera that
     /// sees it more squarely, so no two merged points coincide.
     #[test]
@@ -518,16 +535,7 @@ mod tests {
             })
             .collect();
         let tex = vec![100.0; 80 * 60];
-        let views: Vec<MergeView> = cams
-            .iter()
-            .zip(&grids)
-            .map(|(c, g)| MergeView {
-                camera: c,
-                points: g,
-                texture: &tex,
-                full_scale: 255.0,
-            })
-            .collect();
+        let views = views_of(&cams, &grids, &tex);
         let (cloud, counts) = merge_views(
             &views,
             &MergeParams {
@@ -564,16 +572,7 @@ mod tests {
         // kilometre off, for which the cosine grids' cells grow to keep their count bounded.
         let mut grids = grids;
         grids[0].points[8 * 80 + 8] = [1e6, -1e6, 3e5]; // a pixel the bounds sample
-        let views: Vec<MergeView> = cams
-            .iter()
-            .zip(&grids)
-            .map(|(c, g)| MergeView {
-                camera: c,
-                points: g,
-                texture: &tex,
-                full_scale: 255.0,
-            })
-            .collect();
+        let views = views_of(&cams, &grids, &tex);
         let params = MergeParams {
             normal_span_px: 2,
             ..Default::default()
