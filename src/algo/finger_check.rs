@@ -181,25 +181,7 @@ pub fn check_finger(points: &[[f32; 3]], p: &FingerParams) -> FingerCheck {
         .collect();
     let mid = res.len() / 2;
     out.residual_ratio = *res.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1 / r;
-    let bins = xy
-        .par_iter()
-        .fold(
-            || [false; 72],
-            |mut bins, &(x, y)| {
-                let t = (y - cy).atan2(x - cx) + std::f64::consts::PI;
-                bins[((t / std::f64::consts::TAU * 72.0) as usize).min(71)] = true;
-                bins
-            },
-        )
-        .reduce(
-            || [false; 72],
-            |mut a, b| {
-                for (x, y) in a.iter_mut().zip(b) {
-                    *x |= y;
-                }
-                a
-            },
-        );
+    let bins = coverage_bins(&xy, cx, cy);
     out.coverage_deg = bins.iter().filter(|&&b| b).count() as f64 * 5.0;
     out.reason = if r < p.min_radius_mm || r > p.max_radius_mm {
         Some(format!(
@@ -222,6 +204,57 @@ pub fn check_finger(points: &[[f32; 3]], p: &FingerParams) -> FingerCheck {
     };
     out.is_finger = out.reason.is_none();
     out
+}
+
+/// Bins of the angle around (cx, cy), 5° each, that hold a point: bin ⌊(atan2(y − cy, x − cx) +
+/// π) / 2π · 72⌋ (capped at 71). Neighbouring points mostly share a bin, so a point strictly
+/// inside its predecessor's bin — by a margin (1e-9 of its distance) far above the rounding
+/// of `atan2` and of the bin's edges — is known to fall there without the `atan2`; every other
+/// point takes the formula. The same bins as the formula for every point (test).
+fn coverage_bins(xy: &[(f64, f64)], cx: f64, cy: f64) -> [bool; 72] {
+    use std::f64::consts::{PI, TAU};
+    let bin = |dx: f64, dy: f64| {
+        let t = dy.atan2(dx) + PI;
+        ((t / TAU * 72.0) as usize).min(71)
+    };
+    // Bin k's edges as directions: the angles −π + k·5° and −π + (k + 1)·5°.
+    let edge: Vec<(f64, f64)> = (0..=72)
+        .map(|k| {
+            let a = -PI + k as f64 * TAU / 72.0;
+            (a.cos(), a.sin())
+        })
+        .collect();
+    let inside = |k: usize, dx: f64, dy: f64| {
+        let m = 1e-9 * (dx.abs() + dy.abs());
+        let ((ax, ay), (bx, by)) = (edge[k], edge[k + 1]);
+        ax * dy - ay * dx > m && dx * by - dy * bx > m
+    };
+    xy.par_chunks(4096)
+        .fold(
+            || [false; 72],
+            |mut bins, chunk| {
+                let mut last: Option<usize> = None;
+                for &(x, y) in chunk {
+                    let (dx, dy) = (x - cx, y - cy);
+                    if last.is_some_and(|k| inside(k, dx, dy)) {
+                        continue;
+                    }
+                    let k = bin(dx, dy);
+                    bins[k] = true;
+                    last = Some(k);
+                }
+                bins
+            },
+        )
+        .reduce(
+            || [false; 72],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x |= y;
+                }
+                a
+            },
+        )
 }
 
 #[cfg(test)]
@@ -289,5 +322,52 @@ mod tests {
             c.reason.as_ref().unwrap().contains("max_extent_mm"),
             "{c:#?}"
         );
+    }
+
+    /// The shortcut bins are the formula's for every point: a finger's cross-section in
+    /// camera order, points on the bins' edges (±0 on the −x axis included), a cloud in random
+    /// order and NaN.
+    #[test]
+    fn coverage_bins_equal_the_formula_for_every_point() {
+        use std::f64::consts::{PI, TAU};
+        let formula = |xy: &[(f64, f64)], cx: f64, cy: f64| {
+            let mut bins = [false; 72];
+            for &(x, y) in xy {
+                let t = (y - cy).atan2(x - cx) + PI;
+                bins[((t / TAU * 72.0) as usize).min(71)] = true;
+            }
+            bins
+        };
+        let section: Vec<(f64, f64)> = finger_cloud()
+            .iter()
+            .map(|q| (q[0] as f64, q[2] as f64))
+            .collect();
+        let edges: Vec<(f64, f64)> = (0..=72)
+            .flat_map(|k| {
+                let a = -PI + k as f64 * TAU / 72.0;
+                [(a.cos(), a.sin()), (a.cos() * 3.0, a.sin() * 3.0 + 1e-17)]
+            })
+            .chain([(-1.0, 0.0), (-1.0, -0.0), (0.0, 0.0), (f64::NAN, 1.0)])
+            .collect();
+        let mut s = 12345u64;
+        let random: Vec<(f64, f64)> = (0..50_000)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let a = (s >> 11) as f64 / (1u64 << 53) as f64 * TAU;
+                (a.cos() * 7.0, a.sin() * 7.0)
+            })
+            .collect();
+        for (name, xy, c) in [
+            ("section", &section, (0.0, 0.0)),
+            ("section, off centre", &section, (0.3, -6.0)),
+            ("edges", &edges, (0.0, 0.0)),
+            ("random", &random, (0.0, 0.0)),
+        ] {
+            assert_eq!(coverage_bins(xy, c.0, c.1), formula(xy, c.0, c.1), "{name}");
+        }
+        // Not all bins in the section: the comparison is not of two full sets.
+        assert!(formula(&section, 0.3, -6.0).iter().any(|b| !b));
     }
 }
