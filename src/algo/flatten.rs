@@ -204,10 +204,10 @@ pub fn flatten_grid(
     rim_mm: f64,
 ) -> Result<Flattening, AlgoError> {
     let s = p.coarsen.max(1);
-    if s == 1 || nu < 2 || nv < 2 {
+    // Not a grid of that size (or nothing to coarsen): every vertex.
+    if s == 1 || nu < 2 || nv < 2 || mesh.verts.len() != nu * nv {
         return flatten_mesh(mesh, p, rim_mm);
     }
-    debug_assert_eq!(mesh.verts.len(), nu * nv);
     let (nuc, nvc) = ((nu - 1) / s + 1, (nv - 1) / s + 1);
     let fine = |i: usize, j: usize| j * nu + i;
     let verts: Vec<[f64; 3]> = (0..nuc * nvc)

@@ -348,8 +348,9 @@ impl CosineGrids {
         }
         let mut cell = 2.0 * tol_mm.max(1e-3) as f64;
         let lo = lo.map(|c| c - cell as f32);
-        // Extent in f64: a cloud with far outliers must not overflow the cell count.
-        let ext: Vec<f64> = (0..3).map(|k| (hi[k] - lo[k]) as f64 + cell).collect();
+        // Extent in f64: a cloud with far outliers (up to f32's range) must not overflow it or
+        // the cell count.
+        let ext: Vec<f64> = (0..3).map(|k| hi[k] as f64 - lo[k] as f64 + cell).collect();
         let count = |c: f64| ext.iter().map(|e| (e / c).floor() + 1.0).product::<f64>();
         while count(cell) > MAX_GRID_CELLS {
             cell *= 1.5;
