@@ -204,11 +204,13 @@ pub fn flatten_grid(
     rim_mm: f64,
 ) -> Result<Flattening, AlgoError> {
     let s = p.coarsen.max(1);
-    // Not a grid of that size (or nothing to coarsen): every vertex.
-    if s == 1 || nu < 2 || nv < 2 || mesh.verts.len() != nu * nv {
+    // Coarse grid size (0 for an empty grid).
+    let (nuc, nvc) = (nu.saturating_sub(1) / s + 1, nv.saturating_sub(1) / s + 1);
+    // Nothing to coarsen, a coarse grid without a cell, or not a grid of that size: every
+    // vertex.
+    if s == 1 || nuc < 2 || nvc < 2 || mesh.verts.len() != nu * nv {
         return flatten_mesh(mesh, p, rim_mm);
     }
-    let (nuc, nvc) = ((nu - 1) / s + 1, (nv - 1) / s + 1);
     let fine = |i: usize, j: usize| j * nu + i;
     let verts: Vec<[f64; 3]> = (0..nuc * nvc)
         .map(|k| {
@@ -911,6 +913,21 @@ mod tests {
                 point(i, j)
             }
         });
+        // A grid narrower than one coarse cell is flattened whole, not indexed out of range.
+        let narrow = grid_mesh(4, nv, point);
+        let f = flatten_grid(
+            &narrow,
+            4,
+            nv,
+            &FlattenParams {
+                coarsen: 4,
+                landmarks: 6,
+                ..Default::default()
+            },
+            0.0,
+        )
+        .unwrap();
+        assert!(f.uv.iter().flatten().all(|c| c.is_finite()));
         for coarsen in [1, 2, 3] {
             let p = FlattenParams {
                 coarsen,
