@@ -225,14 +225,14 @@ pub fn flatten_grid(
     let coarse = TriMesh::grid(nuc, nvc, verts).largest_component();
     let fc = flatten_mesh(&coarse, p, rim_mm)?;
     let on = |i: usize, j: usize| !coarse.vert_tris[j * nuc + i].is_empty();
-    // Each fine vertex's bilinear stencil: the four corners of its coarse cell and their
-    // weights, from the home cell, else the valid cell within one of it whose nearest point is
-    // closest (extended beyond that cell).
-    let stencil: Vec<Option<([usize; 4], [f64; 4])>> = (0..nu * nv)
+    // Each fine vertex bilinearly from the four corners of its coarse cell: the home cell, else
+    // the valid cell within one of it whose nearest point is closest (extended beyond it).
+    let uv: Vec<[f64; 2]> = (0..nu * nv)
         .into_par_iter()
         .map(|f| {
+            const UNMAPPED: [f64; 2] = [f64::NAN; 2];
             if mesh.vert_tris[f].is_empty() {
-                return None;
+                return UNMAPPED;
             }
             let (i, j) = (f % nu, f / nu);
             // Fine vertex (i, j) in coarse cell units.
@@ -252,23 +252,14 @@ pub fn flatten_grid(
                     }
                 }
             }
-            let (_, ci, cj) = best?;
+            let Some((_, ci, cj)) = best else {
+                return UNMAPPED;
+            };
             let (a, b) = (x - ci as f64, y - cj as f64);
             let k = cj * nuc + ci;
-            Some((
-                [k, k + 1, k + nuc, k + nuc + 1],
-                [(1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b],
-            ))
-        })
-        .collect();
-    let lerp = |st: &([usize; 4], [f64; 4]), v: &dyn Fn(usize) -> f64| {
-        (0..4).map(|c| st.1[c] * v(st.0[c])).sum::<f64>()
-    };
-    let uv: Vec<[f64; 2]> = stencil
-        .par_iter()
-        .map(|st| match st {
-            Some(st) => [0, 1].map(|k| lerp(st, &|c| fc.uv[c][k])),
-            None => [f64::NAN; 2],
+            let c = [k, k + 1, k + nuc, k + nuc + 1].map(|c| fc.uv[c]);
+            let w = [(1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b];
+            [0, 1].map(|d| (0..4).map(|n| w[n] * c[n][d]).sum::<f64>())
         })
         .collect();
     let landmarks: Vec<u32> = fc

@@ -380,27 +380,26 @@ impl CosineGrids {
         g
     }
 
+    /// `p` in cell units along each axis (floored; out of range outside the grid).
+    fn coords(&self, p: [f32; 3]) -> [f32; 3] {
+        [0, 1, 2].map(|k| ((p[k] - self.min[k]) * self.inv_cell).floor())
+    }
+
     /// The cell holding `p`, None outside the grid.
     fn cell(&self, p: [f32; 3]) -> Option<usize> {
-        let mut idx = 0;
-        for k in (0..3).rev() {
-            let c = ((p[k] - self.min[k]) * self.inv_cell).floor();
-            if !(c >= 0.0 && (c as usize) < self.dims[k]) {
-                return None;
-            }
-            idx = idx * self.dims[k] + c as usize;
-        }
-        Some(idx)
+        let c = self.coords(p);
+        let inside = (0..3).all(|k| c[k] >= 0.0 && (c[k] as usize) < self.dims[k]);
+        inside.then(|| self.index(c.map(|v| v as usize)))
     }
 
     /// The cell holding `p`, or the nearest one.
     fn clamped_cell(&self, p: [f32; 3]) -> usize {
-        let mut idx = 0;
-        for k in (0..3).rev() {
-            let c = ((p[k] - self.min[k]) * self.inv_cell).floor();
-            idx = idx * self.dims[k] + (c.max(0.0) as usize).min(self.dims[k] - 1);
-        }
-        idx
+        let c = self.coords(p);
+        self.index([0, 1, 2].map(|k| (c[k].max(0.0) as usize).min(self.dims[k] - 1)))
+    }
+
+    fn index(&self, c: [usize; 3]) -> usize {
+        (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0]
     }
 
     /// Whether view `v` may have a point within the tolerance of `p` whose cosine is ≥ `q`.
