@@ -17,6 +17,7 @@ pub mod config;
 pub mod ctl;
 pub mod daemon;
 pub mod formats;
+pub mod heap;
 pub mod hw;
 pub mod import;
 pub mod limits;

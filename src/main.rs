@@ -233,6 +233,9 @@ fn parse_frames_arg(s: &str) -> Result<(String, String), String> {
 const EXIT_NOT_A_FINGER: u8 = 3;
 
 fn main() -> ExitCode {
+    // First, before any thread exists (docs/benchmarks.md: a scan's buffers reused, not
+    // re-faulted).
+    let retained = rollscan::heap::retain_freed_memory();
     let cli = Cli::parse();
     let level = match (cli.quiet, cli.verbose) {
         (true, _) => tracing::Level::ERROR,
@@ -245,6 +248,7 @@ fn main() -> ExitCode {
         .with_target(false)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
+    tracing::debug!("freed heap memory retained for reuse: {retained}");
     let code = match run(cli) {
         Ok(code) => code,
         Err(e) => {
