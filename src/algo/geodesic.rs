@@ -39,38 +39,112 @@ impl PartialOrd for Entry {
     }
 }
 
+/// What a march needs from one mesh, computed once and shared by its marches.
+///
 /// Per triangle corner C (of triangle t, at index k: entry 3t + k), what an update of C through
-/// the opposite edge needs from the geometry, computed once per mesh: the other two vertices A, B
-/// (in [`others`]' order) in C's 2D frame (C at the origin, A on +x) and the edge lengths |CA|,
-/// |CB|. The same expressions as computing them in each update, so the distances are the same
-/// bit for bit; a degenerate triangle has NaN coordinates.
+/// the opposite edge needs from the geometry: the other two vertices A, B (in [`others`]' order)
+/// in C's 2D frame (C at the origin, A on +x) and the edge lengths |CA|, |CB|; whether the
+/// corner is obtuse; and the triangle across that edge. The same expressions as computing them
+/// in each update, so the distances are the same bit for bit; a degenerate triangle has NaN
+/// coordinates. The triangles around each vertex are kept in one array (in the mesh's order), so
+/// a march reads its neighbourhood from contiguous memory instead of a list per vertex, and an
+/// obtuse corner's unfolding looks up the next triangle here instead of hashing its edge.
 #[derive(Clone, Debug)]
-pub struct Corners(Vec<[f64; 6]>);
+pub struct Corners {
+    geo: Vec<[f64; 6]>,
+    obtuse: Vec<bool>,
+    /// The triangle across the edge opposite each corner ([`TriMesh::across`]), `u32::MAX` for none.
+    across: Vec<u32>,
+    /// Triangles of vertex v: `vert_tris[vert_start[v]..vert_start[v + 1]]`.
+    vert_start: Vec<u32>,
+    vert_tris: Vec<u32>,
+}
+
+const NO_TRIANGLE: u32 = u32::MAX;
 
 impl Corners {
     pub fn new(mesh: &TriMesh) -> Corners {
         use rayon::prelude::*;
-        Corners(
-            (0..mesh.tris.len() * 3)
-                .into_par_iter()
-                .map(|i| {
-                    let tri = mesh.tris[i / 3];
-                    let c = tri[i % 3];
-                    let (a, b) = others(tri, c);
-                    let (pc, pa, pb) = (mesh.vertex(c), mesh.vertex(a), mesh.vertex(b));
-                    let (la, lb) = ((pa - pc).norm(), (pb - pc).norm());
-                    let ex = (pa - pc).normalize();
-                    let nrm = (pa - pc).cross(&(pb - pc));
-                    if nrm.norm() < 1e-300 {
-                        return [f64::NAN, f64::NAN, f64::NAN, f64::NAN, la, lb];
+        let geo: Vec<[f64; 6]> = (0..mesh.tris.len() * 3)
+            .into_par_iter()
+            .map(|i| {
+                let tri = mesh.tris[i / 3];
+                let c = tri[i % 3];
+                let (a, b) = others(tri, c);
+                let (pc, pa, pb) = (mesh.vertex(c), mesh.vertex(a), mesh.vertex(b));
+                let (la, lb) = ((pa - pc).norm(), (pb - pc).norm());
+                let ex = (pa - pc).normalize();
+                let nrm = (pa - pc).cross(&(pb - pc));
+                if nrm.norm() < 1e-300 {
+                    return [f64::NAN, f64::NAN, f64::NAN, f64::NAN, la, lb];
+                }
+                let ey = nrm.normalize().cross(&ex);
+                let to2 = |p: &Vector3<f64>| [(p - pc).dot(&ex), (p - pc).dot(&ey)];
+                let (qa, qb) = (to2(&pa), to2(&pb));
+                [qa[0], qa[1], qb[0], qb[1], la, lb]
+            })
+            .collect();
+        let obtuse = geo
+            .iter()
+            .map(|q| q[0] * q[2] + q[1] * q[3] < 0.0)
+            .collect();
+        let mut vert_start = Vec::with_capacity(mesh.verts.len() + 1);
+        let mut vert_tris = Vec::with_capacity(mesh.tris.len() * 3);
+        vert_start.push(0);
+        for ts in &mesh.vert_tris {
+            vert_tris.extend_from_slice(ts);
+            vert_start.push(vert_tris.len() as u32);
+        }
+        let mut corners = Corners {
+            geo,
+            obtuse,
+            across: Vec::new(),
+            vert_start,
+            vert_tris,
+        };
+        corners.across = (0..mesh.tris.len() * 3)
+            .into_par_iter()
+            .map(|i| {
+                let (t, tri) = ((i / 3) as u32, mesh.tris[i / 3]);
+                let (a, b) = others(tri, tri[i % 3]);
+                // The one other triangle with both ends of the edge; where the edge has none
+                // or several (a border, a non-manifold edge), the mesh's own answer.
+                let mut with_edge = corners
+                    .tris_of(a)
+                    .iter()
+                    .filter(|&&u| u != t && mesh.tris[u as usize].contains(&b));
+                match (with_edge.next(), with_edge.next()) {
+                    (Some(&u), None)
+                        if tri[0] != tri[1] && tri[1] != tri[2] && tri[0] != tri[2] =>
+                    {
+                        u
                     }
-                    let ey = nrm.normalize().cross(&ex);
-                    let to2 = |p: &Vector3<f64>| [(p - pc).dot(&ex), (p - pc).dot(&ey)];
-                    let (qa, qb) = (to2(&pa), to2(&pb));
-                    [qa[0], qa[1], qb[0], qb[1], la, lb]
-                })
-                .collect(),
-        )
+                    _ => mesh.across(a, b, t).unwrap_or(NO_TRIANGLE),
+                }
+            })
+            .collect();
+        corners
+    }
+
+    /// The triangles around vertex `v`, in the mesh's order.
+    fn tris_of(&self, v: u32) -> &[u32] {
+        let v = v as usize;
+        &self.vert_tris[self.vert_start[v] as usize..self.vert_start[v + 1] as usize]
+    }
+
+    /// [`TriMesh::across`] from the table: the triangle across edge (e0, e1) of triangle `t`.
+    fn across(&self, mesh: &TriMesh, e0: u32, e1: u32, t: u32) -> Option<u32> {
+        let tri = mesh.tris[t as usize];
+        let edge = (e0.min(e1), e0.max(e1));
+        if let Some(k) = (0..3).find(|&k| tri[k] != e0 && tri[k] != e1) {
+            let (a, b) = others(tri, tri[k]);
+            if (a.min(b), a.max(b)) == edge {
+                let x = self.across[t as usize * 3 + k];
+                return (x != NO_TRIANGLE).then_some(x);
+            }
+        }
+        // A triangle with a repeated vertex: what the table was not built for.
+        mesh.across(e0, e1, t)
     }
 }
 
@@ -161,7 +235,7 @@ impl<'m> FastMarching<'m> {
                 continue;
             }
             self.accepted[v as usize] = true;
-            for &t in &self.mesh.vert_tris[v as usize] {
+            for &t in self.corners.tris_of(v) {
                 let tri = self.mesh.tris[t as usize];
                 for (k, &c) in tri.iter().enumerate() {
                     if self.accepted[c as usize] {
@@ -171,9 +245,7 @@ impl<'m> FastMarching<'m> {
                     let slot = t as usize * 3 + k;
                     let inputs = [self.dist[a as usize], self.dist[b as usize]];
                     if self.skip_repeats {
-                        let q = &self.corners.0[slot];
-                        let obtuse = q[0] * q[2] + q[1] * q[3] < 0.0;
-                        if !obtuse && self.last[slot] == inputs {
+                        if !self.corners.obtuse[slot] && self.last[slot] == inputs {
                             continue;
                         }
                         self.last[slot] = inputs;
@@ -212,7 +284,7 @@ impl<'m> FastMarching<'m> {
     /// Best arrival time at C (corner k) through triangle t = (A, B, C).
     fn update(&self, c: u32, a: u32, b: u32, t: u32, k: usize) -> f64 {
         let (ta, tb) = (self.dist[a as usize], self.dist[b as usize]);
-        let q = &self.corners.0[t as usize * 3 + k];
+        let q = &self.corners.geo[t as usize * 3 + k];
         let mut best = (ta + q[4]).min(tb + q[5]);
         if !(ta.is_finite() && tb.is_finite()) || q[0].is_nan() {
             return best;
@@ -269,7 +341,7 @@ impl<'m> FastMarching<'m> {
         let in_wedge = |q: Vector2<f64>| q.dot(&qa) >= 0.0 && q.dot(&qb) >= 0.0;
         let (mut e0, mut e1, mut q0, mut q1, mut tri) = (a, b, qa, qb, t);
         for _ in 0..MAX_UNFOLD {
-            let next = m.across(e0, e1, tri)?;
+            let next = self.corners.across(m, e0, e1, tri)?;
             let d = m.third(next, e0, e1);
             if d == c {
                 return None;
@@ -419,8 +491,18 @@ mod tests {
                 let slow = fm.update_reference(c, a, b, t as u32);
                 assert_eq!(fast.to_bits(), slow.to_bits(), "triangle {t} corner {k}");
                 checked += 1;
-                let q = &fm.corners.0[t * 3 + k];
-                if q[0] * q[2] + q[1] * q[3] < 0.0 {
+                let q = &fm.corners.geo[t * 3 + k];
+                assert_eq!(
+                    fm.corners.obtuse[t * 3 + k],
+                    q[0] * q[2] + q[1] * q[3] < 0.0
+                );
+                let (a, b) = others(*tri, c);
+                assert_eq!(
+                    fm.corners.across(&m, a, b, t as u32),
+                    m.across(a, b, t as u32)
+                );
+                assert_eq!(fm.corners.tris_of(c), &m.vert_tris[c as usize][..]);
+                if fm.corners.obtuse[t * 3 + k] {
                     unfolded += 1;
                 }
             }
