@@ -393,6 +393,16 @@ pub fn surface_base(
     p: &BaseParams,
     shape: FrameShape,
 ) -> Result<BaseSurface, AlgoError> {
+    surface_base_with_coords(points, p, shape).map(|(base, _)| base)
+}
+
+/// [`surface_base`] and every point's base coordinates (θ, v, distance from the axis or the
+/// cap's centre: [`CylFrame::to_base`] in the returned frame), which it computes on the way.
+pub fn surface_base_with_coords(
+    points: &[[f32; 3]],
+    p: &BaseParams,
+    shape: FrameShape,
+) -> Result<(BaseSurface, Vec<[f64; 3]>), AlgoError> {
     let mut frame = CylFrame::fit(points)?;
     if shape == FrameShape::Cylinder {
         frame.cap_y = f64::INFINITY;
@@ -476,12 +486,15 @@ pub fn surface_base(
         })
         .collect();
     let mesh = TriMesh::grid(grid.nu, grid.nv, verts);
-    Ok(BaseSurface {
-        frame,
-        grid,
-        radius,
-        mesh,
-    })
+    Ok((
+        BaseSurface {
+            frame,
+            grid,
+            radius,
+            mesh,
+        },
+        cyl,
+    ))
 }
 
 #[cfg(test)]

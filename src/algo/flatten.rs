@@ -374,46 +374,67 @@ struct Pairs {
 impl Pairs {
     fn new(mesh: &TriMesh, used: &[u32], landmarks: &[u32], rows: &[Vec<f64>]) -> Pairs {
         let n = mesh.verts.len();
-        let mut lists: Vec<Vec<(u32, f64)>> = vec![Vec::new(); n];
-        for &v in used {
-            let pv = mesh.vertex(v);
-            let mut nb: Vec<u32> = mesh.vert_tris[v as usize]
-                .iter()
-                .flat_map(|&t| mesh.tris[t as usize])
-                .filter(|&w| w != v)
-                .collect();
-            nb.sort_unstable();
-            nb.dedup();
-            for w in nb {
-                lists[v as usize].push((w, (mesh.vertex(w) - pv).norm()));
-            }
-        }
-        for (k, &l) in landmarks.iter().enumerate() {
+        // Every pair (row, other, distance) in each row's order: the row's mesh neighbours (by
+        // index, edge lengths), then the landmarks in turn (geodesic distances; a landmark's
+        // row takes every vertex when its turn comes). Visited twice — to count each row, then
+        // to fill it in place — so the pairs are held once, never in per-row lists or in arrays
+        // grown by doubling: this is the flattening's heap peak, and the unwrap holds its
+        // per-point coordinates through it.
+        let visit = |emit: &mut dyn FnMut(u32, u32, f64)| {
+            let mut nb: Vec<u32> = Vec::new();
             for &v in used {
-                if v == l {
-                    continue;
+                let pv = mesh.vertex(v);
+                nb.clear();
+                nb.extend(
+                    mesh.vert_tris[v as usize]
+                        .iter()
+                        .flat_map(|&t| mesh.tris[t as usize])
+                        .filter(|&w| w != v),
+                );
+                nb.sort_unstable();
+                nb.dedup();
+                for &w in &nb {
+                    emit(v, w, (mesh.vertex(w) - pv).norm());
                 }
-                let d = rows[k][v as usize];
-                lists[v as usize].push((l, d));
-                lists[l as usize].push((v, d));
             }
-        }
-        let mut p = Pairs {
-            start: vec![0],
-            other: Vec::new(),
-            dist: Vec::new(),
-            weight: Vec::new(),
+            for (k, &l) in landmarks.iter().enumerate() {
+                for &v in used {
+                    if v == l {
+                        continue;
+                    }
+                    let d = rows[k][v as usize];
+                    emit(v, l, d);
+                    emit(l, v, d);
+                }
+            }
         };
-        for list in lists {
-            for (w, d) in list {
-                if d > 1e-12 {
-                    p.other.push(w);
-                    p.dist.push(d);
-                    p.weight.push(1.0 / (d * d));
-                }
+        let kept = |d: f64| d > 1e-12;
+        let mut start = vec![0usize; n + 1];
+        visit(&mut |row, _, d| {
+            if kept(d) {
+                start[row as usize + 1] += 1;
             }
-            p.start.push(p.other.len());
+        });
+        for i in 0..n {
+            start[i + 1] += start[i];
         }
+        let total = start[n];
+        let mut p = Pairs {
+            other: vec![0; total],
+            dist: vec![0.0; total],
+            weight: vec![0.0; total],
+            start,
+        };
+        let mut next = p.start[..n].to_vec();
+        visit(&mut |row, w, d| {
+            if kept(d) {
+                let k = &mut next[row as usize];
+                p.other[*k] = w;
+                p.dist[*k] = d;
+                p.weight[*k] = 1.0 / (d * d);
+                *k += 1;
+            }
+        });
         p
     }
 

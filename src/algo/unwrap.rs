@@ -17,7 +17,7 @@
 
 use super::base::{
     BaseParams, BaseSurface, FrameShape, bilinear, bilinear_by, normalised_smooth,
-    normalised_smooth_rows, surface_base,
+    normalised_smooth_rows, surface_base_with_coords,
 };
 use super::error::AlgoError;
 use super::flatten::{FlattenParams, Flattening, flatten_grid};
@@ -183,7 +183,14 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
     } else {
         FrameShape::Cylinder
     };
-    let mut base = surface_base(points, &p.base, frame)?;
+    let (mut base, mut based) = surface_base_with_coords(points, &p.base, frame)?;
+    // Every point's base coordinates and its height above the base: its ridge signal. Turned
+    // in place from the base fit's coordinates (the same frame, so the same values as
+    // transforming the points again), before the flattening: the flattening's own memory is
+    // small, so holding them through it does not raise the unwrap's heap peak.
+    based
+        .par_iter_mut()
+        .for_each(|c| c[2] -= base.radius_at(c[0], c[1]));
     base.mesh = base.mesh.largest_component();
     let t_base = t0.elapsed();
     let g = base.grid.clone();
@@ -264,18 +271,6 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         .filter(|&k| on_mesh[k] && raw[k][0].is_finite())
         .map(|k| base.frame.to_cyl(&Vector3::from(base.mesh.verts[k]))[1])
         .fold(f64::NEG_INFINITY, f64::max);
-    // Every point's base coordinates and its height above the base: its ridge signal. (The base
-    // fit transformed the points too, but holding its coordinates through the flattening raised
-    // the heap peak by 24 bytes a point: transformed again.)
-    let based: Vec<[f64; 3]> = points
-        .par_iter()
-        .map(|q| {
-            let c = base
-                .frame
-                .to_base(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
-            [c[0], c[1], c[2] - base.radius_at(c[0], c[1])]
-        })
-        .collect();
     let t_based = t0.elapsed();
     let crease = if p.crease {
         find_crease(&base, &based, y_tip)
@@ -329,8 +324,8 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
     drop(based);
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
     tracing::debug!(
-        "unwrap {} points: base {:.1} ms, flattening {:.1} ms, points to base {:.1} ms, crease \
-         {:.1} ms, points mapped {:.1} ms",
+        "unwrap {} points: base and heights {:.1} ms, flattening {:.1} ms, orientation {:.1} ms, \
+         crease {:.1} ms, points mapped {:.1} ms",
         points.len(),
         ms(t_base),
         ms(t_flat - t_base),
