@@ -48,7 +48,25 @@ pub struct MergeView<'a> {
 }
 
 /// Outward unit normals and view cosines of an organised grid (NaN normal where undefined).
+///
+/// Per pixel, the normal is the cross product of the grid's two differences across the widest
+/// symmetric stencil (up to `span` pixels each way) whose ends are both valid, oriented toward
+/// the camera; the view cosine is its dot product with the unit direction to the camera centre.
+/// Each row is done in two passes: the stencils (scalar: a search, mostly ending at its first
+/// try) write the differences and view vectors as columns of numbers, and the arithmetic then
+/// runs over those columns with no branch, vectorised and dispatched at run time
+/// ([`crate::simd`]). The same operations in the same order as [`grid_normals_reference`], so
+/// the same bits at every level (unit test).
 pub fn grid_normals(
+    points: &CameraPoints,
+    camera_centre: &Vector3<f64>,
+    span: u32,
+) -> Vec<[f32; 4]> {
+    grid_normals_at(crate::simd::detected(), points, camera_centre, span)
+}
+
+fn grid_normals_at(
+    level: crate::simd::Level,
     points: &CameraPoints,
     camera_centre: &Vector3<f64>,
     span: u32,
@@ -56,8 +74,127 @@ pub fn grid_normals(
     let (w, h) = (points.width as usize, points.height as usize);
     let k = span.max(1) as usize;
     let mut out = vec![[f32::NAN; 4]; w * h];
-    out.par_chunks_mut(w).enumerate().for_each(|(row, out)| {
-        for (col, o) in out.iter_mut().enumerate() {
+    let at = |i: usize| {
+        let p = points.points[i];
+        [p[0] as f64, p[1] as f64, p[2] as f64]
+    };
+    let valid = |i: usize| points.points[i][0].is_finite();
+    out.par_chunks_mut(w).enumerate().for_each_init(
+        || NormalRows::new(w),
+        |rows, (row, out)| {
+            rows.cols.clear();
+            for col in 0..w {
+                let i = row * w + col;
+                if !valid(i) {
+                    continue;
+                }
+                // The widest symmetric stencil up to k whose ends are both valid.
+                let du = (1..=k)
+                    .rev()
+                    .find(|&d| col >= d && col + d < w && valid(i - d) && valid(i + d));
+                let dv = (1..=k)
+                    .rev()
+                    .find(|&d| row >= d && row + d < h && valid(i - d * w) && valid(i + d * w));
+                let (Some(du), Some(dv)) = (du, dv) else {
+                    continue;
+                };
+                let n = rows.cols.len();
+                let (p, (u0, u1), (v0, v1)) = (
+                    at(i),
+                    (at(i - du), at(i + du)),
+                    (at(i - dv * w), at(i + dv * w)),
+                );
+                for c in 0..3 {
+                    rows.du[c][n] = u1[c] - u0[c];
+                    rows.dv[c][n] = v1[c] - v0[c];
+                    rows.view[c][n] = camera_centre[c] - p[c];
+                }
+                rows.cols.push(col as u32);
+            }
+            normals_from_columns(level, rows, rows.cols.len());
+            for (j, &col) in rows.cols.iter().enumerate() {
+                let o = &rows.out;
+                out[col as usize] = [o[0][j], o[1][j], o[2][j], o[3][j]];
+            }
+        },
+    );
+    out
+}
+
+/// One row's stencil results as columns (x, y, z apart), and the normals made from them.
+struct NormalRows {
+    cols: Vec<u32>,
+    du: [Vec<f64>; 3],
+    dv: [Vec<f64>; 3],
+    view: [Vec<f64>; 3],
+    out: [Vec<f32>; 4],
+}
+
+impl NormalRows {
+    fn new(w: usize) -> NormalRows {
+        let col = || vec![0.0; w];
+        let col32 = || vec![0.0f32; w];
+        NormalRows {
+            cols: Vec::with_capacity(w),
+            du: [col(), col(), col()],
+            dv: [col(), col(), col()],
+            view: [col(), col(), col()],
+            out: [col32(), col32(), col32(), col32()],
+        }
+    }
+}
+
+crate::simd::dispatch! {
+    /// [`normals_from_columns_body`] compiled for `level` (identical results at every level).
+    fn normals_from_columns(rows: &mut NormalRows, n: usize) => normals_from_columns_body
+}
+
+/// The normal and view cosine of each of the first `n` columns: nalgebra's `cross`,
+/// `try_normalize(1e-12)`, `normalize` and `dot` written out (the same operations in the same
+/// order; NaN where the cross product is shorter than 1e-12), branch-free so it vectorises.
+#[inline(always)]
+fn normals_from_columns_body(rows: &mut NormalRows, n: usize) {
+    let [ux, uy, uz] = &rows.du;
+    let [vx, vy, vz] = &rows.dv;
+    let [wx, wy, wz] = &rows.view;
+    let (ux, uy, uz, vx, vy, vz) = (&ux[..n], &uy[..n], &uz[..n], &vx[..n], &vy[..n], &vz[..n]);
+    let (wx, wy, wz) = (&wx[..n], &wy[..n], &wz[..n]);
+    let [ox, oy, oz, oq] = &mut rows.out;
+    let (ox, oy, oz, oq) = (&mut ox[..n], &mut oy[..n], &mut oz[..n], &mut oq[..n]);
+    for j in 0..n {
+        let cx = uy[j] * vz[j] - uz[j] * vy[j];
+        let cy = uz[j] * vx[j] - ux[j] * vz[j];
+        let cz = ux[j] * vy[j] - uy[j] * vx[j];
+        let len = (cx * cx + cy * cy + cz * cz).sqrt();
+        let (nx, ny, nz) = (cx / len, cy / len, cz / len);
+        let vlen = (wx[j] * wx[j] + wy[j] * wy[j] + wz[j] * wz[j]).sqrt();
+        let (ex, ey, ez) = (wx[j] / vlen, wy[j] / vlen, wz[j] / vlen);
+        let flip = nx * ex + ny * ey + nz * ez < 0.0;
+        let (nx, ny, nz) = if flip { (-nx, -ny, -nz) } else { (nx, ny, nz) };
+        let q = nx * ex + ny * ey + nz * ez;
+        // `try_normalize`'s refusal, written as it is (a NaN length passes it and makes NaNs).
+        let ok = !(len <= 1e-12);
+        ox[j] = if ok { nx as f32 } else { f32::NAN };
+        oy[j] = if ok { ny as f32 } else { f32::NAN };
+        oz[j] = if ok { nz as f32 } else { f32::NAN };
+        oq[j] = if ok { q as f32 } else { f32::NAN };
+    }
+}
+
+/// The normals as first written, pixel by pixel with nalgebra (what [`grid_normals`] must
+/// reproduce bit for bit).
+#[cfg(test)]
+fn grid_normals_reference(
+    points: &CameraPoints,
+    camera_centre: &Vector3<f64>,
+    span: u32,
+) -> Vec<[f32; 4]> {
+    let (w, h) = (points.width as usize, points.height as usize);
+    let k = span.max(1) as usize;
+    let mut out = vec![[f32::NAN; 4]; w * h];
+    for row in 0..h {
+        for col in 0..w {
+            let o = &mut out[row * w + col];
             let i = row * w + col;
             let Some(p) = points.get(i) else { continue };
             // The widest symmetric stencil up to k whose ends are both valid.
@@ -89,7 +226,7 @@ pub fn grid_normals(
             }
             *o = [n.x as f32, n.y as f32, n.z as f32, n.dot(&view) as f32];
         }
-    });
+    }
     out
 }
 
@@ -473,6 +610,56 @@ fn better_elsewhere(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The two-pass normals equal the pixel-by-pixel definition bit for bit at every SIMD
+    /// level: a ridged surface with scattered holes, a missing block, a row of repeated points
+    /// (a zero cross product, refused) and the borders, at stencils of 1, 3 and 10 pixels.
+    #[test]
+    fn grid_normals_equal_the_pixel_by_pixel_definition_bit_for_bit() {
+        let (w, h) = (97usize, 61usize);
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let points: Vec<[f32; 3]> = (0..w * h)
+            .map(|i| {
+                let (c, r) = ((i % w) as f64, (i / w) as f64);
+                let hole = rnd() < 0.12 || ((30.0..40.0).contains(&c) && (20.0..26.0).contains(&r));
+                if hole {
+                    return [f32::NAN; 3];
+                }
+                // Row 45 repeats one point: its horizontal differences are zero.
+                let x = if r == 45.0 { 0.0 } else { c * 0.05 };
+                let z = 40.0 + 0.3 * (x * 9.0).sin() + 0.01 * r + 0.002 * rnd();
+                [x as f32, (r * 0.05) as f32, z as f32]
+            })
+            .collect();
+        let cp = CameraPoints {
+            width: w as u32,
+            height: h as u32,
+            points,
+        };
+        let centre = Vector3::new(1.0, 2.0, 140.0);
+        for span in [1, 3, 10] {
+            let want = grid_normals_reference(&cp, &centre, span);
+            let defined = want.iter().filter(|n| n[3].is_finite()).count();
+            assert!(defined > w * h / 3, "span {span}: {defined} normals");
+            for level in crate::simd::available() {
+                let got = grid_normals_at(level, &cp, &centre, span);
+                for (i, (g, r)) in got.iter().zip(&want).enumerate() {
+                    assert_eq!(
+                        g.map(f32::to_bits),
+                        r.map(f32::to_bits),
+                        "span {span}, {}: pixel {i}",
+                        level.name()
+                    );
+                }
+            }
+        }
+    }
 
     fn cam(x: f64) -> Pinhole {
         let (rotation, translation_mm) = Pinhole::look_at(
