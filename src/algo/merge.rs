@@ -173,7 +173,7 @@ fn normals_from_columns_body(rows: &mut NormalRows, n: usize) {
         let (nx, ny, nz) = if flip { (-nx, -ny, -nz) } else { (nx, ny, nz) };
         let q = nx * ex + ny * ey + nz * ez;
         // `try_normalize`'s refusal, written as it is (a NaN length passes it and makes NaNs).
-        let ok = !(len <= 1e-12);
+        let ok = len > 1e-12 || len.is_nan();
         ox[j] = if ok { nx as f32 } else { f32::NAN };
         oy[j] = if ok { ny as f32 } else { f32::NAN };
         oz[j] = if ok { nz as f32 } else { f32::NAN };
