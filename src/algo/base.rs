@@ -451,14 +451,21 @@ pub fn surface_base_with_coords(
         ));
     }
     let n = grid.nu * grid.nv;
+    // Each point's nearest vertex in parallel, then the sums in point order (the same sums).
+    let nearest: Vec<u32> = cyl
+        .par_iter()
+        .map(|c| {
+            let (u, w) = grid.cell(c[0], c[1]);
+            ((w.round() as usize).min(grid.nv - 1) * grid.nu
+                + (u.round() as usize).min(grid.nu - 1)) as u32
+        })
+        .collect();
     let (mut sum, mut cnt) = (vec![0.0; n], vec![0.0; n]);
-    for c in &cyl {
-        let (u, w) = grid.cell(c[0], c[1]);
-        let k =
-            (w.round() as usize).min(grid.nv - 1) * grid.nu + (u.round() as usize).min(grid.nu - 1);
-        sum[k] += c[2];
-        cnt[k] += 1.0;
+    for (c, &k) in cyl.iter().zip(&nearest) {
+        sum[k as usize] += c[2];
+        cnt[k as usize] += 1.0;
     }
+    drop(nearest);
     // A grid vertex is on the scan if enough data lies within ~σ of it.
     let radius = normalised_smooth_rows(
         &sum,

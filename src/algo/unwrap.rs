@@ -529,18 +529,30 @@ impl FineGrid {
         &self,
         cells: &[u32],
         base: &BaseSurface,
-        value: impl Fn(usize) -> Option<f64>,
+        value: impl Fn(usize) -> Option<f64> + Sync,
     ) -> Vec<f64> {
-        let (mut sum, mut cnt) = (vec![0.0; self.nu * self.nv], vec![0.0; self.nu * self.nv]);
-        for (k, &cell) in cells.iter().enumerate() {
-            if cell == u32::MAX {
-                continue;
-            }
-            if let Some(h) = value(k).filter(|h| h.is_finite()) {
-                sum[cell as usize] += h;
-                cnt[cell as usize] += 1.0;
-            }
-        }
+        let n = self.nu * self.nv;
+        let (mut sum, mut cnt) = (vec![0.0; n], vec![0.0; n]);
+        // The cells in bands, one band a task: each task reads every point and adds only those
+        // in its band, so every cell's sum still runs in point order (the same sums however
+        // the bands fall), and the scattered writes — most of the time, over arrays far larger
+        // than a cache — are shared out.
+        let band = n.div_ceil(rayon::current_num_threads().max(1)).max(1);
+        sum.par_chunks_mut(band)
+            .zip(cnt.par_chunks_mut(band))
+            .enumerate()
+            .for_each(|(b, (sum, cnt))| {
+                let lo = b * band;
+                for (k, &cell) in cells.iter().enumerate() {
+                    let Some(c) = (cell as usize).checked_sub(lo).filter(|&c| c < sum.len()) else {
+                        continue;
+                    };
+                    if let Some(h) = value(k).filter(|h| h.is_finite()) {
+                        sum[c] += h;
+                        cnt[c] += 1.0;
+                    }
+                }
+            });
         self.smooth(&sum, &cnt, base, 0.7, 0.05)
     }
 
