@@ -438,7 +438,44 @@ impl Pairs {
         p
     }
 
+    /// Normalised stress: Σ w (|x_i − x_j| − d)² / Σ w d² over the pairs in order. The pairs'
+    /// lengths (a `hypot` each, most of the time) are found in parallel a block at a time, the
+    /// sums then run in pair order: the same value as [`Pairs::stress_reference`], bit for bit.
     fn stress(&self, uv: &[[f64; 2]]) -> f64 {
+        const BLOCK: usize = 1 << 15;
+        const CHUNK: usize = 2048;
+        let total = self.other.len();
+        let mut len = vec![0.0; BLOCK.min(total)];
+        let (mut num, mut den) = (0.0, 0.0);
+        for b0 in (0..total).step_by(BLOCK) {
+            let b1 = (b0 + BLOCK).min(total);
+            len[..b1 - b0]
+                .par_chunks_mut(CHUNK)
+                .enumerate()
+                .for_each(|(c, out)| {
+                    let k0 = b0 + c * CHUNK;
+                    // The row holding pair k0 (the last row starting at or before it).
+                    let mut i = self.start.partition_point(|&s| s <= k0) - 1;
+                    for (k, o) in (k0..).zip(out.iter_mut()) {
+                        while self.start[i + 1] <= k {
+                            i += 1;
+                        }
+                        let j = self.other[k] as usize;
+                        *o = (uv[i][0] - uv[j][0]).hypot(uv[i][1] - uv[j][1]);
+                    }
+                });
+            for k in b0..b1 {
+                let e = len[k - b0] - self.dist[k];
+                num += self.weight[k] * e * e;
+                den += self.weight[k] * self.dist[k] * self.dist[k];
+            }
+        }
+        if den > 0.0 { num / den } else { 0.0 }
+    }
+
+    /// The stress as first written, row by row (what [`Pairs::stress`] must equal).
+    #[cfg(test)]
+    fn stress_reference(&self, uv: &[[f64; 2]]) -> f64 {
         let (mut num, mut den) = (0.0, 0.0);
         for i in 0..uv.len() {
             for k in self.start[i]..self.start[i + 1] {
@@ -784,6 +821,20 @@ mod tests {
             .collect();
         let start = landmark_mds(&rows, &landmarks, m.verts.len(), &used).unwrap();
         let pairs = Pairs::new(&m, &used, &landmarks, &rows);
+        // The blocked stress equals the row-by-row sums (several blocks; and with rows left
+        // empty by vertices outside `used`).
+        let stress_bits = |p: &Pairs, uv: &[[f64; 2]]| {
+            assert_eq!(p.stress(uv).to_bits(), p.stress_reference(uv).to_bits());
+        };
+        assert!(
+            pairs.other.len() > 2 * (1 << 15),
+            "{} pairs",
+            pairs.other.len()
+        );
+        stress_bits(&pairs, &start);
+        let half: Vec<u32> = used.iter().copied().filter(|v| v % 3 != 1).collect();
+        let half_pairs = Pairs::new(&m, &half, &landmarks, &rows);
+        stress_bits(&half_pairs, &start);
         let mut reference = start.clone();
         for _ in 0..90 {
             reference = pairs.guttman_sweep_reference(&reference);
