@@ -97,7 +97,7 @@ impl CylFrame {
         // each end), the one whose points lie closer to the axis — the tip cap narrows to nothing,
         // while the other end is the body cut off by the cameras' field of view.
         let taus: Vec<(f64, f64)> = points
-            .iter()
+            .par_iter()
             .map(|q| {
                 let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - origin;
                 let t = d.dot(&axis);
@@ -138,14 +138,9 @@ impl CylFrame {
                 AlgoError::Degenerate("the cloud surrounds its axis evenly; no scanned side".into())
             })?;
         let ex = axis.cross(&ez);
-        let radius_mm = points
-            .iter()
-            .map(|q| {
-                let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - origin;
-                (d - axis * d.dot(&axis)).norm()
-            })
-            .sum::<f64>()
-            / points.len() as f64;
+        // Each point's distance from the axis is the one `taus` holds: turning the axis round
+        // negates both it and t, which leaves d − axis·t the same bits.
+        let radius_mm = taus.iter().map(|&(_, r)| r).sum::<f64>() / points.len() as f64;
         Ok(CylFrame {
             origin,
             axis,
