@@ -1,6 +1,36 @@
 //! A triangle mesh with the adjacency the geodesic solver needs.
 
 use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+
+/// The edge map's hasher: the two vertex indices folded in by one multiply each (the Fx hash of
+/// rustc), several times faster than the standard library's SipHash, whose protection against
+/// chosen keys an edge map does not need (its keys are indices this program assigned). Only
+/// lookups and a sorted listing read the map, so no result depends on the hash.
+#[derive(Clone, Copy, Default)]
+struct EdgeHasher(u64);
+
+impl Hasher for EdgeHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.add(b as u64);
+        }
+    }
+    fn write_u32(&mut self, i: u32) {
+        self.add(i as u64);
+    }
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+impl EdgeHasher {
+    fn add(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x517c_c1b7_2722_0a95);
+    }
+}
+
+type EdgeMap = HashMap<(u32, u32), [u32; 2], BuildHasherDefault<EdgeHasher>>;
 
 /// An indexed triangle mesh (mm) with vertex → triangles and edge → triangles adjacency.
 #[derive(Clone, Debug)]
@@ -10,7 +40,7 @@ pub struct TriMesh {
     /// Triangles around each vertex.
     pub vert_tris: Vec<Vec<u32>>,
     /// The (at most two) triangles on each edge, keyed by (min, max) vertex.
-    edge_tris: HashMap<(u32, u32), [u32; 2]>,
+    edge_tris: EdgeMap,
 }
 
 const NONE: u32 = u32::MAX;
@@ -18,7 +48,8 @@ const NONE: u32 = u32::MAX;
 impl TriMesh {
     pub fn new(verts: Vec<[f64; 3]>, tris: Vec<[u32; 3]>) -> TriMesh {
         let mut vert_tris = vec![Vec::new(); verts.len()];
-        let mut edge_tris: HashMap<(u32, u32), [u32; 2]> = HashMap::with_capacity(tris.len() * 2);
+        let mut edge_tris =
+            EdgeMap::with_capacity_and_hasher(tris.len() * 2, BuildHasherDefault::default());
         for (t, tri) in tris.iter().enumerate() {
             for k in 0..3 {
                 vert_tris[tri[k] as usize].push(t as u32);

@@ -304,14 +304,13 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         relaxation,
         crease_mm: crease.map(|v| y_tip - v),
     };
-    let mapped: Vec<([f32; 2], f32)> = based
+    (out.point_uw, out.ridge_mm) = based
         .par_iter()
         .map(|c| {
             let uw = out.map_base(c[0], c[1]);
             ([uw[0] as f32, uw[1] as f32], c[2] as f32)
         })
-        .collect();
-    (out.point_uw, out.ridge_mm) = mapped.into_iter().unzip();
+        .unzip();
     out.point_cells = FineGrid::of(points.len(), &out.base)
         .ok()
         .map(|grid| PointCells {
