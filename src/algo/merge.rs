@@ -539,9 +539,10 @@ impl CosineGrids {
         (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0]
     }
 
-    /// Whether view `v` may have a point within the tolerance of `p` whose cosine is ≥ `q`.
-    fn may_beat(&self, v: usize, p: [f32; 3], q: f32) -> bool {
-        self.cell(p).is_none_or(|c| self.max[v][c] >= q)
+    /// Whether view `v` may have a point within the tolerance of a point in `cell`
+    /// ([`CosineGrids::cell`], found once for all views) whose cosine is ≥ `q`.
+    fn may_beat(&self, v: usize, cell: Option<usize>, q: f32) -> bool {
+        cell.is_none_or(|c| self.max[v][c] >= q)
     }
 }
 
@@ -581,8 +582,9 @@ fn better_elsewhere(
 ) -> bool {
     let p = views[ci].points.points[i];
     let pv = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+    let cell = grids.map(|g| g.cell(p));
     views.iter().enumerate().any(|(cj, other)| {
-        if cj == ci || grids.is_some_and(|g| !g.may_beat(cj, p, q)) {
+        if cj == ci || grids.is_some_and(|g| !g.may_beat(cj, cell.flatten(), q)) {
             return false;
         }
         let Some([u, v]) = other.camera.project(&pv) else {
