@@ -28,8 +28,9 @@ pub fn retain_freed_memory() -> bool {
     }
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
-        // SAFETY: mallopt only changes the allocator's parameters; it is called once at start,
-        // before the program has spawned threads.
+        // SAFETY: mallopt only changes the allocator's parameters, under the allocator's own
+        // lock (glibc), so it is sound at any time; the binary calls it first thing in `main`,
+        // so that every block of the run is placed under the new settings.
         let mmap = unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) };
         // A negative trim threshold is read as SIZE_MAX: the heap top is never given back.
         let trim = unsafe { libc::mallopt(libc::M_TRIM_THRESHOLD, -1) };

@@ -186,8 +186,9 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
     let (mut base, mut based) = surface_base_with_coords(points, &p.base, frame)?;
     // Every point's base coordinates and its height above the base: its ridge signal. Turned
     // in place from the base fit's coordinates (the same frame, so the same values as
-    // transforming the points again), before the flattening: the flattening's own memory is
-    // small, so holding them through it does not raise the unwrap's heap peak.
+    // transforming the points again), before the flattening: with its stress pairs held once
+    // (`flatten::Pairs`), holding them through it does not raise the unwrap's heap peak
+    // (docs/benchmarks.md: `surface` and `hull`, 55k to 741k points).
     based
         .par_iter_mut()
         .for_each(|c| c[2] -= base.radius_at(c[0], c[1]));
