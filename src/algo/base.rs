@@ -544,13 +544,7 @@ mod tests {
                 .collect();
             (r, k)
         };
-        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
-        let mut rnd = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rnd = crate::algo::test_shapes::uniform(0x9e37_79b9_7f4a_7c15u64);
         for (nu, nv, sigma) in [(97, 61, 10.0), (7, 5, 4.0), (40, 33, 1.3), (1, 9, 2.0)] {
             let sum: Vec<f64> = (0..nu * nv)
                 .map(|_| if rnd() < 0.3 { 0.0 } else { rnd() * 5.0 - 1.0 })

@@ -619,13 +619,7 @@ mod tests {
     #[test]
     fn grid_normals_equal_the_pixel_by_pixel_definition_bit_for_bit() {
         let (w, h) = (97usize, 61usize);
-        let mut seed = 0x2545_f491_4f6c_dd1du64;
-        let mut rnd = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rnd = crate::algo::test_shapes::uniform(0x2545_f491_4f6c_dd1du64);
         let points: Vec<[f32; 3]> = (0..w * h)
             .map(|i| {
                 let (c, r) = ((i % w) as f64, (i / w) as f64);

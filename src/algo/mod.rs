@@ -124,6 +124,16 @@ mod round_tests {
 /// Analytic test shapes shared by the algorithms' unit tests.
 #[cfg(test)]
 pub(crate) mod test_shapes {
+    /// A seeded xorshift64 stream of uniform values in [0, 1) (53-bit), for tests' random data.
+    pub fn uniform(mut seed: u64) -> impl FnMut() -> f64 {
+        move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
+
     /// `n` points on a sphere of radius `r` (Fibonacci lattice: near-uniform, deterministic).
     pub fn fibonacci_sphere(n: usize, r: f64) -> Vec<[f32; 3]> {
         let ga = std::f64::consts::PI * (3.0 - 5f64.sqrt());

@@ -299,13 +299,8 @@ mod tests {
     /// origin, tiny and huge.
     #[test]
     fn closed_form_eigen_follows_the_iterative_solver() {
-        let mut seed = 0x9e3779b97f4a7c15u64;
-        let mut rnd = || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
+        let mut uniform = crate::algo::test_shapes::uniform(0x9e3779b97f4a7c15u64);
+        let mut rnd = || uniform() - 0.5;
         let (mut answered, mut fell_back) = (0, 0);
         for case in 0..20000 {
             // Axes' spreads: flat patches, stripes, near-isotropic blobs, near-planar ties.
