@@ -162,7 +162,7 @@ pub fn decode_phase_at<T: Sample>(
                 measure_row(level, &row_of(row), &levels, sc, Some(texture));
                 let fine = &sc.modulation[nl - 1];
                 modulation.copy_from_slice(&fine[..w]);
-                classify_row(sc, &levels, &rules, row, state, abs)
+                classify_row(level, sc, &levels, &rules, row, state, abs)
             },
         )
         .collect();
@@ -601,6 +601,17 @@ struct RowScratch {
     sq: Vec<f32>,
     max: Vec<f32>,
     rss: Vec<f32>,
+    /// Temporal unwrapping ([`unwrap_row`]): the absolute phase of the finest level, per
+    /// transition k → k+1 (index k+1) the order residual, and the pixel's state and growth
+    /// tolerance.
+    abs: Vec<f32>,
+    residual: Vec<Vec<f32>>,
+    state: Vec<u32>,
+    tolerance: Vec<f32>,
+    /// Per transition the residual's [`SignedHistogram`] bin, and the last one's
+    /// [`ResidualHistogram`] bin (0 with one level).
+    signed_bin: Vec<Vec<u32>>,
+    residual_bin: Vec<u32>,
 }
 
 impl RowScratch {
@@ -617,6 +628,12 @@ impl RowScratch {
             sq: vec![0.0; w],
             max: vec![0.0; w],
             rss: vec![0.0; w],
+            abs: vec![0.0; w],
+            residual: vec![vec![0.0; w]; levels],
+            state: vec![0; w],
+            tolerance: vec![0.0; w],
+            signed_bin: vec![vec![0; w]; levels],
+            residual_bin: vec![0; w],
         }
     }
 }
@@ -858,9 +875,15 @@ impl Default for ResidualHistogram {
 }
 
 impl ResidualHistogram {
+    /// The bin of residual `e` (saturating: NaN in bin 0, beyond π in the last).
+    #[inline(always)]
+    fn bin(e: f32) -> u32 {
+        ((e.abs() * (1024.0 / std::f32::consts::PI)) as u32).min(1023)
+    }
+
+    #[cfg(test)]
     fn push(&mut self, e: f32) {
-        let b = (e.abs() * (1024.0 / std::f32::consts::PI)) as usize;
-        self.0[b.min(1023)] += 1;
+        self.0[Self::bin(e) as usize] += 1;
     }
 
     fn add(&mut self, o: &ResidualHistogram) {
@@ -892,9 +915,15 @@ impl SignedHistogram {
         SignedHistogram(vec![[0; 512]; transitions])
     }
 
+    /// The bin of residual `e` (saturating: NaN and below −π in bin 0, beyond π in the last).
+    #[inline(always)]
+    fn bin(e: f32) -> u32 {
+        (((e + std::f32::consts::PI) * (512.0 / TAU)) as u32).min(511)
+    }
+
+    #[cfg(test)]
     fn push(&mut self, k: usize, e: f32) {
-        let b = ((e + std::f32::consts::PI) * (512.0 / TAU)) as usize;
-        self.0[k][b.min(511)] += 1;
+        self.0[k][Self::bin(e) as usize] += 1;
     }
 
     fn add(&mut self, o: &SignedHistogram) {
@@ -935,6 +964,152 @@ impl SignedHistogram {
 /// rests on a guessed order). Writes the absolute fine phase of seeds into `abs`; returns the
 /// row's candidates and the seeds' residual histogram.
 fn classify_row(
+    level: crate::simd::Level,
+    sc: &mut RowScratch,
+    levels: &[LevelTable],
+    rules: &Rules,
+    row: usize,
+    state: &mut [u8],
+    abs: &mut [f32],
+) -> (Vec<Candidate>, ResidualHistogram, SignedHistogram) {
+    unwrap_row(level, sc, levels, rules);
+    let nl = levels.len();
+    let w = state.len();
+    let mut candidates = Vec::new();
+    let mut hist = ResidualHistogram::default();
+    let mut signed = SignedHistogram::new(nl.saturating_sub(1));
+    let last = &sc.residual[nl - 1][..w];
+    for col in 0..w {
+        let st = sc.state[col] as u8;
+        state[col] = st;
+        match st {
+            SEED => {
+                abs[col] = sc.abs[col];
+                hist.0[sc.residual_bin[col] as usize] += 1;
+                for (h, bins) in signed.0.iter_mut().zip(&sc.signed_bin[1..nl]) {
+                    h[bins[col] as usize] += 1;
+                }
+            }
+            CANDIDATE => candidates.push(Candidate {
+                index: (row * w + col) as u32,
+                wrapped: sc.phase[nl - 1][col],
+                predicted: sc.abs[col] + if nl > 1 { last[col] } else { 0.0 },
+                tolerance: sc.tolerance[col],
+            }),
+            _ => {}
+        }
+    }
+    (candidates, hist, signed)
+}
+
+crate::simd::dispatch! {
+    /// [`unwrap_row_body`] compiled for `level` (identical results at every level).
+    fn unwrap_row(sc: &mut RowScratch, levels: &[LevelTable], rules: &Rules) => unwrap_row_body
+}
+
+/// [`classify_row`]'s arithmetic over a whole row at once, branch-free so it vectorises: every
+/// transition's order, residual and σ_pred for every pixel (masked pixels' values are computed
+/// and ignored), then each pixel's state from the rules in their order of precedence. The same
+/// operations in the same order as [`classify_row_reference`]'s pixel loop, so the same bits.
+#[inline(always)]
+fn unwrap_row_body(sc: &mut RowScratch, levels: &[LevelTable], rules: &Rules) {
+    let nl = levels.len();
+    let w = sc.abs.len();
+    // Bits per pixel: an inconsistent transition, a transition whose order is not trusted, one
+    // of those before the last transition.
+    const INCONSISTENT_BIT: u32 = 1;
+    const UNTRUSTED_BIT: u32 = 2;
+    const UNTRUSTED_EARLY_BIT: u32 = 4;
+    const UNLIT_BIT: u32 = 8;
+    let (a, flags) = (&mut sc.abs[..w], &mut sc.state[..w]);
+    for ((a, f), &p) in a.iter_mut().zip(flags.iter_mut()).zip(&sc.phase[0][..w]) {
+        *a = if p < 0.0 { p + TAU } else { p };
+        *f = 0;
+    }
+    let tol = &mut sc.tolerance[..w];
+    tol.iter_mut().for_each(|t| *t = f32::INFINITY);
+    for k in 1..nl {
+        let l = &levels[k];
+        let r = l.ratio_to_previous;
+        let c_prev = l.ratio_to_previous.powi(2) * levels[k - 1].two_over_n;
+        let c_this = l.two_over_n;
+        let early = if k < nl - 1 { UNTRUSTED_EARLY_BIT } else { 0 };
+        let is_last = k == nl - 1;
+        let (p, bk, bn) = (
+            &sc.phase[k][..w],
+            &sc.modulation[k - 1][..w],
+            &sc.modulation[k][..w],
+        );
+        let res = &mut sc.residual[k][..w];
+        let sbin = &mut sc.signed_bin[k][..w];
+        for i in 0..w {
+            let pred = a[i] * r;
+            let next = p[i] + TAU * round_small((pred - p[i]) * (1.0 / TAU));
+            let e = pred - next;
+            let g = c_prev / (bk[i] * bk[i]) + c_this / (bn[i] * bn[i]);
+            let sp = rules.sigma * g.sqrt();
+            let trust = TAU - rules.z * sp;
+            let consistent = rules.z * sp + rules.slack;
+            let inconsistent = e.abs() > consistent && consistent < trust;
+            let untrusted = e.abs() > trust.min(consistent);
+            flags[i] |= if inconsistent { INCONSISTENT_BIT } else { 0 }
+                | if untrusted { UNTRUSTED_BIT | early } else { 0 };
+            if is_last {
+                tol[i] = if flags[i] & UNTRUSTED_EARLY_BIT == 0 {
+                    3.0 * sp
+                } else {
+                    f32::INFINITY
+                };
+            }
+            res[i] = e;
+            sbin[i] = SignedHistogram::bin(e);
+            a[i] = next;
+        }
+    }
+    let last = &sc.residual[nl - 1][..w];
+    for (b, &e) in sc.residual_bin[..w].iter_mut().zip(last) {
+        *b = if nl > 1 { ResidualHistogram::bin(e) } else { 0 };
+    }
+    for m in &sc.modulation[..nl] {
+        for (f, &b) in flags.iter_mut().zip(&m[..w]) {
+            *f |= if b < rules.floor { UNLIT_BIT } else { 0 };
+        }
+    }
+    let fine = &sc.modulation[nl - 1][..w];
+    let coarse = &sc.modulation[0][..w];
+    let (hi, rv) = (&sc.hi[..w], &sc.residual_var[..w]);
+    for i in 0..w {
+        let f = flags[i];
+        let mut st = if f & INCONSISTENT_BIT != 0 {
+            INCONSISTENT
+        } else if f & UNTRUSTED_BIT != 0 {
+            CANDIDATE
+        } else {
+            SEED
+        };
+        if nl > 1 && fine[i] < rules.min_ratio * coarse[i] {
+            st = WASHED_OUT;
+        }
+        if rv[i] > rules.max_residual_var {
+            st = INCONSISTENT_FRAMES;
+        }
+        if fine[i] < rules.fine_floor {
+            st = LOW_MODULATION;
+        }
+        if f & UNLIT_BIT != 0 {
+            st = UNLIT;
+        }
+        if hi[i] >= rules.full_scale {
+            st = SATURATED;
+        }
+        flags[i] = st as u32;
+    }
+}
+
+/// [`classify_row`] pixel by pixel, as it was first written: the definition the fast path is
+/// tested against.
+#[cfg(test)]
+fn classify_row_reference(
     sc: &RowScratch,
     levels: &[LevelTable],
     rules: &Rules,
@@ -1022,4 +1197,140 @@ fn classify_row(
         }
     }
     (candidates, hist, signed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algo::phase::PatternLevel;
+
+    /// Frames of a `w`×`h` ramp whose fringe amplitude falls from full to nothing across each
+    /// row (so every rule fires somewhere: unlit, low modulation, washed out, untrusted and
+    /// inconsistent orders), with noise, a saturated band and, every 7th pixel, the middle
+    /// level's frames of a point a third of a period away; on row 5 the finest level's fringes
+    /// are faint against the coarsest's.
+    fn graded_frames(schedule: &PatternSchedule, w: usize, h: usize) -> Vec<Vec<u16>> {
+        let mut next = crate::algo::test_shapes::uniform(0x9e37_79b9_7f4a_7c15);
+        let first = schedule.levels[0].steps as usize;
+        let middle = first..first + schedule.levels.get(1).map_or(0, |l| l.steps as usize);
+        let finest = schedule.frame_count() - schedule.levels.last().unwrap().steps as usize;
+        schedule
+            .patterns()
+            .iter()
+            .enumerate()
+            .map(|(n, p)| {
+                (0..w * h)
+                    .map(|i| {
+                        let (c, r) = (i % w, i / w);
+                        let mut amplitude = 1.0 - c as f64 / w as f64;
+                        if r == 5 && n >= finest && schedule.levels.len() > 1 {
+                            amplitude *= 0.15; // washed out
+                        }
+                        let off = if middle.contains(&n) && i % 7 == 0 {
+                            912.0 / 24.0
+                        } else {
+                            0.0
+                        };
+                        let coord = 40.0 + c as f64 * 2.1 + r as f64 + off;
+                        let v = 2000.0
+                            + amplitude * 30000.0 * p.intensity(coord, 912.0)
+                            + 1000.0 * next();
+                        let v = if r == 3 && c % 5 == 0 { 70000.0 } else { v };
+                        v.round().min(65535.0) as u16
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// The row-at-once classification equals the pixel-by-pixel definition bit for bit at every
+    /// SIMD level: states, seeds' absolute phases, candidates and both histograms, for three
+    /// schedules (3 levels of 4 steps; 2 levels of 3 steps, so no phase-shift residual; one
+    /// level).
+    #[test]
+    fn classify_row_equals_the_pixel_by_pixel_definition() {
+        let level = |periods: f64, steps: u32| PatternLevel { periods, steps };
+        let schedules = [
+            PatternSchedule::default(),
+            PatternSchedule {
+                levels: vec![level(1.0, 3), level(12.0, 3)],
+                ..PatternSchedule::default()
+            },
+            PatternSchedule {
+                levels: vec![level(1.0, 5)],
+                ..PatternSchedule::default()
+            },
+        ];
+        for schedule in &schedules {
+            let (w, h) = (333usize, 9usize);
+            let frames = graded_frames(schedule, w, h);
+            let levels = level_tables(schedule);
+            let nl = levels.len();
+            let dof = residual_dof(&levels);
+            let sigma = 300.0f32;
+            let rules = Rules {
+                max_residual_var: if dof > 0 {
+                    4.0 * sigma * sigma
+                } else {
+                    f32::INFINITY
+                },
+                min_ratio: 0.2,
+                floor: 655.0,
+                fine_floor: 1200.0,
+                sigma,
+                z: 6.0,
+                slack: 0.5,
+                full_scale: 65535.0,
+            };
+            let mut seen = [0usize; 10];
+            for simd in crate::simd::available() {
+                let mut sc = RowScratch::new(nl, w);
+                for row in 0..h {
+                    let rows: Vec<&[u16]> =
+                        frames.iter().map(|f| &f[row * w..(row + 1) * w]).collect();
+                    measure_row(simd, &rows, &levels, &mut sc, None);
+                    let (mut state, mut abs) = (vec![0u8; w], vec![f32::NAN; w]);
+                    let (mut state_ref, mut abs_ref) = (vec![0u8; w], vec![f32::NAN; w]);
+                    let (c, hist, signed) =
+                        classify_row(simd, &mut sc, &levels, &rules, row, &mut state, &mut abs);
+                    let (c_ref, hist_ref, signed_ref) = classify_row_reference(
+                        &sc,
+                        &levels,
+                        &rules,
+                        row,
+                        &mut state_ref,
+                        &mut abs_ref,
+                    );
+                    assert_eq!(state, state_ref, "{} row {row}", simd.name());
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&abs), bits(&abs_ref), "{} row {row}", simd.name());
+                    let cand = |c: &[Candidate]| {
+                        c.iter()
+                            .map(|c| {
+                                let b = [c.wrapped, c.predicted, c.tolerance].map(f32::to_bits);
+                                (c.index, b)
+                            })
+                            .collect::<Vec<_>>()
+                    };
+                    assert_eq!(cand(&c), cand(&c_ref), "{} row {row}", simd.name());
+                    assert_eq!(hist.0, hist_ref.0, "{} row {row}", simd.name());
+                    assert_eq!(signed.0, signed_ref.0, "{} row {row}", simd.name());
+                    for &s in &state {
+                        seen[s as usize] += 1;
+                    }
+                }
+            }
+            // The frames reach every rule the schedule has.
+            let mut expected = vec![SEED, UNLIT, LOW_MODULATION, SATURATED];
+            if nl > 1 {
+                expected.extend([CANDIDATE, INCONSISTENT, WASHED_OUT]);
+            }
+            if dof > 0 {
+                expected.push(INCONSISTENT_FRAMES);
+            }
+            for s in expected {
+                assert!(seen[s as usize] > 0, "no pixel in state {s}: {seen:?}");
+            }
+        }
+    }
 }
