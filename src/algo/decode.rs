@@ -671,18 +671,19 @@ fn measure_row_body<T: Sample>(
         for v in [&mut sc.s, &mut sc.c, &mut sc.sum, &mut sc.sq] {
             v.iter_mut().for_each(|x| *x = 0.0);
         }
-        for (n, &(sn, cn)) in l.trig.iter().enumerate() {
-            let r = &rows[l.first + n][..w];
-            let (sv, cv, mx) = (&mut sc.s[..w], &mut sc.c[..w], &mut sc.max[..w]);
-            let (sm, sq) = (&mut sc.sum[..w], &mut sc.sq[..w]);
-            for i in 0..w {
-                let v = r[i].value();
-                sv[i] += v * sn;
-                cv[i] += v * cn;
-                mx[i] = mx[i].max(v);
-                sm[i] += v;
-                sq[i] += v * v;
-            }
+        // The level's frames four at a time (then what is left), each pixel's sums held in
+        // registers across them: the same additions in the same order as one frame at a time,
+        // with a quarter of the loads and stores of the row buffers.
+        let frames = &rows[l.first..l.first + l.trig.len()];
+        let mut n = 0;
+        while n < frames.len() {
+            let (f, t) = (&frames[n..], &l.trig[n..]);
+            n += match f.len() {
+                1 => accumulate::<T, 1>(f, t, sc, w),
+                2 => accumulate::<T, 2>(f, t, sc, w),
+                3 => accumulate::<T, 3>(f, t, sc, w),
+                _ => accumulate::<T, 4>(f, t, sc, w),
+            };
         }
         let inv_n = l.two_over_n * 0.5;
         let two_over_n = l.two_over_n;
@@ -727,6 +728,35 @@ fn measure_row_body<T: Sample>(
     for (h, &mx) in sc.hi.iter_mut().zip(&sc.max[..w]) {
         *h = h.max(mx);
     }
+}
+
+/// Adds frames `rows[..N]` (with their `(sin δ, cos δ)` in `trig`) into the row buffers: per
+/// pixel S += v·sin δ, C += v·cos δ, the sum, the sum of squares and the maximum, frame after
+/// frame. Returns N.
+#[inline(always)]
+fn accumulate<T: Sample, const N: usize>(
+    rows: &[&[T]],
+    trig: &[(f32, f32)],
+    sc: &mut RowScratch,
+    w: usize,
+) -> usize {
+    let r: [&[T]; N] = std::array::from_fn(|n| &rows[n][..w]);
+    let t: [(f32, f32); N] = std::array::from_fn(|n| trig[n]);
+    let (sv, cv, mx) = (&mut sc.s[..w], &mut sc.c[..w], &mut sc.max[..w]);
+    let (sm, sq) = (&mut sc.sum[..w], &mut sc.sq[..w]);
+    for i in 0..w {
+        let (mut s, mut c, mut m, mut u, mut q) = (sv[i], cv[i], mx[i], sm[i], sq[i]);
+        for n in 0..N {
+            let v = r[n][i].value();
+            s += v * t[n].0;
+            c += v * t[n].1;
+            m = m.max(v);
+            u += v;
+            q += v * v;
+        }
+        (sv[i], cv[i], mx[i], sm[i], sq[i]) = (s, c, m, u, q);
+    }
+    N
 }
 
 /// One sampled pixel for the noise estimate: how close it comes to black and full scale, its
