@@ -348,24 +348,49 @@ fn check_neighbours(
     // step 2.
     let (outliers, mut border): (Vec<usize>, Vec<usize>) = (0..h)
         .into_par_iter()
-        .map(|y| {
-            let (mut out, mut border) = (Vec::new(), Vec::new());
-            for i in (y * w..(y + 1) * w).filter(|&i| ok[i]) {
-                let (mut n, mut agreeing) = (0u32, 0u32);
-                each_neighbour(i, w, h, |j| {
-                    if ok[j] {
-                        n += 1;
-                        agreeing += u32::from(agree(i, j));
-                    }
-                });
-                if n >= 4 && 2 * agreeing < n {
-                    out.push(i);
-                } else if agreeing < 8 {
-                    border.push(i);
+        .map_init(
+            || (vec![0u8; w], vec![0u8; w]),
+            |(n, agreeing), y| {
+                let (mut out, mut border) = (Vec::new(), Vec::new());
+                let row = y * w..(y + 1) * w;
+                if !ok[row.clone()].contains(&true) {
+                    return (out, border);
                 }
-            }
-            (out, border)
-        })
+                // Per neighbour offset, the whole row at once (branch-free, vectorised): the
+                // decoded neighbours and those that agree, counted per pixel.
+                n.fill(0);
+                agreeing.fill(0);
+                for (dx, dy) in NEIGHBOURS_8 {
+                    let yy = y as isize + dy;
+                    if yy < 0 || yy >= h as isize {
+                        continue;
+                    }
+                    let (lo, hi) = ((-dx).max(0) as usize, (w as isize - dx.max(0)) as usize);
+                    let from = (yy * w as isize + lo as isize + dx) as usize;
+                    let len = hi.saturating_sub(lo);
+                    let (ok_j, c_j) = (&ok[from..from + len], &coord[from..from + len]);
+                    let c_i = &coord[y * w + lo..y * w + lo + len];
+                    let (n, a) = (&mut n[lo..lo + len], &mut agreeing[lo..lo + len]);
+                    for x in 0..len {
+                        let close = (c_j[x] - c_i[x]).abs() <= std::f32::consts::PI;
+                        n[x] += u8::from(ok_j[x]);
+                        a[x] += u8::from(ok_j[x] & close);
+                    }
+                }
+                for (x, i) in row.enumerate() {
+                    if !ok[i] {
+                        continue;
+                    }
+                    let (n, agreeing) = (u32::from(n[x]), u32::from(agreeing[x]));
+                    if n >= 4 && 2 * agreeing < n {
+                        out.push(i);
+                    } else if agreeing < 8 {
+                        border.push(i);
+                    }
+                }
+                (out, border)
+            },
+        )
         .reduce(
             || (Vec::new(), Vec::new()),
             |(mut a, mut b), (c, d)| {
@@ -449,10 +474,10 @@ fn check_neighbours(
     // default rig under skin scattering, a quarter period being 3.6 px.)
     let off_plane = |ok: &[bool], i: usize| {
         let (x, y) = ((i % w) as isize, (i / w) as isize);
-        let (mut m, mut v) = (
-            nalgebra::Matrix3::<f64>::zeros(),
-            nalgebra::Vector3::zeros(),
-        );
+        // Σ a·aᵀ and Σ a·Δc over the neighbours, a = (1, dx, dy): the moments are sums of small
+        // integers (exact in any order), and Δc's products are added in the neighbours' order.
+        let ([mut s1, mut sx, mut sy, mut sxx, mut sxy, mut syy], [mut v0, mut v1, mut v2]) =
+            ([0f64; 6], [0f64; 3]);
         let mut n = 0;
         for dy in -3..=3isize {
             for dx in -3..=3isize {
@@ -462,13 +487,22 @@ fn check_neighbours(
                 }
                 let j = yy as usize * w + xx as usize;
                 if ok[j] {
-                    let a = nalgebra::Vector3::new(1.0, dx as f64, dy as f64);
-                    m += a * a.transpose();
-                    v += a * (coord[j] - coord[i]) as f64;
+                    let (fx, fy, d) = (dx as f64, dy as f64, (coord[j] - coord[i]) as f64);
+                    s1 += 1.0;
+                    sx += fx;
+                    sy += fy;
+                    sxx += fx * fx;
+                    sxy += fx * fy;
+                    syy += fy * fy;
+                    v0 += d;
+                    v1 += fx * d;
+                    v2 += fy * d;
                     n += 1;
                 }
             }
         }
+        let m = nalgebra::Matrix3::new(s1, sx, sy, sx, sxx, sxy, sy, sxy, syy);
+        let v = nalgebra::Vector3::new(v0, v1, v2);
         // The fitted plane at the pixel, relative to its own coordinate; None when too few
         // neighbours span one.
         (n >= 6)
