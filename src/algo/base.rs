@@ -290,7 +290,7 @@ pub fn normalised_smooth(
     sigma_cells: f64,
     min_weight: f64,
 ) -> Vec<f64> {
-    normalised_smooth_rows(sum, weight, nu, nv, sigma_cells, min_weight, |_| 1.0)
+    Smoother::new(weight, nu, nv, sigma_cells, min_weight, |_| 1.0).smooth(sum)
 }
 
 /// [`normalised_smooth`] with the horizontal σ of row j widened by `stretch(j)` ≥ 1 (rows whose
@@ -305,30 +305,102 @@ pub fn normalised_smooth_rows(
     min_weight: f64,
     stretch: impl Fn(usize) -> f64 + Sync,
 ) -> Vec<f64> {
-    let kernel = |sigma: f64| -> (isize, Vec<f64>) {
-        let r = (3.0 * sigma).ceil().max(1.0) as isize;
-        let k = (-r..=r)
-            .map(|x| (-(x * x) as f64 / (2.0 * sigma * sigma)).exp())
-            .collect();
-        (r, k)
-    };
-    let (r, k) = kernel(sigma_cells);
-    // Each output sums its in-range taps in increasing tap order (out-of-range taps skipped, as
-    // zero padding would not be: 0·x can be −0 or NaN); looping tap-outer, pixel-inner keeps
-    // exactly that order per output while the inner loop runs over contiguous memory without a
-    // bounds test per tap, so the compiler vectorises it. `reference_pass` below is the
-    // tap-by-tap definition the tests compare with, bit for bit.
-    let pass = |src: &[f64], horizontal: bool| -> Vec<f64> {
+    Smoother::new(weight, nu, nv, sigma_cells, min_weight, stretch).smooth(sum)
+}
+
+/// [`normalised_smooth_rows`] for several value grids with one weight grid: the weight is
+/// smoothed once, when the smoother is made, and each [`Smoother::smooth`] then smooths only
+/// its values (the same bits as a call of [`normalised_smooth_rows`] each).
+pub struct Smoother<F> {
+    nu: usize,
+    nv: usize,
+    sigma_cells: f64,
+    r: isize,
+    k: Vec<f64>,
+    stretch: F,
+    /// Σ G·w per cell, and the least of it a cell needs (`min_weight` × the kernel's peak).
+    weight: Vec<f64>,
+    threshold: f64,
+}
+
+fn gaussian_kernel(sigma: f64) -> (isize, Vec<f64>) {
+    let r = (3.0 * sigma).ceil().max(1.0) as isize;
+    let k = (-r..=r)
+        .map(|x| (-(x * x) as f64 / (2.0 * sigma * sigma)).exp())
+        .collect();
+    (r, k)
+}
+
+impl<F: Fn(usize) -> f64 + Sync> Smoother<F> {
+    pub fn new(
+        weight: &[f64],
+        nu: usize,
+        nv: usize,
+        sigma_cells: f64,
+        min_weight: f64,
+        stretch: F,
+    ) -> Smoother<F> {
+        let mut s = Smoother::unweighted(nu, nv, sigma_cells, min_weight, stretch);
+        s.weight = s.pass(&s.pass(weight, true), false);
+        s
+    }
+
+    /// Without its smoothed weight yet.
+    fn unweighted(
+        nu: usize,
+        nv: usize,
+        sigma_cells: f64,
+        min_weight: f64,
+        stretch: F,
+    ) -> Smoother<F> {
+        let (r, k) = gaussian_kernel(sigma_cells);
+        let peak: f64 = k.iter().sum::<f64>().powi(2);
+        Smoother {
+            nu,
+            nv,
+            sigma_cells,
+            r,
+            k,
+            stretch,
+            weight: Vec::new(),
+            threshold: min_weight * peak,
+        }
+    }
+
+    /// Σ G·v / Σ G·w per cell (NaN below the weight threshold).
+    pub fn smooth(&self, sum: &[f64]) -> Vec<f64> {
+        let s = self.pass(&self.pass(sum, true), false);
+        s.iter()
+            .zip(&self.weight)
+            .map(|(s, w)| {
+                if *w >= self.threshold {
+                    s / w
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect()
+    }
+
+    /// One separable pass over the grid `src`.
+    ///
+    /// Each output sums its in-range taps in increasing tap order (out-of-range taps skipped, as
+    /// zero padding would not be: 0·x can be −0 or NaN); looping tap-outer, pixel-inner keeps
+    /// exactly that order per output while the inner loop runs over contiguous memory without a
+    /// bounds test per tap, so the compiler vectorises it. `reference_pass` in the tests is the
+    /// tap-by-tap definition they compare with, bit for bit.
+    fn pass(&self, src: &[f64], horizontal: bool) -> Vec<f64> {
+        let (nu, nv, r, k) = (self.nu, self.nv, self.r, &self.k);
         let mut out = vec![0.0; src.len()];
         out.par_chunks_mut(nu).enumerate().for_each(|(j, row)| {
             if horizontal {
                 let widened;
-                let (r, k) = match stretch(j) {
+                let (r, k) = match (self.stretch)(j) {
                     s if s > 1.0 => {
-                        widened = kernel(sigma_cells * s);
+                        widened = gaussian_kernel(self.sigma_cells * s);
                         (widened.0, &widened.1)
                     }
-                    _ => (r, &k),
+                    _ => (r, k),
                 };
                 let line = &src[j * nu..(j + 1) * nu];
                 for (t, &kv) in k.iter().enumerate() {
@@ -358,20 +430,49 @@ pub fn normalised_smooth_rows(
             }
         });
         out
-    };
-    let s = pass(&pass(sum, true), false);
-    let w = pass(&pass(weight, true), false);
-    let peak: f64 = k.iter().sum::<f64>().powi(2);
-    s.iter()
-        .zip(&w)
-        .map(|(s, w)| {
-            if *w >= min_weight * peak {
-                s / w
-            } else {
-                f64::NAN
+    }
+}
+
+impl Smoother<fn(usize) -> f64> {
+    /// A smoother whose weight is 1 in every cell, unstretched: the same bits as
+    /// [`Smoother::new`] with a grid of ones, without smoothing that grid. Every row of its
+    /// horizontal pass is the same row, and the vertical pass then differs only where a row's
+    /// taps leave the grid, so one row is computed per distinct set of in-range taps (the
+    /// interior once, and the 2r rows near the edges).
+    pub fn unit(nu: usize, nv: usize, sigma_cells: f64, min_weight: f64) -> Self {
+        let plain: fn(usize) -> f64 = |_| 1.0;
+        let mut s = Smoother::unweighted(nu, nv, sigma_cells, min_weight, plain);
+        if nu == 0 || nv == 0 {
+            return s;
+        }
+        let one_row = Smoother::unweighted(nu, 1, sigma_cells, min_weight, plain);
+        let row = one_row.pass(&vec![1.0; nu], true);
+        let (r, k) = (s.r, &s.k);
+        let mut weight = vec![0.0; nu * nv];
+        let mut last: Option<(usize, usize, usize)> = None;
+        for j in 0..nv {
+            // Taps t with 0 ≤ j + t − r < nv.
+            let t_lo = (r - j as isize).max(0) as usize;
+            let t_hi = ((nv as isize - 1 - j as isize + r).min(2 * r) + 1).max(0) as usize;
+            let out_range = j * nu..(j + 1) * nu;
+            match last {
+                Some((lo, hi, from)) if (lo, hi) == (t_lo, t_hi) => {
+                    weight.copy_within(from * nu..(from + 1) * nu, j * nu);
+                }
+                _ => {
+                    let o = &mut weight[out_range];
+                    for &kv in k.iter().take(t_hi.max(t_lo)).skip(t_lo) {
+                        for (o, s) in o.iter_mut().zip(&row) {
+                            *o += kv * s;
+                        }
+                    }
+                    last = Some((t_lo, t_hi, j));
+                }
             }
-        })
-        .collect()
+        }
+        s.weight = weight;
+        s
+    }
 }
 
 /// The base grid's coordinates: the capsule (the `surface` method's) or the pure cylinder the
@@ -531,6 +632,34 @@ mod tests {
             }
         }
         out
+    }
+
+    /// The unit-weight smoother equals smoothing a grid of ones bit for bit, kernels wider than
+    /// the grid included.
+    #[test]
+    fn unit_weight_equals_a_grid_of_ones_bit_for_bit() {
+        let mut rnd = crate::algo::test_shapes::uniform(0x2545_f491_4f6c_dd1d);
+        for (nu, nv, sigma) in [
+            (97, 61, 10.0),
+            (7, 5, 4.0),
+            (40, 33, 1.3),
+            (1, 9, 2.0),
+            (5, 1, 3.0),
+        ] {
+            let sum: Vec<f64> = (0..nu * nv).map(|_| rnd() * 5.0 - 1.0).collect();
+            let ones = vec![1.0; nu * nv];
+            for min_weight in [0.0, 0.5] {
+                let fast = Smoother::unit(nu, nv, sigma, min_weight).smooth(&sum);
+                let full = normalised_smooth(&sum, &ones, nu, nv, sigma, min_weight);
+                for (i, (f, r)) in fast.iter().zip(&full).enumerate() {
+                    assert!(
+                        f.to_bits() == r.to_bits() || (f.is_nan() && r.is_nan()),
+                        "{nu}×{nv} σ {sigma}: cell {i}: {f} vs {r}"
+                    );
+                }
+                assert!(min_weight > 0.0 || full.iter().all(|v| v.is_finite()));
+            }
+        }
     }
 
     /// The vectorised smoothing equals the tap-by-tap definition bit for bit, kernels wider

@@ -17,9 +17,8 @@ use std::collections::VecDeque;
 
 /// The foreground mask of a `w × h` raster from the pixels `covered`.
 pub fn print_foreground(covered: &[bool], w: usize, h: usize, smooth_px: f64) -> Vec<bool> {
-    let ones = vec![1.0; covered.len()];
     let c: Vec<f64> = covered.iter().map(|&b| b as u8 as f64).collect();
-    let s = super::base::normalised_smooth(&c, &ones, w, h, smooth_px.max(0.5), 0.0);
+    let s = super::base::Smoother::unit(w, h, smooth_px.max(0.5), 0.0).smooth(&c);
     let mask: Vec<bool> = s.par_iter().map(|v| *v >= 0.5).collect();
     let r2 = smooth_px.max(0.5).powi(2);
     let dilate = |m: &[bool]| -> Vec<bool> { edt_sq(m, w, h).iter().map(|d| *d <= r2).collect() };

@@ -16,8 +16,8 @@
 //! left. Coordinates `(u, w)` are mm, u to the right, w downward.
 
 use super::base::{
-    BaseParams, BaseSurface, FrameShape, bilinear, bilinear_by, normalised_smooth,
-    normalised_smooth_rows, surface_base_with_coords,
+    BaseParams, BaseSurface, FrameShape, Smoother, bilinear, bilinear_by, normalised_smooth_rows,
+    surface_base_with_coords,
 };
 use super::error::AlgoError;
 use super::flatten::{FlattenParams, Flattening, flatten_grid};
@@ -743,13 +743,15 @@ pub fn render_map(
         .map(|v| if v.is_finite() { *v } else { 0.0 })
         .collect();
     let sig = 0.5 * k;
-    let mean = normalised_smooth(&vals, &valid, width, height, sig, 0.01);
+    // One smoothed weight for both (the same bits as a normalised_smooth each).
+    let smoother = Smoother::new(&valid, width, height, sig, 0.01, |_| 1.0);
+    let mean = smoother.smooth(&vals);
     let sq: Vec<f64> = raw
         .iter()
         .zip(&mean)
         .map(|(v, m)| if v.is_finite() { (v - m).powi(2) } else { 0.0 })
         .collect();
-    let var = normalised_smooth(&sq, &valid, width, height, sig, 0.01);
+    let var = smoother.smooth(&sq);
     let t_smooth = t0.elapsed();
     // The foreground (one region, smooth boundary, holes filled: algo::foreground), with the
     // measured signal kept where it exists and the holes filled with their surroundings' level,
