@@ -709,29 +709,48 @@ pub fn render_map(
     );
     let t0 = std::time::Instant::now();
     let mut raw = vec![f64::NAN; width * height];
-    // Rasterise each base cell's two triangles, interpolating (θ, y).
-    for ids in g.cells() {
-        if ids.iter().any(|&v| !un.vertex_uw[v][0].is_finite()) {
-            continue;
-        }
-        let corner = |v: usize| {
-            let (a, b) = (v % g.nu, v / g.nu);
-            (
-                Vector2::new((un.vertex_uw[v][0] - u0) * k, (un.vertex_uw[v][1] - w0) * k),
-                Vector2::new(a as f64, b as f64),
-            )
-        };
-        let c = ids.map(corner);
-        for tri in [[c[0], c[1], c[3]], [c[0], c[3], c[2]]] {
-            raster_triangle(&tri, width, height, |px, py, grid_uv| {
-                let th = g.theta0 + grid_uv.x * g.dtheta;
-                let y = g.y0 + grid_uv.y * g.dy;
-                let fi = (th - g.theta0) / fdt;
-                let fj = (y - g.y0) / cell;
-                raw[py * width + px] = bilinear(hmap, fnu, fnv, (fi, fj));
-            });
-        }
-    }
+    // Rasterise each base cell's two triangles, interpolating (θ, y): in bands of raster rows in
+    // parallel, each band visiting every cell in order and writing only its own rows, so a
+    // pixel two triangles share keeps the later one's value, as in one pass.
+    let band_rows = height.div_ceil(4 * rayon::current_num_threads()).max(1);
+    raw.par_chunks_mut(band_rows * width)
+        .enumerate()
+        .for_each(|(b, band)| {
+            let y0 = b * band_rows;
+            let rows = y0..y0 + band.len() / width;
+            for ids in g.cells() {
+                if ids.iter().any(|&v| !un.vertex_uw[v][0].is_finite()) {
+                    continue;
+                }
+                // A cell whose rows all lie outside the band has no pixel in it.
+                let ys = ids.map(|v| (un.vertex_uw[v][1] - w0) * k);
+                let (lo, hi) = ys
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &y| {
+                        (a.min(y), b.max(y))
+                    });
+                if hi.ceil() < rows.start as f64 || lo.floor() >= rows.end as f64 {
+                    continue;
+                }
+                let corner = |v: usize| {
+                    let (a, b) = (v % g.nu, v / g.nu);
+                    (
+                        Vector2::new((un.vertex_uw[v][0] - u0) * k, (un.vertex_uw[v][1] - w0) * k),
+                        Vector2::new(a as f64, b as f64),
+                    )
+                };
+                let c = ids.map(corner);
+                for tri in [[c[0], c[1], c[3]], [c[0], c[3], c[2]]] {
+                    raster_triangle(&tri, width, rows.clone(), |px, py, grid_uv| {
+                        let th = g.theta0 + grid_uv.x * g.dtheta;
+                        let y = g.y0 + grid_uv.y * g.dy;
+                        let fi = (th - g.theta0) / fdt;
+                        let fj = (y - g.y0) / cell;
+                        band[(py - y0) * width + px] = bilinear(hmap, fnu, fnv, (fi, fj));
+                    });
+                }
+            }
+        });
     let t_raster = t0.elapsed();
     // Local contrast normalisation over σ ≈ 0.5 mm.
     let valid: Vec<f64> = raw
@@ -806,22 +825,22 @@ pub fn render_map(
 }
 
 /// Calls `f(px, py, interpolated attribute)` for every pixel centre inside a 2D triangle given
-/// as (position, attribute) corners.
+/// as (position, attribute) corners, on the raster rows `rows` of a `width`-pixel raster.
 fn raster_triangle(
     t: &[(Vector2<f64>, Vector2<f64>); 3],
     width: usize,
-    height: usize,
+    rows: std::ops::Range<usize>,
     mut f: impl FnMut(usize, usize, Vector2<f64>),
 ) {
     let (p0, p1, p2) = (t[0].0, t[1].0, t[2].0);
     let area = (p1 - p0).perp(&(p2 - p0));
-    if area.abs() < 1e-12 {
+    if area.abs() < 1e-12 || rows.is_empty() {
         return;
     }
     let xmin = p0.x.min(p1.x).min(p2.x).floor().max(0.0) as usize;
-    let ymin = p0.y.min(p1.y).min(p2.y).floor().max(0.0) as usize;
+    let ymin = (p0.y.min(p1.y).min(p2.y).floor().max(0.0) as usize).max(rows.start);
     let xmax = (p0.x.max(p1.x).max(p2.x).ceil() as usize).min(width - 1);
-    let ymax = (p0.y.max(p1.y).max(p2.y).ceil() as usize).min(height - 1);
+    let ymax = (p0.y.max(p1.y).max(p2.y).ceil() as usize).min(rows.end - 1);
     for py in ymin..=ymax {
         for px in xmin..=xmax {
             let p = Vector2::new(px as f64, py as f64);
@@ -950,7 +969,7 @@ pub fn render_stretch(un: &Unwrapped, print: &Print) -> StretchMap {
                 (q[1], Vector2::zeros()),
                 (q[2], Vector2::zeros()),
             ];
-            raster_triangle(&tri, pw, ph, |x, y, _| value[y * pw + x] = s);
+            raster_triangle(&tri, pw, 0..ph, |x, y, _| value[y * pw + x] = s);
         }
     }
     stretches.sort_by(|a, b| a.total_cmp(b));
