@@ -764,7 +764,9 @@ pub fn render_map(
     let sig = 0.5 * k;
     // One smoothed weight for both (the same bits as a normalised_smooth each).
     let smoother = Smoother::new(&valid, width, height, sig, 0.01, |_| 1.0);
+    drop(valid);
     let mean = smoother.smooth(&vals);
+    drop(vals);
     let sq: Vec<f64> = raw
         .iter()
         .zip(&mean)
