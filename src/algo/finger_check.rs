@@ -128,16 +128,32 @@ pub fn check_finger(points: &[[f32; 3]], p: &FingerParams) -> FingerCheck {
         .iter()
         .map(|&k| eig.eigenvectors.column(k).into())
         .collect();
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for q in points {
-        let d = v(q) - mean;
-        for k in 0..3 {
-            let x = d.dot(&axes[k]);
-            lo[k] = lo[k].min(x);
-            hi[k] = hi[k].max(x);
-        }
-    }
+    // The extent along each axis, in parallel: least and greatest values are the same in any
+    // order (a tie of −0 and +0 may keep either, and the difference is the same).
+    let far = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    let (lo, hi) = points
+        .par_iter()
+        .fold(
+            || far,
+            |(mut lo, mut hi), q| {
+                let d = v(q) - mean;
+                for k in 0..3 {
+                    let x = d.dot(&axes[k]);
+                    lo[k] = lo[k].min(x);
+                    hi[k] = hi[k].max(x);
+                }
+                (lo, hi)
+            },
+        )
+        .reduce(
+            || far,
+            |(a_lo, a_hi), (b_lo, b_hi)| {
+                (
+                    [0, 1, 2].map(|k| a_lo[k].min(b_lo[k])),
+                    [0, 1, 2].map(|k| a_hi[k].max(b_hi[k])),
+                )
+            },
+        );
     out.extent_mm = [0, 1, 2].map(|k| hi[k] - lo[k]);
     out.axis = [axes[0].x, axes[0].y, axes[0].z];
     if out.extent_mm[0] > p.max_extent_mm {
