@@ -43,14 +43,44 @@ fn edt_sq(source: &[bool], w: usize, h: usize) -> Vec<f64> {
     if w == 0 || h == 0 {
         return g;
     }
-    let pass = |rows: &mut [f64], n: usize| {
-        rows.par_chunks_mut(n)
-            .for_each_init(|| Dt1d::new(n), |dt, row| dt.transform(row));
-    };
-    pass(&mut g, w);
+    // The row pass on the binary source: where a row has a source pixel the lower envelope is
+    // the nearest source's parabola, so each pixel's value is its squared distance to the
+    // nearest source in the row, found by two scans (the same value Dt1d computes:
+    // (q − p)² + 0, exact integers). A row without one keeps Dt1d's own envelope of the FAR
+    // parabolas (which rounds, so it is not recomputed another way).
+    g.par_chunks_mut(w).zip(source.par_chunks(w)).for_each_init(
+        || Dt1d::new(w),
+        |dt, (row, src)| {
+            if src.contains(&true) {
+                nearest_in_row(src, row);
+            } else {
+                dt.transform(row);
+            }
+        },
+    );
     let mut t = transpose(&g, w, h);
-    pass(&mut t, h);
+    t.par_chunks_mut(h)
+        .for_each_init(|| Dt1d::new(h), |dt, row| dt.transform(row));
     transpose(&t, h, w)
+}
+
+/// `out[q]` = the squared distance from `q` to the nearest `true` of `src` (which has one).
+fn nearest_in_row(src: &[bool], out: &mut [f64]) {
+    let mut last = None;
+    for (q, (o, &s)) in out.iter_mut().zip(src).enumerate() {
+        if s {
+            last = Some(q);
+        }
+        *o = last.map_or(f64::INFINITY, |p| (q - p) as f64);
+    }
+    let mut next = None;
+    for (q, (o, &s)) in out.iter_mut().zip(src).enumerate().rev() {
+        if s {
+            next = Some(q);
+        }
+        let d = next.map_or(f64::INFINITY, |p| (p - q) as f64).min(*o);
+        *o = d * d;
+    }
 }
 
 /// The `w × h` row-major raster `a` as `h × w`, in tiles (rows of tiles in parallel).
@@ -232,6 +262,43 @@ mod tests {
             if r > 40.0 {
                 assert!(!fg, "island or rim kept at ({x}, {y})");
             }
+        }
+    }
+
+    /// The distance transform with both passes by the lower envelope, as it was first written:
+    /// the definition the row pass's two scans are compared with.
+    fn edt_sq_reference(source: &[bool], w: usize, h: usize) -> Vec<f64> {
+        let mut g: Vec<f64> = source.iter().map(|&b| if b { 0.0 } else { 1e20 }).collect();
+        let pass = |rows: &mut [f64], n: usize| {
+            let mut dt = Dt1d::new(n);
+            rows.chunks_mut(n).for_each(|row| dt.transform(row));
+        };
+        pass(&mut g, w);
+        let mut t = transpose(&g, w, h);
+        pass(&mut t, h);
+        transpose(&t, h, w)
+    }
+
+    /// Bit for bit the envelope's values, rows without a source, full rows, one column and
+    /// one pixel included.
+    #[test]
+    fn distance_transform_equals_the_envelope_in_both_passes_bit_for_bit() {
+        let mut rnd = crate::algo::test_shapes::uniform(0x51_7cc1_b727_220a);
+        for (w, h, density) in [
+            (97, 61, 0.02),
+            (40, 33, 0.5),
+            (1, 9, 0.3),
+            (9, 1, 0.3),
+            (1, 1, 1.0),
+            (300, 7, 0.001),
+        ] {
+            let src: Vec<bool> = (0..w * h)
+                .map(|i| (i / w) % 5 != 2 && rnd() < density || (i / w) % 7 == 3)
+                .collect();
+            let fast = edt_sq(&src, w, h);
+            let want = edt_sq_reference(&src, w, h);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&fast), bits(&want), "{w}×{h} at {density}");
         }
     }
 
