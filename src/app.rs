@@ -10,8 +10,8 @@ use crate::algo::metrics::{
 };
 use crate::algo::texture::{Fusion, Lighting, fuse, texture_map};
 use crate::algo::unwrap::{
-    FineGrid, Method, Print, RidgeSignal, StretchMap, UnwrapParams, Unwrapped, curvature_signal,
-    render_map, render_stretch, ridge_map, unwrap_cloud,
+    self as unwrap, FineGrid, Method, Print, RidgeSignal, StretchMap, UnwrapParams, Unwrapped,
+    curvature_signal, render_map, render_stretch, ridge_map, unwrap_cloud,
 };
 use crate::config::Config;
 use crate::hw::replay::{self, CameraTruthRef, TruthFiles};
@@ -260,8 +260,12 @@ impl UnwrapOut {
 
 /// The print pixel (x right, y down, pixel centres at integers) of a print-frame point, mm.
 pub fn print_pixel(p: &Print, uw: [f64; 2]) -> [f64; 2] {
-    let k = p.px_per_mm();
-    [(uw[0] - p.origin_mm[0]) * k, (uw[1] - p.origin_mm[1]) * k]
+    pixel_of(p.origin_mm, p.px_per_mm(), uw)
+}
+
+/// [`print_pixel`] of a print whose pixel (0, 0) is at `origin_mm`, at `k` pixels per mm.
+fn pixel_of(origin_mm: [f64; 2], k: f64, uw: [f64; 2]) -> [f64; 2] {
+    [(uw[0] - origin_mm[0]) * k, (uw[1] - origin_mm[1]) * k]
 }
 
 /// The unwrap's base mesh (world mm) with each vertex's print position as its texture
@@ -494,7 +498,7 @@ pub fn print_stage(
     ctx: Option<&ScanContext>,
     stages: &mut Vec<StageTime>,
 ) -> Result<PrintStage> {
-    let half = print_unwrap(points, cfg, unwrap, print, ctx, stages)?;
+    let half = print_unwrap(points, cfg, unwrap, print, ctx, stages, || ())?;
     print_render(half, unwrap, ctx, stages)
 }
 
@@ -505,8 +509,17 @@ pub struct PrintHalf {
     pub no_print: Option<String>,
 }
 
+impl PrintHalf {
+    /// Whether the finger check refused the cloud (as [`PrintStage::refused`]).
+    pub fn refused(&self) -> bool {
+        self.finger.as_ref().is_some_and(|f| !f.is_finger)
+    }
+}
+
 /// [`print_stage`] up to the unwrap (the finger check, then the flattening if the check passes
 /// and a print is wanted).
+/// `passed` is called once the cloud has passed the finger check, before the unwrap: the scan
+/// frees there what only a refused cloud's diagnosis reads (its cameras' grids).
 pub fn print_unwrap(
     points: &[[f32; 3]],
     cfg: &Config,
@@ -514,6 +527,7 @@ pub fn print_unwrap(
     print: bool,
     ctx: Option<&ScanContext>,
     stages: &mut Vec<StageTime>,
+    passed: impl FnOnce(),
 ) -> Result<PrintHalf> {
     if let Some(i) = points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
         anyhow::bail!("point {i} of the cloud has a non-finite coordinate");
@@ -543,6 +557,7 @@ pub fn print_unwrap(
             no_print: Some("no print asked for (--no-unwrap or output.print = false)".into()),
         });
     }
+    passed();
     let unwrapped = unwrap_only(points, unwrap, ctx, stages)?;
     Ok(PrintHalf {
         finger,
@@ -809,7 +824,63 @@ pub fn write_scan(
     report: &Report,
     frames: Option<&FrameSet>,
 ) -> Result<PathBuf> {
-    let target = spool.join(&report.scan_id);
+    let frame = unwrapped.map(|u| (u.print.origin_mm, u.print.ppi));
+    let coords = PrintCoords::of(cfg, unwrapped.map(|u| &u.unwrapped), frame);
+    let stage = stage_folder(
+        spool,
+        cfg,
+        &result.cloud,
+        coords.as_ref(),
+        &report.scan_id,
+        frames,
+    )?;
+    finish_folder(stage, cfg, &result.cloud.points, unwrapped, report)
+}
+
+/// Each point's print position (x, y pixels: [`print_pixel`]) for cloud.ply's `print_u` and
+/// `print_v`, when `output.print_coords` asks for them and there is a print: the points'
+/// print-frame positions and the print's origin (mm) and pixels per mm ([`Print::origin_mm`],
+/// [`Print::px_per_mm`]; [`unwrap::print_extent`] gives the origin before the print is rendered).
+#[derive(Clone)]
+struct PrintCoords {
+    point_uw: std::sync::Arc<Vec<[f32; 2]>>,
+    origin_mm: [f64; 2],
+    k: f64,
+}
+
+impl PrintCoords {
+    fn of(
+        cfg: &Config,
+        unwrapped: Option<&Unwrapped>,
+        frame: Option<([f64; 2], f64)>,
+    ) -> Option<PrintCoords> {
+        let (u, (origin_mm, ppi)) = unwrapped.zip(frame)?;
+        cfg.file.output.print_coords.then(|| PrintCoords {
+            point_uw: u.point_uw.clone(),
+            origin_mm,
+            k: ppi / 25.4,
+        })
+    }
+
+    /// Point `i`'s print pixel, axis `axis` (0: x, 1: y), as [`print_pixel`] computes it.
+    fn at(&self, i: usize, axis: usize) -> f32 {
+        let w = self.point_uw[i];
+        pixel_of(self.origin_mm, self.k, [w[0] as f64, w[1] as f64])[axis] as f32
+    }
+}
+
+/// Starts a scan folder: its staging folder (named for `scan_id`, in `spool`) with the recorded
+/// frame set (when `frames`) and cloud.ply (with the print positions `coords`). What does not
+/// depend on the print: the staged path writes it while the print renders.
+fn stage_folder(
+    spool: &Path,
+    cfg: &Config,
+    cloud: &crate::types::PointCloud,
+    coords: Option<&PrintCoords>,
+    scan_id: &str,
+    frames: Option<&FrameSet>,
+) -> Result<StagingDir> {
+    let target = spool.join(scan_id);
     let stage = StagingDir::new(&target)
         .with_context(|| format!("cannot create a scan folder in {}", spool.display()))?;
     if let Some(fs) = frames {
@@ -817,45 +888,55 @@ pub fn write_scan(
         replay::write_frameset(&stage.path().join("frames"), fs, None)
             .context("recording the frame set")?;
     }
-    // Each point's print position beside it when there is a print (docs/outputs.md).
-    let coords: Option<(Vec<f32>, Vec<f32>)> =
-        unwrapped.filter(|_| cfg.file.output.print_coords).map(|u| {
-            u.unwrapped
-                .point_uw
-                .iter()
-                .map(|w| {
-                    let [x, y] = print_pixel(&u.print, [w[0] as f64, w[1] as f64]);
-                    (x as f32, y as f32)
-                })
-                .unzip()
-        });
-    let extra: Vec<(&str, &[f32])> = match &coords {
-        Some((x, y)) => vec![("print_u", x.as_slice()), ("print_v", y.as_slice())],
+    // Each point's print position beside it when there is a print (docs/outputs.md), computed
+    // as the records are encoded.
+    let coords = coords.filter(|c| c.point_uw.len() == cloud.len());
+    let (x, y) = (
+        |i: usize| coords.map_or(0.0, |c| c.at(i, 0)),
+        |i: usize| coords.map_or(0.0, |c| c.at(i, 1)),
+    );
+    let extra: Vec<crate::ply::Column> = match coords {
+        Some(_) => vec![("print_u", &x), ("print_v", &y)],
         None => Vec::new(),
     };
     let t0 = Instant::now();
     stage
         .write_with("cloud.ply", |f| {
-            crate::ply::write_ply_with(f, &result.cloud, cfg.file.output.ply, &extra)
+            crate::ply::write_ply_with(f, cloud, cfg.file.output.ply, &extra)
         })
         .context("writing cloud.ply")?;
+    tracing::debug!(
+        "write: cloud.ply encoded and written in {:.1} ms",
+        t0.elapsed().as_secs_f64() * 1e3
+    );
+    Ok(stage)
+}
+
+/// Completes a scan folder [`stage_folder`] started: the print files (when there is a print)
+/// and report.json, then the commit (every file fsynced, the folder renamed into place).
+fn finish_folder(
+    stage: StagingDir,
+    cfg: &Config,
+    points: &[[f32; 3]],
+    unwrapped: Option<&UnwrapOut>,
+    report: &Report,
+) -> Result<PathBuf> {
     let t1 = Instant::now();
     if let Some(u) = unwrapped {
-        u.write(&stage, cfg, &result.cloud.points, &report.scan_id)?;
+        u.write(&stage, cfg, points, &report.scan_id)?;
     }
     let json = serde_json::to_vec_pretty(report).context("encoding report.json")?;
     stage
         .write("report.json", &json)
         .context("writing report.json")?;
     let t2 = Instant::now();
+    let target = stage.target().to_path_buf();
     let dir = stage
         .commit()
         .with_context(|| format!("committing {}", target.display()))?;
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
     tracing::debug!(
-        "write: cloud.ply encoded and written in {:.1} ms; print files and report {:.1} ms; \
-         fsyncs and commit {:.1} ms",
-        ms(t1 - t0),
+        "write: print files and report {:.1} ms; fsyncs and commit {:.1} ms",
         ms(t2 - t1),
         ms(t2.elapsed())
     );
@@ -869,14 +950,14 @@ fn camera_reports(result: &ScanResult) -> Vec<CameraReport> {
         .iter()
         .enumerate()
         .map(|(i, c)| {
-            let decoded = c.phase.decoded();
+            let decoded = c.decoded();
             CameraReport {
                 id: c.id.clone(),
                 decoded_pixels: decoded,
                 points_in_cloud: origin.iter().filter(|o| o.0 as usize == i).count(),
                 decode: c.phase.stats.clone(),
                 triangulation_failed: decoded
-                    .saturating_sub(c.points.valid() + c.outside_working_volume),
+                    .saturating_sub(c.valid_points() + c.outside_working_volume),
                 outside_working_volume: c.outside_working_volume,
                 merge: result.merge.get(i).copied().unwrap_or_default(),
             }
@@ -1057,8 +1138,13 @@ impl SimScanner {
         fs: &FrameSet,
         result: ScanResult,
     ) -> Result<(ScanResult, PrintStage, Report)> {
-        let (result, half, decode) = self.unwrap_measuring(cfg, fs, result)?;
-        self.render_and_report(cfg, fs, result, half, decode)
+        let (mut result, half, decode) = self.unwrap_measuring(cfg, fs, result)?;
+        let mut stages = std::mem::take(&mut result.stages);
+        let rendered =
+            self.render_and_report(cfg, fs, &result, &mut stages, half, decode, new_scan_id());
+        result.stages = stages;
+        let (ps, report) = rendered?;
+        Ok((result, ps, report))
     }
 
     /// The finger check and unwrap, with the decode metrics against truth measured alongside
@@ -1082,6 +1168,7 @@ impl SimScanner {
                         cfg.file.output.print,
                         ScanContext::of_scan(&result.cloud, &fs.calibration).as_ref(),
                         &mut stages,
+                        || (),
                     )
                 })
             },
@@ -1099,20 +1186,24 @@ impl SimScanner {
         Ok((result, half?, decode))
     }
 
-    /// The render, the unwrap metrics against truth, and the report.
+    /// The render, the unwrap metrics against truth, and the report (of scan `scan_id`); the
+    /// stage times go to `stages` (the result's own, taken out while the result is shared).
+    #[allow(clippy::too_many_arguments)]
     pub fn render_and_report(
         &self,
         cfg: &Config,
         fs: &FrameSet,
-        mut result: ScanResult,
+        result: &ScanResult,
+        stages: &mut Vec<StageTime>,
         half: PrintHalf,
         (decode, decode_ms): (DecodeReport, f64),
-    ) -> Result<(ScanResult, PrintStage, Report)> {
+        scan_id: String,
+    ) -> Result<(PrintStage, Report)> {
         let ps = print_render(
             half,
             &cfg.file.unwrap,
             ScanContext::of_scan(&result.cloud, &fs.calibration).as_ref(),
-            &mut result.stages,
+            stages,
         )?;
         let mut unwrap = ps.report();
         crate::progress::enter("truth metrics");
@@ -1123,21 +1214,21 @@ impl SimScanner {
         let decode = Some(decode);
         // Measuring against truth is the simulator's cost, not the scanner's: its own stage
         // (the decode part ran alongside the unwrap).
-        result.stages.push(StageTime {
+        stages.push(StageTime {
             stage: "truth metrics".into(),
             wall_ms: t0.elapsed().as_secs_f64() * 1e3 + decode_ms,
         });
         let report = Report {
             rollscan_version: env!("CARGO_PKG_VERSION"),
             finger_position: FingerLabel::of(cfg),
-            scan_id: new_scan_id(),
+            scan_id,
             source: Source {
                 kind: "simulated",
                 frameset: None,
                 seed: Some(self.rig.params.seed),
             },
-            stages: result.stages.clone(),
-            cameras: camera_reports(&result),
+            stages: stages.clone(),
+            cameras: camera_reports(result),
             cloud: CloudReport {
                 file: "cloud.ply",
                 points: result.cloud.len(),
@@ -1147,7 +1238,7 @@ impl SimScanner {
             decode,
             unwrap,
         };
-        Ok((result, ps, report))
+        Ok((ps, report))
     }
 }
 
@@ -1462,6 +1553,8 @@ pub struct ScanJob {
     half: Option<PrintHalf>,
     decode: Option<(DecodeReport, f64)>,
     written: Option<(PrintStage, Report)>,
+    /// The scan folder with its cloud.ply, staged during [`ScanStage::Render`].
+    staged: Option<StagingDir>,
     /// The committed scan folder, after [`ScanStage::Write`].
     pub folder: Option<PathBuf>,
 }
@@ -1486,6 +1579,7 @@ impl ScanJob {
             half: None,
             decode: None,
             written: None,
+            staged: None,
             folder: None,
         }
     }
@@ -1529,7 +1623,11 @@ pub fn run_stage(stage: ScanStage, processor: &Processor, mut job: ScanJob) -> R
             let mut result = job.result.take().ok_or_else(|| missing("cloud"))?;
             match processor {
                 Processor::Sim(s) => {
-                    let (result, half, decode) = s.unwrap_measuring(&cfg, &fs, result)?;
+                    let (mut result, half, decode) = s.unwrap_measuring(&cfg, &fs, result)?;
+                    // The decode metrics (beside the unwrap) were the grids' last reader.
+                    if !half.refused() {
+                        result.cameras.iter_mut().for_each(|c| c.release_grids());
+                    }
                     job.result = Some(result);
                     job.half = Some(half);
                     job.decode = Some(decode);
@@ -1542,6 +1640,8 @@ pub fn run_stage(stage: ScanStage, processor: &Processor, mut job: ScanJob) -> R
                         cfg.file.output.print,
                         ScanContext::of_scan(&result.cloud, &fs.calibration).as_ref(),
                         &mut result.stages,
+                        // A finger: no schedule diagnosis will re-triangulate the cameras.
+                        || result.cameras.iter_mut().for_each(|c| c.release_grids()),
                     )
                     .context("unwrapping failed")?;
                     job.result = Some(result);
@@ -1550,27 +1650,99 @@ pub fn run_stage(stage: ScanStage, processor: &Processor, mut job: ScanJob) -> R
             }
         }
         ScanStage::Render => {
-            let result = job.result.take().ok_or_else(|| missing("cloud"))?;
+            let mut result = job.result.take().ok_or_else(|| missing("cloud"))?;
             let half = job.half.take().ok_or_else(|| missing("unwrap"))?;
-            let (result, ps, report) = match processor {
-                Processor::Sim(s) => {
-                    let decode = job.decode.take().ok_or_else(|| missing("decode metrics"))?;
-                    s.render_and_report(&cfg, &fs, result, half, decode)?
+            let decode = match processor {
+                Processor::Sim(_) => {
+                    Some(job.decode.take().ok_or_else(|| missing("decode metrics"))?)
                 }
-                Processor::Hardware(_) => {
-                    let mut result = result;
-                    let ps = print_render(
+                Processor::Hardware(_) => None,
+            };
+            let scan_id = new_scan_id();
+            // cloud.ply (with each point's print position: the print's origin is known from the
+            // unwrap) and the recorded frames are written and their fsyncs started on a thread
+            // of their own while the print renders: the scan folder's biggest file and its
+            // fsync leave the path to the commit. The folder stays staged (hidden, removed if
+            // the scan fails) until the write stage commits it.
+            let frame = half
+                .unwrapped
+                .as_ref()
+                .and_then(unwrap::print_extent)
+                .map(|e| ([e[0], e[1]], cfg.file.unwrap.ppi));
+            let coords = PrintCoords::of(&cfg, half.unwrapped.as_ref(), frame);
+            let mut stages = std::mem::take(&mut result.stages);
+            let (rendered, staged) = std::thread::scope(|scope| {
+                let writer = std::thread::Builder::new()
+                    .name("rollscan-cloud".into())
+                    .spawn_scoped(scope, || {
+                        stage_folder(
+                            &job.spool,
+                            &cfg,
+                            &result.cloud,
+                            coords.as_ref(),
+                            &scan_id,
+                            job.record.then_some(&*fs),
+                        )
+                    });
+                let rendered = match (processor, decode) {
+                    (Processor::Sim(s), Some(decode)) => s
+                        .render_and_report(
+                            &cfg,
+                            &fs,
+                            &result,
+                            &mut stages,
+                            half,
+                            decode,
+                            scan_id.clone(),
+                        )
+                        .map(|(ps, report)| (ps, Some(report))),
+                    _ => print_render(
                         half,
                         &cfg.file.unwrap,
                         ScanContext::of_scan(&result.cloud, &fs.calibration).as_ref(),
-                        &mut result.stages,
+                        &mut stages,
                     )
-                    .context("unwrapping failed")?;
+                    .context("unwrapping failed")
+                    .map(|ps| (ps, None)),
+                };
+                let staged = match writer {
+                    Ok(w) => w
+                        .join()
+                        .unwrap_or_else(|_| Err(anyhow::anyhow!("the cloud.ply writer panicked"))),
+                    // No thread to be had: written here, after the print.
+                    Err(_) => stage_folder(
+                        &job.spool,
+                        &cfg,
+                        &result.cloud,
+                        coords.as_ref(),
+                        &scan_id,
+                        job.record.then_some(&*fs),
+                    ),
+                };
+                (rendered, staged)
+            });
+            result.stages = stages;
+            let (ps, report) = rendered?;
+            let staged = staged?;
+            if let (Some(out), Some((origin_mm, ppi))) = (&ps.out, frame)
+                && coords.is_some()
+                && (out.print.origin_mm != origin_mm || out.print.ppi != ppi)
+            {
+                anyhow::bail!(
+                    "internal error: the print's frame ({:?} mm, {} ppi) is not the one cloud.ply's \
+                     print positions were written for ({origin_mm:?} mm, {ppi} ppi)",
+                    out.print.origin_mm,
+                    out.print.ppi
+                );
+            }
+            let report = match report {
+                Some(r) => r,
+                None => {
                     refuse_wrong_schedule(&fs, prepared, &mut result, &cfg, &ps)?;
-                    let report = Report {
+                    Report {
                         rollscan_version: env!("CARGO_PKG_VERSION"),
                         finger_position: FingerLabel::of(&cfg),
-                        scan_id: new_scan_id(),
+                        scan_id,
                         source: Source {
                             kind: "hardware",
                             frameset: None,
@@ -1586,16 +1758,17 @@ pub fn run_stage(stage: ScanStage, processor: &Processor, mut job: ScanJob) -> R
                         no_print: ps.no_print.clone(),
                         decode: None,
                         unwrap: ps.report(),
-                    };
-                    (result, ps, report)
+                    }
                 }
             };
             job.result = Some(result);
             job.written = Some((ps, report));
+            job.staged = Some(staged);
         }
         ScanStage::Write => {
             let result = job.result.take().ok_or_else(|| missing("cloud"))?;
             let (ps, report) = job.written.take().ok_or_else(|| missing("report"))?;
+            let staged = job.staged.take().ok_or_else(|| missing("staged folder"))?;
             log_decode(&report);
             if !crate::progress::begin_commit() {
                 anyhow::bail!(
@@ -1604,14 +1777,7 @@ pub fn run_stage(stage: ScanStage, processor: &Processor, mut job: ScanJob) -> R
                 );
             }
             let t0 = Instant::now();
-            let dir = write_scan(
-                &job.spool,
-                &cfg,
-                &result,
-                ps.out.as_ref(),
-                &report,
-                job.record.then_some(&*fs),
-            )?;
+            let dir = finish_folder(staged, &cfg, &result.cloud.points, ps.out.as_ref(), &report)?;
             tracing::debug!(
                 "{}: written in {:.0} ms",
                 dir.display(),

@@ -41,6 +41,39 @@ pub struct CameraResult {
     pub points: CameraPoints,
     /// Triangulated points dropped as outside the working volume.
     pub outside_working_volume: usize,
+    /// Once [`CameraResult::release_grids`] has freed the grids: the decoded pixels and valid
+    /// points they held.
+    released: Option<(usize, usize)>,
+}
+
+impl CameraResult {
+    /// Pixels with a decoded projector coordinate.
+    pub fn decoded(&self) -> usize {
+        self.released.map_or_else(|| self.phase.decoded(), |r| r.0)
+    }
+
+    /// Pixels with a triangulated point (in the working volume).
+    pub fn valid_points(&self) -> usize {
+        self.released.map_or_else(|| self.points.valid(), |r| r.1)
+    }
+
+    /// Frees the per-pixel grids (the phase map's coordinates, modulation and texture and the
+    /// point grid: ~31 MB a 1280×1024 camera) once the scan has its cloud and the stages after
+    /// the unwrap read only the counts the report needs, which are kept.
+    pub fn release_grids(&mut self) {
+        if self.released.is_none() {
+            self.released = Some((self.phase.decoded(), self.points.valid()));
+            self.phase.coord = Vec::new();
+            self.phase.modulation = Vec::new();
+            self.phase.texture = Vec::new();
+            self.points.points = Vec::new();
+        }
+    }
+
+    /// Whether [`CameraResult::release_grids`] freed the grids.
+    pub fn released(&self) -> bool {
+        self.released.is_some()
+    }
 }
 
 pub struct ScanResult {
@@ -161,6 +194,7 @@ pub fn decode_camera(
         phase,
         points,
         outside_working_volume: 0,
+        released: None,
     })
 }
 
@@ -266,6 +300,10 @@ pub fn diagnose_schedule(
     checks: &CheckParams,
     finger: &FingerParams,
 ) -> Option<String> {
+    // Released grids (a scan that was not refused) have nothing to re-triangulate.
+    if result.cameras.iter().any(CameraResult::released) {
+        return None;
+    }
     let volume = checks.volume(&fs.calibration)?;
     alternative_schedules(&fs.schedule)
         .into_iter()

@@ -28,24 +28,42 @@ pub fn ply_bytes_with(
     encoding: PlyEncoding,
     extra: &[(&str, &[f32])],
 ) -> Vec<u8> {
+    let columns: Vec<(&str, &[f32])> = extra
+        .iter()
+        .copied()
+        .filter(|e| e.1.len() == cloud.len())
+        .collect();
+    let values: Vec<Box<dyn Fn(usize) -> f32 + Sync>> = columns
+        .iter()
+        .map(|&(_, v)| Box::new(move |i: usize| v[i]) as Box<dyn Fn(usize) -> f32 + Sync>)
+        .collect();
+    let extra: Vec<Column> = columns
+        .iter()
+        .zip(&values)
+        .map(|(&(name, _), v)| (name, &**v))
+        .collect();
     let mut out = Vec::with_capacity(cloud.len() * 27 + 300);
     // Writing into a Vec cannot fail.
-    let _ = write_ply_with(&mut out, cloud, encoding, extra);
+    let _ = write_ply_with(&mut out, cloud, encoding, &extra);
     out
 }
+
+/// An extra per-vertex float property for [`write_ply_with`]: its name and the value of point
+/// `i` (computed as the records are encoded, so a derived column is never held whole).
+pub type Column<'a> = (&'a str, &'a (dyn Fn(usize) -> f32 + Sync));
 
 /// Points per block of the binary writer: encoded in parallel into a reused buffer (~1 MB for a
 /// scan's records) and written, so a scan's 26 MB cloud is never held whole a second time.
 const BLOCK_POINTS: usize = 32 * 1024;
 
-/// Writes [`ply_bytes_with`]'s bytes to `w`, the binary records block by block.
+/// Writes [`ply_bytes_with`]'s bytes to `w`, the binary records block by block; the extra
+/// properties' values come from their [`Column`]s.
 pub fn write_ply_with(
     w: &mut impl Write,
     cloud: &PointCloud,
     encoding: PlyEncoding,
-    extra: &[(&str, &[f32])],
+    extra: &[Column],
 ) -> std::io::Result<()> {
-    let extra: Vec<&(&str, &[f32])> = extra.iter().filter(|e| e.1.len() == cloud.len()).collect();
     let fmt = match encoding {
         PlyEncoding::Binary => "binary_little_endian",
         PlyEncoding::Ascii => "ascii",
@@ -64,14 +82,14 @@ pub fn write_ply_with(
     if colors.is_some() {
         header.push_str("property uchar red\nproperty uchar green\nproperty uchar blue\n");
     }
-    for (name, _) in &extra {
+    for (name, _) in extra {
         header.push_str(&format!("property float {name}\n"));
     }
     header.push_str("end_header\n");
     w.write_all(header.as_bytes())?;
     if encoding == PlyEncoding::Ascii {
         let mut out = Vec::new();
-        append_records(&mut out, encoding, cloud, normals, colors, &extra);
+        append_records(&mut out, encoding, cloud, normals, colors, extra);
         return w.write_all(&out);
     }
     // Fixed-size records at fixed offsets, filled in parallel: the same bytes as appending them
@@ -99,8 +117,8 @@ pub fn write_ply_with(
                 if let Some(c) = colors {
                     put(&c[i]);
                 }
-                for (_, v) in &extra {
-                    put(&v[i].to_le_bytes());
+                for (_, v) in extra {
+                    put(&v(i).to_le_bytes());
                 }
             });
         w.write_all(&buf[..rec * n])?;
@@ -115,7 +133,7 @@ fn append_records(
     cloud: &PointCloud,
     normals: Option<&Vec<[f32; 3]>>,
     colors: Option<&Vec<[u8; 3]>>,
-    extra: &[&(&str, &[f32])],
+    extra: &[Column],
 ) {
     for (i, p) in cloud.points.iter().enumerate() {
         match encoding {
@@ -130,7 +148,7 @@ fn append_records(
                     out.extend_from_slice(&c[i]);
                 }
                 for (_, v) in extra {
-                    out.extend_from_slice(&v[i].to_le_bytes());
+                    out.extend_from_slice(&v(i).to_le_bytes());
                 }
             }
             PlyEncoding::Ascii => {
@@ -143,7 +161,7 @@ fn append_records(
                     let _ = write!(out, " {} {} {}", c[i][0], c[i][1], c[i][2]);
                 }
                 for (_, v) in extra {
-                    let _ = write!(out, " {}", v[i]);
+                    let _ = write!(out, " {}", v(i));
                 }
                 out.push(b'\n');
             }
@@ -457,7 +475,12 @@ mod tests {
             let got = ply_bytes_with(&c, PlyEncoding::Binary, &extra);
             let head = find(&got, b"end_header\n").unwrap() + 11;
             let mut want = got[..head].to_vec();
-            let refs: Vec<&(&str, &[f32])> = extra.iter().collect();
+            let (fu, fv) = (|i: usize| u[i], |i: usize| v[i]);
+            let refs: Vec<Column> = if mask & 4 != 0 {
+                vec![("print_u", &fu), ("print_v", &fv)]
+            } else {
+                Vec::new()
+            };
             append_records(
                 &mut want,
                 PlyEncoding::Binary,

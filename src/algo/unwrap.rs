@@ -116,8 +116,9 @@ pub struct Unwrapped {
     pub base: BaseSurface,
     /// Print-frame (u, w) of every base grid vertex, mm (NaN off the scan).
     pub vertex_uw: Vec<[f64; 2]>,
-    /// Print-frame position of every cloud point, mm.
-    pub point_uw: Vec<[f32; 2]>,
+    /// Print-frame position of every cloud point, mm (shared: the scan's cloud.ply is written
+    /// from it while the print renders).
+    pub point_uw: std::sync::Arc<Vec<[f32; 2]>>,
     /// The print's fine grid and every cloud point's cell in it (`u32::MAX` outside), from the
     /// base coordinates the unwrap computed, so binning a signal does not transform the points
     /// again; `None` when the grid cannot be built ([`Unwrapped::fine`] says why) and once
@@ -297,7 +298,7 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         method: p.method,
         base,
         vertex_uw,
-        point_uw: Vec::new(),
+        point_uw: Default::default(),
         point_cells: None,
         ridge_mm: Vec::new(),
         flattening,
@@ -305,13 +306,15 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         relaxation,
         crease_mm: crease.map(|v| y_tip - v),
     };
-    (out.point_uw, out.ridge_mm) = based
+    let point_uw: Vec<[f32; 2]>;
+    (point_uw, out.ridge_mm) = based
         .par_iter()
         .map(|c| {
             let uw = out.map_base(c[0], c[1]);
             ([uw[0] as f32, uw[1] as f32], c[2] as f32)
         })
         .unzip();
+    out.point_uw = std::sync::Arc::new(point_uw);
     out.point_cells = FineGrid::of(points.len(), &out.base)
         .ok()
         .map(|grid| PointCells {
@@ -668,14 +671,11 @@ pub fn ridge_map(un: &Unwrapped) -> Result<(FineGrid, Vec<f64>), AlgoError> {
 
 /// Renders a signal given on the fine grid (positive on ridges; NaN where there is none) as a
 /// print, as [`render_print`] does the height.
-pub fn render_map(
-    un: &Unwrapped,
-    fine: &FineGrid,
-    hmap: &[f64],
-    ppi: f64,
-) -> Result<Print, AlgoError> {
-    let g = &un.base.grid;
-    // Print raster over the unwrapped extent.
+/// The extent of the unwrapped base vertices in the print frame, `[u0, w0, u1, w1]` mm (None
+/// when none was unwrapped). The print's raster starts at (u0, w0): [`render_map`]'s
+/// [`Print::origin_mm`], known before the print is rendered (the scan's cloud.ply, with each
+/// point's print position, is written while the print renders).
+pub fn print_extent(un: &Unwrapped) -> Option<[f64; 4]> {
     let (mut u0, mut u1, mut w0, mut w1) = (
         f64::INFINITY,
         f64::NEG_INFINITY,
@@ -688,9 +688,20 @@ pub fn render_map(
         w0 = w0.min(v[1]);
         w1 = w1.max(v[1]);
     }
-    if u0 > u1 || w0 > w1 {
+    (u0 <= u1 && w0 <= w1).then_some([u0, w0, u1, w1])
+}
+
+pub fn render_map(
+    un: &Unwrapped,
+    fine: &FineGrid,
+    hmap: &[f64],
+    ppi: f64,
+) -> Result<Print, AlgoError> {
+    let g = &un.base.grid;
+    // Print raster over the unwrapped extent.
+    let Some([u0, w0, u1, w1]) = print_extent(un) else {
         return Err(AlgoError::Degenerate("no base vertex was unwrapped".into()));
-    }
+    };
     let k = ppi / 25.4;
     let pixels = ((u1 - u0) * k + 1.0) * ((w1 - w0) * k + 1.0);
     if pixels.is_nan() || pixels > crate::limits::MAX_IMAGE_PIXELS as f64 {
