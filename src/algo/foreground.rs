@@ -21,10 +21,10 @@ pub fn print_foreground(covered: &[bool], w: usize, h: usize, smooth_px: f64) ->
     let s = super::base::Smoother::unit(w, h, smooth_px.max(0.5), 0.0).smooth(&c);
     let mask: Vec<bool> = s.par_iter().map(|v| *v >= 0.5).collect();
     let r2 = smooth_px.max(0.5).powi(2);
-    let dilate = |m: &[bool]| -> Vec<bool> { edt_sq(m, w, h).iter().map(|d| *d <= r2).collect() };
+    let dilate = |m: &[bool]| -> Vec<bool> { within(m, w, h, r2) };
     let erode = |m: &[bool]| -> Vec<bool> {
         let bg: Vec<bool> = m.iter().map(|v| !v).collect();
-        edt_sq(&bg, w, h).iter().map(|d| *d > r2).collect()
+        within(&bg, w, h, r2).iter().map(|&n| !n).collect()
     };
     let closed = erode(&dilate(&mask));
     let mut mask = dilate(&erode(&closed));
@@ -33,10 +33,62 @@ pub fn print_foreground(covered: &[bool], w: usize, h: usize, smooth_px: f64) ->
     mask
 }
 
+/// Whether each pixel's squared Euclidean distance (pixels) to the nearest `source` pixel is at
+/// most `r2`: [`edt_sq`] ≤ `r2`, which is what the closing and opening ask of it, for every
+/// raster (unit test). The same separable minimum, d(x, y)² = min over y′ of (y − y′)² + g(x, y′)
+/// with g each row's squared distance to its nearest source, but taken only over
+/// |y − y′| ≤ ⌊√r2⌋ — a farther row adds more than `r2` on its own — and row by row over whole
+/// rows, so it reads contiguous memory, needs no transpose and vectorises. Every sum is of
+/// integers below 2⁵³, so exact: the minimum is the transform's wherever it is ≤ `r2`.
+fn within(source: &[bool], w: usize, h: usize, r2: f64) -> Vec<bool> {
+    // Any value above every r2 the window could reach: a row with no source.
+    const FAR: f64 = 1e20;
+    let mut g = vec![FAR; w * h];
+    if w == 0 || h == 0 {
+        return Vec::new();
+    }
+    g.par_chunks_mut(w)
+        .zip(source.par_chunks(w))
+        .for_each(|(row, src)| {
+            if src.contains(&true) {
+                nearest_in_row(src, row);
+            }
+        });
+    let reach = r2.max(0.0).sqrt().floor().min(h as f64) as usize;
+    let mut out = vec![false; w * h];
+    out.par_chunks_mut(w).enumerate().for_each_init(
+        || vec![0f64; w],
+        |best, (y, out)| {
+            best.copy_from_slice(&g[y * w..(y + 1) * w]);
+            for dy in 1..=reach {
+                let d2 = (dy * dy) as f64;
+                let mut take = |yy: usize| {
+                    for (b, &v) in best.iter_mut().zip(&g[yy * w..(yy + 1) * w]) {
+                        let c = v + d2;
+                        *b = if c < *b { c } else { *b };
+                    }
+                };
+                if y >= dy {
+                    take(y - dy);
+                }
+                if y + dy < h {
+                    take(y + dy);
+                }
+            }
+            for (o, &b) in out.iter_mut().zip(best.iter()) {
+                *o = b <= r2;
+            }
+        },
+    );
+    out
+}
+
 /// Squared Euclidean distance (pixels) from every pixel to the nearest `source` pixel of the
 /// raster (1e20 where there is none): the exact separable transform, a lower envelope of
 /// parabolas per row, then per column (the columns as rows of the transposed raster, so both
-/// passes read contiguous memory; each pixel's arithmetic is the same in either layout).
+/// passes read contiguous memory; each pixel's arithmetic is the same in either layout). The
+/// definition [`within`] is tested against.
+#[cfg(test)]
 fn edt_sq(source: &[bool], w: usize, h: usize) -> Vec<f64> {
     const FAR: f64 = 1e20;
     let mut g: Vec<f64> = source.iter().map(|&b| if b { 0.0 } else { FAR }).collect();
@@ -84,6 +136,7 @@ fn nearest_in_row(src: &[bool], out: &mut [f64]) {
 }
 
 /// The `w × h` row-major raster `a` as `h × w`, in tiles (rows of tiles in parallel).
+#[cfg(test)]
 fn transpose(a: &[f64], w: usize, h: usize) -> Vec<f64> {
     const TILE: usize = 32;
     let mut out = vec![0.0; a.len()];
@@ -106,12 +159,14 @@ fn transpose(a: &[f64], w: usize, h: usize) -> Vec<f64> {
 
 /// One dimension of [`edt_sq`]: d(p) = min_q (p − q)² + f(q), with its buffers kept between
 /// rows.
+#[cfg(test)]
 struct Dt1d {
     d: Vec<f64>,
     v: Vec<usize>,
     z: Vec<f64>,
 }
 
+#[cfg(test)]
 impl Dt1d {
     fn new(n: usize) -> Dt1d {
         Dt1d {
@@ -299,6 +354,37 @@ mod tests {
             let want = edt_sq_reference(&src, w, h);
             let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&fast), bits(&want), "{w}×{h} at {density}");
+        }
+    }
+
+    /// The disc test by a bounded window equals the distance transform's threshold on rasters
+    /// of every density (rows and columns without a source, one row, one column, one pixel),
+    /// at the radii the print uses (σ ≈ 9.8 px at 500 ppi) and at ones below a pixel.
+    #[test]
+    fn disc_test_equals_the_distance_transform_threshold() {
+        let mut rnd = crate::algo::test_shapes::uniform(0x2d35_8dcc_aa6c_78a5);
+        for (w, h, density) in [
+            (97, 61, 0.02),
+            (120, 90, 0.0005),
+            (40, 33, 0.5),
+            (1, 29, 0.1),
+            (29, 1, 0.1),
+            (1, 1, 1.0),
+            (300, 7, 0.001),
+            (64, 64, 0.0),
+        ] {
+            let src: Vec<bool> = (0..w * h)
+                .map(|i| (i / w) % 5 != 2 && rnd() < density || (i % w) % 37 == 36 && rnd() < 0.3)
+                .collect();
+            let d = edt_sq(&src, w, h);
+            for r2 in [0.25, 1.0, 2.0, 24.5, 96.8, 97.0, 400.0] {
+                let want: Vec<bool> = d.iter().map(|v| *v <= r2).collect();
+                assert_eq!(
+                    within(&src, w, h, r2),
+                    want,
+                    "{w}×{h} at {density}, r² {r2}"
+                );
+            }
         }
     }
 
