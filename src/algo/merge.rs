@@ -500,16 +500,35 @@ impl CosineGrids {
             dims,
             max: Vec::new(),
         };
+        // Each view's pixels in parallel chunks, each into a grid of its own, the grids then
+        // combined: a greatest value does not depend on the order it is taken in (no NaN is
+        // ever compared: only finite cosines are entered), so these are the grids of one pass.
+        let cells = dims[0] * dims[1] * dims[2];
         g.max = (0..views.len())
             .into_par_iter()
             .map(|v| {
-                let mut m = vec![f32::NEG_INFINITY; dims[0] * dims[1] * dims[2]];
-                for (p, n) in views[v].points.points.iter().zip(&normals[v]) {
-                    if p.iter().all(|c| c.is_finite()) && n[3].is_finite() {
-                        let c = g.clamped_cell(*p);
-                        m[c] = m[c].max(n[3]);
-                    }
-                }
+                let mut m = views[v]
+                    .points
+                    .points
+                    .par_chunks(64 * 1024)
+                    .zip(normals[v].par_chunks(64 * 1024))
+                    .fold(
+                        || vec![f32::NEG_INFINITY; cells],
+                        |mut m, (ps, ns)| {
+                            for (p, n) in ps.iter().zip(ns) {
+                                if p.iter().all(|c| c.is_finite()) && n[3].is_finite() {
+                                    let c = g.clamped_cell(*p);
+                                    m[c] = m[c].max(n[3]);
+                                }
+                            }
+                            m
+                        },
+                    )
+                    .reduce_with(|mut a, b| {
+                        a.iter_mut().zip(&b).for_each(|(x, y)| *x = x.max(*y));
+                        a
+                    })
+                    .unwrap_or_else(|| vec![f32::NEG_INFINITY; cells]);
                 dilate(&mut m, dims);
                 m
             })
@@ -517,15 +536,21 @@ impl CosineGrids {
         g
     }
 
-    /// `p` in cell units along each axis (floored; out of range outside the grid).
+    /// `p` in cell units along each axis (not floored: out of range outside the grid).
+    ///
+    /// The cell along an axis is the floor of this, but [`CosineGrids::cell`] and
+    /// [`CosineGrids::clamped_cell`] take it only where it is ≥ 0 (or clamp it to 0), and there
+    /// the conversion to an integer, which truncates, floors: the same cells as `f32::floor`
+    /// (which is a libm call on baseline x86-64, three per point), for every input.
     fn coords(&self, p: [f32; 3]) -> [f32; 3] {
-        [0, 1, 2].map(|k| ((p[k] - self.min[k]) * self.inv_cell).floor())
+        [0, 1, 2].map(|k| (p[k] - self.min[k]) * self.inv_cell)
     }
 
-    /// The cell holding `p`, None outside the grid.
+    /// The cell holding `p`, None outside the grid. (floor(x) ≥ 0 ⇔ x ≥ 0, and for those
+    /// floor(x) < n ⇔ x < n.)
     fn cell(&self, p: [f32; 3]) -> Option<usize> {
         let c = self.coords(p);
-        let inside = (0..3).all(|k| c[k] >= 0.0 && (c[k] as usize) < self.dims[k]);
+        let inside = (0..3).all(|k| c[k] >= 0.0 && c[k] < self.dims[k] as f32);
         inside.then(|| self.index(c.map(|v| v as usize)))
     }
 
