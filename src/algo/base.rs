@@ -548,12 +548,13 @@ pub fn surface_base_with_coords(
     }
     let n = grid.nu * grid.nv;
     // Each point's nearest vertex in parallel, then the sums in point order (the same sums).
+    // (`round_f64` is `f64::round` without its libm call.)
     let nearest: Vec<u32> = cyl
         .par_iter()
         .map(|c| {
             let (u, w) = grid.cell(c[0], c[1]);
-            ((w.round() as usize).min(grid.nv - 1) * grid.nu
-                + (u.round() as usize).min(grid.nu - 1)) as u32
+            ((super::round_f64(w) as usize).min(grid.nv - 1) * grid.nu
+                + (super::round_f64(u) as usize).min(grid.nu - 1)) as u32
         })
         .collect();
     let (mut sum, mut cnt) = (vec![0.0; n], vec![0.0; n]);

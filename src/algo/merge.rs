@@ -419,9 +419,8 @@ fn merge(
             .par_iter()
             .map(|o| {
                 let (v, i) = view_of(o);
-                let g = (v.texture[i] / v.full_scale * 255.0)
-                    .round()
-                    .clamp(0.0, 255.0) as u8;
+                let g =
+                    super::round_f32(v.texture[i] / v.full_scale * 255.0).clamp(0.0, 255.0) as u8;
                 [g, g, g]
             })
             .collect(),

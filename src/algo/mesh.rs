@@ -135,7 +135,9 @@ impl TriMesh {
 
 impl TriMesh {
     /// The same vertices with only the triangles of the largest edge-connected component.
-    pub fn largest_component(&self) -> TriMesh {
+    /// A mesh that is one component already (the usual scan) is returned as it is: the same
+    /// mesh the rebuild would give (every triangle, in order), without rebuilding its adjacency.
+    pub fn largest_component(self) -> TriMesh {
         let nt = self.tris.len();
         let mut comp = vec![u32::MAX; nt];
         let mut sizes = Vec::new();
@@ -161,8 +163,11 @@ impl TriMesh {
             }
             sizes.push(size);
         }
+        if sizes.len() <= 1 {
+            return self;
+        }
         let Some(best) = (0..sizes.len()).max_by_key(|&i| sizes[i]) else {
-            return self.clone();
+            return self;
         };
         let tris = self
             .tris
@@ -171,6 +176,6 @@ impl TriMesh {
             .filter(|(_, c)| **c as usize == best)
             .map(|(t, _)| *t)
             .collect();
-        TriMesh::new(self.verts.clone(), tris)
+        TriMesh::new(self.verts, tris)
     }
 }

@@ -193,7 +193,11 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
     based
         .par_iter_mut()
         .for_each(|c| c[2] -= base.radius_at(c[0], c[1]));
-    base.mesh = base.mesh.largest_component();
+    base.mesh = std::mem::replace(
+        &mut base.mesh,
+        super::mesh::TriMesh::new(Vec::new(), Vec::new()),
+    )
+    .largest_component();
     let t_base = t0.elapsed();
     let g = base.grid.clone();
     let on_mesh: Vec<bool> = base.mesh.vert_tris.iter().map(|t| !t.is_empty()).collect();
@@ -353,7 +357,7 @@ fn find_crease(base: &BaseSurface, based: &[[f64; 3]], y_tip: f64) -> Option<f64
     let mut acc = vec![(0.0f64, 0.0f64, 0usize); g.nv];
     for c in based {
         if c[2].is_finite() && c[0].abs() <= 0.6 && c[1] <= base.frame.cap_y.min(y_tip) {
-            let j = ((c[1] - g.y0) / g.dy).round();
+            let j = super::round_f64((c[1] - g.y0) / g.dy);
             if j >= 0.0 && (j as usize) < g.nv {
                 let a = &mut acc[j as usize];
                 a.0 += c[2];
@@ -515,8 +519,8 @@ impl FineGrid {
     pub fn cell_of(&self, theta: f64, v: f64, base: &BaseSurface) -> u32 {
         let g = &base.grid;
         let (i, j) = (
-            ((theta - g.theta0) / self.dtheta).round(),
-            ((v - g.y0) / self.cell_mm).round(),
+            super::round_f64((theta - g.theta0) / self.dtheta),
+            super::round_f64((v - g.y0) / self.cell_mm),
         );
         if i >= 0.0 && j >= 0.0 && (i as usize) < self.nu && (j as usize) < self.nv {
             (j as usize * self.nu + i as usize) as u32
