@@ -185,14 +185,6 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
         FrameShape::Cylinder
     };
     let (mut base, mut based) = surface_base_with_coords(points, &p.base, frame)?;
-    // Every point's base coordinates and its height above the base: its ridge signal. Turned
-    // in place from the base fit's coordinates (the same frame, so the same values as
-    // transforming the points again), before the flattening: with its stress pairs held once
-    // (`flatten::Pairs`), holding them through it does not raise the unwrap's heap peak
-    // (docs/benchmarks.md: `surface` and `hull`, 55k to 741k points).
-    based
-        .par_iter_mut()
-        .for_each(|c| c[2] -= base.radius_at(c[0], c[1]));
     base.mesh = std::mem::replace(
         &mut base.mesh,
         super::mesh::TriMesh::new(Vec::new(), Vec::new()),
@@ -203,60 +195,76 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
     let on_mesh: Vec<bool> = base.mesh.vert_tris.iter().map(|t| !t.is_empty()).collect();
     // Raw 2D per base vertex, and the reference frame (−R·θ, −y) it must be oriented to.
     let (mut sphere, mut relaxation) = (None, None);
-    let (raw, flattening): (Vec<[f64; 2]>, Option<Flattening>) = match p.method {
-        Method::Surface => {
-            let rim = p.flatten.rim_radii * base.frame.radius_mm;
-            let f = flatten_grid(&base.mesh, g.nu, g.nv, &p.flatten, rim)?;
-            (f.uv.clone(), Some(f))
-        }
-        Method::Hull => {
-            let hr = super::hull::hull_radius(points, &base)?;
-            let verts = (0..g.nu * g.nv)
-                .map(|k| {
-                    let (th, y) = (
-                        g.theta0 + (k % g.nu) as f64 * g.dtheta,
-                        g.y0 + (k / g.nu) as f64 * g.dy,
-                    );
-                    if hr[k].is_finite() {
-                        base.frame.base_to_world(th, y, hr[k]).into()
-                    } else {
-                        [f64::NAN; 3]
-                    }
-                })
-                .collect();
-            let mesh = super::mesh::TriMesh::grid(g.nu, g.nv, verts).largest_component();
-            let rim = p.flatten.rim_radii * base.frame.radius_mm;
-            let f = flatten_grid(&mesh, g.nu, g.nv, &p.flatten, rim)?;
-            (f.uv.clone(), Some(f))
-        }
-        Method::Cylinder => {
-            // The thesis's projection onto the fitted cylinder: (R·θ, y) of each base vertex in
-            // the true cylindrical frame (not the base grid's capsule coordinates).
-            let r = base.frame.radius_mm;
-            let uv = base
-                .mesh
-                .verts
-                .iter()
-                .map(|v| {
-                    let c = base.frame.to_cyl(&Vector3::from(*v));
-                    [r * c[0], c[1]]
-                })
-                .collect();
-            (uv, None)
-        }
-        Method::Equidistant => (super::classic::equidistant(&base), None),
-        Method::Sphere => {
-            let (uv, fit) = super::classic::sphere(&base)?;
-            sphere = Some(fit);
-            (uv, None)
-        }
-        Method::Springs => {
-            let init = super::classic::equidistant(&base);
-            let (uv, r) = super::classic::springs(&base, &init, &p.springs);
-            relaxation = Some(r);
-            (uv, None)
-        }
-    };
+    // Every point's base coordinates and its height above the base: its ridge signal. Turned
+    // in place from the base fit's coordinates (the same frame, so the same values as
+    // transforming the points again), beside the flattening, whose first part (the rim's
+    // depth: one march) keeps one thread: with its stress pairs held once (`flatten::Pairs`),
+    // holding them through it does not raise the unwrap's heap peak (docs/benchmarks.md:
+    // `surface` and `hull`, 55k to 741k points). The flattening reads neither.
+    let (flat, ()) = rayon::join(
+        || -> Result<(Vec<[f64; 2]>, Option<Flattening>), AlgoError> {
+            Ok(match p.method {
+                Method::Surface => {
+                    let rim = p.flatten.rim_radii * base.frame.radius_mm;
+                    let f = flatten_grid(&base.mesh, g.nu, g.nv, &p.flatten, rim)?;
+                    (f.uv.clone(), Some(f))
+                }
+                Method::Hull => {
+                    let hr = super::hull::hull_radius(points, &base)?;
+                    let verts = (0..g.nu * g.nv)
+                        .map(|k| {
+                            let (th, y) = (
+                                g.theta0 + (k % g.nu) as f64 * g.dtheta,
+                                g.y0 + (k / g.nu) as f64 * g.dy,
+                            );
+                            if hr[k].is_finite() {
+                                base.frame.base_to_world(th, y, hr[k]).into()
+                            } else {
+                                [f64::NAN; 3]
+                            }
+                        })
+                        .collect();
+                    let mesh = super::mesh::TriMesh::grid(g.nu, g.nv, verts).largest_component();
+                    let rim = p.flatten.rim_radii * base.frame.radius_mm;
+                    let f = flatten_grid(&mesh, g.nu, g.nv, &p.flatten, rim)?;
+                    (f.uv.clone(), Some(f))
+                }
+                Method::Cylinder => {
+                    // The thesis's projection onto the fitted cylinder: (R·θ, y) of each base vertex in
+                    // the true cylindrical frame (not the base grid's capsule coordinates).
+                    let r = base.frame.radius_mm;
+                    let uv = base
+                        .mesh
+                        .verts
+                        .iter()
+                        .map(|v| {
+                            let c = base.frame.to_cyl(&Vector3::from(*v));
+                            [r * c[0], c[1]]
+                        })
+                        .collect();
+                    (uv, None)
+                }
+                Method::Equidistant => (super::classic::equidistant(&base), None),
+                Method::Sphere => {
+                    let (uv, fit) = super::classic::sphere(&base)?;
+                    sphere = Some(fit);
+                    (uv, None)
+                }
+                Method::Springs => {
+                    let init = super::classic::equidistant(&base);
+                    let (uv, r) = super::classic::springs(&base, &init, &p.springs);
+                    relaxation = Some(r);
+                    (uv, None)
+                }
+            })
+        },
+        || {
+            based
+                .par_iter_mut()
+                .for_each(|c| c[2] -= base.radius_at(c[0], c[1]))
+        },
+    );
+    let (raw, flattening) = flat?;
     let t_flat = t0.elapsed();
     let r = base.frame.radius_mm;
     let reference = |k: usize| {
@@ -331,7 +339,7 @@ pub fn unwrap_cloud(points: &[[f32; 3]], p: &UnwrapParams) -> Result<Unwrapped, 
     drop(based);
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
     tracing::debug!(
-        "unwrap {} points: base and heights {:.1} ms, flattening {:.1} ms, orientation {:.1} ms, \
+        "unwrap {} points: base {:.1} ms, flattening (the heights beside it) {:.1} ms, orientation {:.1} ms, \
          crease {:.1} ms, points mapped {:.1} ms",
         points.len(),
         ms(t_base),
