@@ -110,27 +110,37 @@ impl CylFrame {
                 (a.min(t), b.max(t))
             });
         let band = 0.1 * (thi - tlo);
-        let mean_r = |keep: &dyn Fn(f64) -> bool| {
-            let (s, n) = taus
-                .iter()
-                .filter(|(t, _)| keep(*t))
-                .fold((0.0, 0usize), |(s, n), (_, r)| (s + r, n + 1));
-            s / n.max(1) as f64
-        };
-        let min_r = |keep: &dyn Fn(f64) -> bool| {
-            taus.iter()
-                .filter(|(t, _)| keep(*t))
-                .fold(f64::INFINITY, |m, (_, r)| m.min(*r))
-        };
-        let (mut tip, mut tip_min_r) = (thi, min_r(&|t| t > thi - band));
-        if mean_r(&|t| t > thi - band) > mean_r(&|t| t < tlo + band) {
-            axis = -axis;
-            (tip, tip_min_r) = (-tlo, min_r(&|t| t < tlo + band));
+        // Both end bands' mean and least distance from the axis in one pass: each sum and
+        // minimum takes the same values in the same (point) order as a pass of its own would.
+        let (hi_end, lo_end) = (thi - band, tlo + band);
+        let (mut s_hi, mut n_hi, mut m_hi) = (0.0, 0usize, f64::INFINITY);
+        let (mut s_lo, mut n_lo, mut m_lo) = (0.0, 0usize, f64::INFINITY);
+        for &(t, r) in &taus {
+            if t > hi_end {
+                s_hi += r;
+                n_hi += 1;
+                m_hi = m_hi.min(r);
+            }
+            if t < lo_end {
+                s_lo += r;
+                n_lo += 1;
+                m_lo = m_lo.min(r);
+            }
         }
+        let mean = |s: f64, n: usize| s / n.max(1) as f64;
+        let (mut tip, mut tip_min_r) = (thi, m_hi);
+        if mean(s_hi, n_hi) > mean(s_lo, n_lo) {
+            axis = -axis;
+            (tip, tip_min_r) = (-tlo, m_lo);
+        }
+        // The scanned side and the mean distance from the axis in one pass (the radius's sum
+        // starts at −0, as `Iterator::sum` does).
         let mut ez = Vector3::zeros();
-        for q in points {
+        let mut r_sum = -0.0f64;
+        for (q, &(_, r)) in points.iter().zip(&taus) {
             let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - origin;
             ez += d - axis * d.dot(&axis);
+            r_sum += r;
         }
         let ez = (ez - axis * ez.dot(&axis))
             .try_normalize(1e-12)
@@ -140,7 +150,7 @@ impl CylFrame {
         let ex = axis.cross(&ez);
         // Each point's distance from the axis is the one `taus` holds: turning the axis round
         // negates both it and t, which leaves d − axis·t the same bits.
-        let radius_mm = taus.iter().map(|&(_, r)| r).sum::<f64>() / points.len() as f64;
+        let radius_mm = r_sum / points.len() as f64;
         Ok(CylFrame {
             origin,
             axis,

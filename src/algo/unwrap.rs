@@ -681,8 +681,6 @@ pub fn ridge_map(un: &Unwrapped) -> Result<(FineGrid, Vec<f64>), AlgoError> {
     Ok((fine, map))
 }
 
-/// Renders a signal given on the fine grid (positive on ridges; NaN where there is none) as a
-/// print, as [`render_print`] does the height.
 /// The extent of the unwrapped base vertices in the print frame, `[u0, w0, u1, w1]` mm (None
 /// when none was unwrapped). The print's raster starts at (u0, w0): [`render_map`]'s
 /// [`Print::origin_mm`], known before the print is rendered (the scan's cloud.ply, with each
@@ -703,6 +701,8 @@ pub fn print_extent(un: &Unwrapped) -> Option<[f64; 4]> {
     (u0 <= u1 && w0 <= w1).then_some([u0, w0, u1, w1])
 }
 
+/// Renders a signal given on the fine grid (positive on ridges; NaN where there is none) as a
+/// print, as [`render_print`] does the height.
 pub fn render_map(
     un: &Unwrapped,
     fine: &FineGrid,
