@@ -148,12 +148,24 @@ pub fn flatten_mesh(
     let mut pairs = Pairs::new(mesh, &used, &landmarks, &rows);
     if let Some(d) = &depth {
         // Linear from 1 at `rim_mm` deep to RIM_WEIGHT at the rim, by the shallower end.
+        // Each pair's factor on its own (in parallel blocks, each finding its first pair's row).
         let w = |v: usize| (d[v] / rim_mm).clamp(RIM_WEIGHT, 1.0);
-        for i in 0..mesh.verts.len() {
-            for k in pairs.start[i]..pairs.start[i + 1] {
-                pairs.weight[k] *= w(i).min(w(pairs.other[k] as usize));
-            }
-        }
+        const CHUNK: usize = 4096;
+        let (start, other) = (&pairs.start, &pairs.other);
+        pairs
+            .weight
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(c, ws)| {
+                let k0 = c * CHUNK;
+                let mut i = start.partition_point(|&s| s <= k0) - 1;
+                for (k, wk) in (k0..).zip(ws.iter_mut()) {
+                    while start[i + 1] <= k {
+                        i += 1;
+                    }
+                    *wk *= w(i).min(w(other[k] as usize));
+                }
+            });
     }
     let stress_mds = pairs.stress(&uv);
     let t_pairs = t0.elapsed();
@@ -372,7 +384,106 @@ struct Pairs {
 }
 
 impl Pairs {
+    /// [`Pairs::new_reference`]'s pairs, each row built on its own, rows in parallel: a row's
+    /// pairs are its mesh neighbours (by index, edge lengths), then per landmark in turn either
+    /// that landmark at the row's geodesic distance or — in the landmark's own row — every
+    /// other used vertex at its distance, exactly the order the reference's visit appends them
+    /// in (unit test: every array bit for bit).
     fn new(mesh: &TriMesh, used: &[u32], landmarks: &[u32], rows: &[Vec<f64>]) -> Pairs {
+        let n = mesh.verts.len();
+        let kept = |d: f64| d > 1e-12;
+        let mut in_use = vec![false; n];
+        for &v in used {
+            in_use[v as usize] = true;
+        }
+        let neighbours = |v: u32, nb: &mut Vec<u32>| {
+            nb.clear();
+            nb.extend(
+                mesh.vert_tris[v as usize]
+                    .iter()
+                    .flat_map(|&t| mesh.tris[t as usize])
+                    .filter(|&w| w != v),
+            );
+            nb.sort_unstable();
+            nb.dedup();
+        };
+        // Every pair of row r, in order, to `emit(other, distance)` (kept or not).
+        let row_pairs = |r: u32, nb: &mut Vec<u32>, emit: &mut dyn FnMut(u32, f64)| {
+            let r_used = in_use[r as usize];
+            if r_used {
+                let pr = mesh.vertex(r);
+                neighbours(r, nb);
+                for &w in nb.iter() {
+                    emit(w, (mesh.vertex(w) - pr).norm());
+                }
+            }
+            for (k, &l) in landmarks.iter().enumerate() {
+                if l == r {
+                    for &v in used {
+                        if v != r {
+                            emit(v, rows[k][v as usize]);
+                        }
+                    }
+                } else if r_used {
+                    emit(l, rows[k][r as usize]);
+                }
+            }
+        };
+        let counts: Vec<usize> = (0..n as u32)
+            .into_par_iter()
+            .map_init(Vec::new, |nb, r| {
+                let mut c = 0;
+                row_pairs(r, nb, &mut |_, d| c += kept(d) as usize);
+                c
+            })
+            .collect();
+        let mut start = vec![0usize; n + 1];
+        for i in 0..n {
+            start[i + 1] = start[i] + counts[i];
+        }
+        let total = start[n];
+        let (mut other, mut dist, mut weight) =
+            (vec![0u32; total], vec![0.0; total], vec![0.0; total]);
+        // Contiguous groups of rows, each filling its own part of the arrays.
+        const GROUP: usize = 256;
+        let mut parts = Vec::with_capacity(n.div_ceil(GROUP));
+        let (mut o, mut d, mut w) = (&mut other[..], &mut dist[..], &mut weight[..]);
+        for g0 in (0..n).step_by(GROUP) {
+            let g1 = (g0 + GROUP).min(n);
+            let len = start[g1] - start[g0];
+            let (o1, o2) = std::mem::take(&mut o).split_at_mut(len);
+            let (d1, d2) = std::mem::take(&mut d).split_at_mut(len);
+            let (w1, w2) = std::mem::take(&mut w).split_at_mut(len);
+            parts.push((g0..g1, o1, d1, w1));
+            (o, d, w) = (o2, d2, w2);
+        }
+        parts
+            .into_par_iter()
+            .for_each_init(Vec::new, |nb, (rs, o, d, w)| {
+                let mut k = 0;
+                for r in rs {
+                    row_pairs(r as u32, nb, &mut |x, dx| {
+                        if kept(dx) {
+                            o[k] = x;
+                            d[k] = dx;
+                            w[k] = 1.0 / (dx * dx);
+                            k += 1;
+                        }
+                    });
+                }
+            });
+        Pairs {
+            start,
+            other,
+            dist,
+            weight,
+        }
+    }
+
+    /// The pairs as first built, in one serial visit (the definition [`Pairs::new`] is tested
+    /// against).
+    #[cfg(test)]
+    fn new_reference(mesh: &TriMesh, used: &[u32], landmarks: &[u32], rows: &[Vec<f64>]) -> Pairs {
         let n = mesh.verts.len();
         // Every pair (row, other, distance) in each row's order: the row's mesh neighbours (by
         // index, edge lengths), then the landmarks in turn (geodesic distances; a landmark's
@@ -821,6 +932,16 @@ mod tests {
             .collect();
         let start = landmark_mds(&rows, &landmarks, m.verts.len(), &used).unwrap();
         let pairs = Pairs::new(&m, &used, &landmarks, &rows);
+        // The rows built in parallel are the serial visit's, bit for bit (all vertices used,
+        // and a third of them left out).
+        let same_pairs = |a: &Pairs, b: &Pairs| {
+            assert_eq!(a.start, b.start);
+            assert_eq!(a.other, b.other);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a.dist), bits(&b.dist));
+            assert_eq!(bits(&a.weight), bits(&b.weight));
+        };
+        same_pairs(&pairs, &Pairs::new_reference(&m, &used, &landmarks, &rows));
         // The blocked stress equals the row-by-row sums (several blocks; and with rows left
         // empty by vertices outside `used`).
         let stress_bits = |p: &Pairs, uv: &[[f64; 2]]| {
@@ -834,6 +955,10 @@ mod tests {
         stress_bits(&pairs, &start);
         let half: Vec<u32> = used.iter().copied().filter(|v| v % 3 != 1).collect();
         let half_pairs = Pairs::new(&m, &half, &landmarks, &rows);
+        same_pairs(
+            &half_pairs,
+            &Pairs::new_reference(&m, &half, &landmarks, &rows),
+        );
         stress_bits(&half_pairs, &start);
         let mut reference = start.clone();
         for _ in 0..90 {
