@@ -33,14 +33,11 @@ pub fn ply_bytes_with(
         .copied()
         .filter(|e| e.1.len() == cloud.len())
         .collect();
-    let values: Vec<Box<dyn Fn(usize) -> f32 + Sync>> = columns
-        .iter()
-        .map(|&(_, v)| Box::new(move |i: usize| v[i]) as Box<dyn Fn(usize) -> f32 + Sync>)
-        .collect();
+    let values: Vec<_> = columns.iter().map(|&(_, v)| move |i: usize| v[i]).collect();
     let extra: Vec<Column> = columns
         .iter()
         .zip(&values)
-        .map(|(&(name, _), v)| (name, &**v))
+        .map(|(&(name, _), v)| (name, v as &(dyn Fn(usize) -> f32 + Sync)))
         .collect();
     let mut out = Vec::with_capacity(cloud.len() * 27 + 300);
     // Writing into a Vec cannot fail.
@@ -49,7 +46,8 @@ pub fn ply_bytes_with(
 }
 
 /// An extra per-vertex float property for [`write_ply_with`]: its name and the value of point
-/// `i` (computed as the records are encoded, so a derived column is never held whole).
+/// `i`, for every `i` below the cloud's length (computed as the records are encoded, so a
+/// derived column is never held whole).
 pub type Column<'a> = (&'a str, &'a (dyn Fn(usize) -> f32 + Sync));
 
 /// Points per block of the binary writer: encoded in parallel into a reused buffer (~1 MB for a

@@ -196,8 +196,12 @@ pub fn check_finger(points: &[[f32; 3]], p: &FingerParams) -> FingerCheck {
         .map(|&(x, y)| ((x - cx).hypot(y - cy) - r).abs())
         .collect();
     let mid = res.len() / 2;
-    out.residual_ratio = *res.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1 / r;
-    let bins = coverage_bins(&xy, cx, cy);
+    // The median (a serial selection) beside the coverage bins (parallel): independent.
+    let (median, bins) = rayon::join(
+        || *res.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1,
+        || coverage_bins(&xy, cx, cy),
+    );
+    out.residual_ratio = median / r;
     out.coverage_deg = bins.iter().filter(|&&b| b).count() as f64 * 5.0;
     out.reason = if r < p.min_radius_mm || r > p.max_radius_mm {
         Some(format!(
