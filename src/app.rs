@@ -1671,19 +1671,20 @@ pub fn run_stage(stage: ScanStage, processor: &Processor, mut job: ScanJob) -> R
                 .map(|e| ([e[0], e[1]], cfg.file.unwrap.ppi));
             let coords = PrintCoords::of(&cfg, half.unwrapped.as_ref(), frame);
             let mut stages = std::mem::take(&mut result.stages);
+            let stage_cloud = || {
+                stage_folder(
+                    &job.spool,
+                    &cfg,
+                    &result.cloud,
+                    coords.as_ref(),
+                    &scan_id,
+                    job.record.then_some(&*fs),
+                )
+            };
             let (rendered, staged) = std::thread::scope(|scope| {
                 let writer = std::thread::Builder::new()
                     .name("rollscan-cloud".into())
-                    .spawn_scoped(scope, || {
-                        stage_folder(
-                            &job.spool,
-                            &cfg,
-                            &result.cloud,
-                            coords.as_ref(),
-                            &scan_id,
-                            job.record.then_some(&*fs),
-                        )
-                    });
+                    .spawn_scoped(scope, stage_cloud);
                 let rendered = match (processor, decode) {
                     (Processor::Sim(s), Some(decode)) => s
                         .render_and_report(
@@ -1710,14 +1711,7 @@ pub fn run_stage(stage: ScanStage, processor: &Processor, mut job: ScanJob) -> R
                         .join()
                         .unwrap_or_else(|_| Err(anyhow::anyhow!("the cloud.ply writer panicked"))),
                     // No thread to be had: written here, after the print.
-                    Err(_) => stage_folder(
-                        &job.spool,
-                        &cfg,
-                        &result.cloud,
-                        coords.as_ref(),
-                        &scan_id,
-                        job.record.then_some(&*fs),
-                    ),
+                    Err(_) => stage_cloud(),
                 };
                 (rendered, staged)
             });
