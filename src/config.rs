@@ -661,6 +661,7 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("unwrap.base.smooth_mm", 0.05, 5.0),
     ("unwrap.flatten.landmarks", 3.0, 200.0),
     ("unwrap.flatten.smacof_sweeps", 0.0, 1000.0),
+    ("unwrap.flatten.smacof_momentum", 0.0, 0.95),
     ("unwrap.flatten.rim_radii", 0.0, 3.0),
     ("unwrap.flatten.coarsen", 1.0, 4.0),
     ("unwrap.springs.max_iterations", 1.0, 100_000.0),

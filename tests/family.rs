@@ -470,3 +470,59 @@ fn child_finger_rolled_plus_20() {
 fn child_finger_rolled_minus_20() {
     member(4, 2);
 }
+
+/// The flattening's sweep schedules on the family (docs/algorithms.md, "Flattening"): each
+/// case's `surface` all-pairs / local distortion under every schedule in `FAMILY_SWEEPS`
+/// (`sweeps@momentum[@landmarks]`, `;`-separated; by default 90 plain sweeps and the default
+/// 25 at 0.75), then each schedule's mean over the 15 cases. A study, not a check:
+/// `FAMILY_SWEEPS='90@0;25@0.75' cargo test --release --test family -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn sweep_schedules() {
+    let spec = std::env::var("FAMILY_SWEEPS").unwrap_or_else(|_| "90@0;25@0.75".into());
+    let schedules: Vec<(usize, f64, usize)> = spec
+        .split(';')
+        .map(|s| {
+            let f: Vec<&str> = s.split('@').collect();
+            let landmarks = f.get(2).map_or(24, |l| l.parse().unwrap());
+            (f[0].parse().unwrap(), f[1].parse().unwrap(), landmarks)
+        })
+        .collect();
+    let dir = std::env::temp_dir().join(format!("rollscan-family-sweeps-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut sums = vec![(0.0, 0.0); schedules.len()];
+    println!("| shape | pose | {} |", spec.replace(';', " | "));
+    for m in &FAMILY {
+        for (pi, pose) in POSES.iter().enumerate() {
+            let cfg = config(m, pi, &dir);
+            let scanner = SimScanner::new(&cfg, None).unwrap();
+            let (_fs, result) = scanner.capture_and_decode(&cfg, 0).unwrap();
+            let mut row = format!("| {} | {} |", m.name, pose.0);
+            for (sum, &(sweeps, momentum, landmarks)) in sums.iter_mut().zip(&schedules) {
+                let mut u = cfg.file.unwrap;
+                u.flatten.smacof_sweeps = sweeps;
+                u.flatten.smacof_momentum = momentum;
+                u.flatten.landmarks = landmarks;
+                let out =
+                    unwrap_and_render(&result.cloud.points, &u, None, &mut Vec::new()).unwrap();
+                let mut rep = UnwrapReport::empty(&out);
+                scanner.measure_unwrap(&result.cloud, &out, &mut rep);
+                let d = rep.distortion.unwrap();
+                row += &format!(
+                    " {:.3}% / {:.3}% |",
+                    d.all_pairs * 100.0,
+                    d.local_pairs * 100.0
+                );
+                sum.0 += d.all_pairs * 100.0 / 15.0;
+                sum.1 += d.local_pairs * 100.0 / 15.0;
+            }
+            println!("{row}");
+        }
+    }
+    let means: Vec<String> = sums
+        .iter()
+        .map(|s| format!("{:.4}% / {:.4}%", s.0, s.1))
+        .collect();
+    println!("| mean | | {} |", means.join(" | "));
+    std::fs::remove_dir_all(&dir).ok();
+}

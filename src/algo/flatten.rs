@@ -31,6 +31,10 @@ pub struct FlattenParams {
     pub landmarks: usize,
     /// Stress-majorisation sweeps after MDS (0 = plain landmark MDS).
     pub smacof_sweeps: usize,
+    /// Momentum of the sweeps: each sweep starts from its last position pushed on by this
+    /// fraction of the last step (Nesterov's extrapolation with a constant factor; 0 = plain
+    /// Guttman sweeps).
+    pub smacof_momentum: f64,
     /// The scan's rim — where views graze and the base is extrapolated, so its geodesics are
     /// the least reliable — is this many finger radii deep: landmarks are chosen deeper, and
     /// stress pairs within it are weighted down linearly toward the rim (0 = trust the rim).
@@ -47,7 +51,8 @@ impl Default for FlattenParams {
     fn default() -> Self {
         FlattenParams {
             landmarks: 24,
-            smacof_sweeps: 90,
+            smacof_sweeps: 25,
+            smacof_momentum: 0.75,
             rim_radii: 0.7,
             coarsen: 1,
         }
@@ -144,7 +149,7 @@ pub fn flatten_mesh(
         return Err(AlgoError::Degenerate("the mesh is not connected".into()));
     }
     let t_march = t0.elapsed();
-    let mut uv = landmark_mds(&rows, &landmarks, mesh.verts.len(), &used)?;
+    let uv = landmark_mds(&rows, &landmarks, mesh.verts.len(), &used)?;
     let mut pairs = Pairs::new(mesh, &used, &landmarks, &rows);
     if let Some(d) = &depth {
         // Linear from 1 at `rim_mm` deep to RIM_WEIGHT at the rim, by the shallower end.
@@ -170,9 +175,7 @@ pub fn flatten_mesh(
     let stress_mds = pairs.stress(&uv);
     let t_pairs = t0.elapsed();
     let sweeper = Sweeper::new(&pairs, crate::simd::detected());
-    for _ in 0..p.smacof_sweeps {
-        uv = sweeper.sweep(&uv);
-    }
+    let uv = refine(&sweeper, uv, p.smacof_sweeps, p.smacof_momentum);
     let stress_final = pairs.stress(&uv);
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
     tracing::debug!(
@@ -192,6 +195,78 @@ pub fn flatten_mesh(
         stress_mds,
         stress_final,
     })
+}
+
+/// `sweeps` Guttman sweeps from `uv`, each started from the last position pushed on by
+/// `momentum` times the last step (Nesterov's extrapolation with a constant factor): a Jacobi
+/// sweep is a local average, slow at the smooth, long-wavelength part of the layout, which the
+/// push moves ~1/(1 − momentum) times faster. 0 runs plain sweeps.
+///
+/// Two guards, because a push can also feed an oscillation. Vertices locked together by a
+/// short, heavily weighted pair swap their separation error back and forth under Jacobi sweeps;
+/// pushed on, it grows (the hull of a blunt tapered finger diverged). So a vertex whose step
+/// reverses has its factor halved; and every [`CHECK_SWEEPS`] sweeps the stress is compared with
+/// the last check's: if it rose, the layout goes back to that check and the remaining sweeps
+/// run plain, whose stress does not rise.
+fn refine(sweeper: &Sweeper, uv: Vec<[f64; 2]>, sweeps: usize, momentum: f64) -> Vec<[f64; 2]> {
+    refine_with(sweeper, uv, sweeps, momentum, true)
+}
+
+/// Sweeps between the momentum's stress checks ([`refine`]).
+const CHECK_SWEEPS: usize = 8;
+
+/// [`refine`], its guards optional (off only in the test that shows what they prevent).
+fn refine_with(
+    sweeper: &Sweeper,
+    mut uv: Vec<[f64; 2]>,
+    sweeps: usize,
+    momentum: f64,
+    guarded: bool,
+) -> Vec<[f64; 2]> {
+    // Per vertex: its last step x_k − x_{k−1}, and its factor (all 0: plain sweeps).
+    let mut step = vec![[0.0f64; 2]; uv.len()];
+    let mut factor = vec![momentum.max(0.0); uv.len()];
+    let mut pushed = momentum > 0.0;
+    let mut checked = (uv.clone(), sweeper.pairs.stress_quick(&uv));
+    for k in 1..=sweeps {
+        let next = if pushed {
+            let ahead: Vec<[f64; 2]> = uv
+                .iter()
+                .zip(&step)
+                .zip(&factor)
+                .map(|((x, s), b)| [x[0] + b * s[0], x[1] + b * s[1]])
+                .collect();
+            let next = sweeper.sweep(&ahead);
+            for (((n, x), s), b) in next.iter().zip(&uv).zip(&mut step).zip(&mut factor) {
+                let new = [n[0] - x[0], n[1] - x[1]];
+                if guarded && new[0] * s[0] + new[1] * s[1] < 0.0 {
+                    *b *= 0.5;
+                }
+                *s = new;
+            }
+            next
+        } else {
+            sweeper.sweep(&uv)
+        };
+        uv = next;
+        if guarded && pushed && (k % CHECK_SWEEPS == 0 || k == sweeps) {
+            let stress = sweeper.pairs.stress_quick(&uv);
+            // A NaN stress (a vertex gone to infinity) fails the check too.
+            if stress.is_finite() && stress <= checked.1 {
+                checked = (uv.clone(), stress);
+            } else {
+                tracing::debug!(
+                    "flatten: the stress rose under momentum by sweep {k} ({:.3e} → {stress:.3e}); \
+                     plain sweeps from sweep {}",
+                    checked.1,
+                    k - (k - 1) % CHECK_SWEEPS - 1
+                );
+                uv = checked.0.clone();
+                pushed = false;
+            }
+        }
+    }
+    uv
 }
 
 /// Flattens a grid mesh (`nu × nv` vertices, row-major, as [`TriMesh::grid`] builds it) on its
@@ -581,6 +656,35 @@ impl Pairs {
                 den += self.weight[k] * self.dist[k] * self.dist[k];
             }
         }
+        if den > 0.0 { num / den } else { 0.0 }
+    }
+
+    /// The normalised stress for the momentum's checks ([`refine`]): the lengths by `sqrt`
+    /// (glibc's `hypot` is several times slower), the sums per block of rows in parallel, then
+    /// over the blocks in order — the same value on every run, within rounding of
+    /// [`Pairs::stress`].
+    fn stress_quick(&self, uv: &[[f64; 2]]) -> f64 {
+        const ROWS: usize = 512;
+        let n = self.start.len() - 1;
+        let blocks: Vec<(f64, f64)> = (0..n.div_ceil(ROWS))
+            .into_par_iter()
+            .map(|b| {
+                let (mut num, mut den) = (0.0, 0.0);
+                for i in b * ROWS..((b + 1) * ROWS).min(n) {
+                    for k in self.start[i]..self.start[i + 1] {
+                        let j = self.other[k] as usize;
+                        let (dx, dy) = (uv[i][0] - uv[j][0], uv[i][1] - uv[j][1]);
+                        let e = (dx * dx + dy * dy).sqrt() - self.dist[k];
+                        num += self.weight[k] * e * e;
+                        den += self.weight[k] * self.dist[k] * self.dist[k];
+                    }
+                }
+                (num, den)
+            })
+            .collect();
+        let (num, den) = blocks
+            .iter()
+            .fold((0.0, 0.0), |(a, b), (n, d)| (a + n, b + d));
         if den > 0.0 { num / den } else { 0.0 }
     }
 
@@ -1039,6 +1143,97 @@ mod tests {
         }
     }
 
+    /// The sweeps' momentum: the default 25 sweeps at 0.75 bring a spherical cap's local
+    /// distortion to what 90 plain sweeps reach, which 25 plain sweeps do not (measured on the
+    /// finger family: within 0.011 points of 90 plain sweeps on all 15 cases).
+    #[test]
+    fn momentum_reaches_ninety_plain_sweeps_in_twenty_five() {
+        let (r, n) = (8.0, 61);
+        let m = grid_mesh(n, n, |i, j| {
+            let (lon, lat) = ((i - 30.0) * 0.028, (j - 30.0) * 0.028); // ±48°
+            [
+                r * lat.cos() * lon.sin(),
+                r * lat.sin(),
+                r * lat.cos() * lon.cos(),
+            ]
+        });
+        let truth = |i: usize, j: usize| {
+            let (a, b) = (m.vertex(i as u32) / r, m.vertex(j as u32) / r);
+            r * a.dot(&b).clamp(-1.0, 1.0).acos()
+        };
+        let sample: Vec<usize> = (0..n * n).step_by(7).collect();
+        let local = |sweeps: usize, momentum: f64| {
+            let p = FlattenParams {
+                smacof_sweeps: sweeps,
+                smacof_momentum: momentum,
+                ..Default::default()
+            };
+            let f = flatten_mesh(&m, &p, 0.0).unwrap();
+            (distortion(&f, &sample, truth, 3.0), f.stress_final)
+        };
+        let d = FlattenParams::default();
+        assert_eq!((d.smacof_sweeps, d.smacof_momentum), (25, 0.75));
+        let (fast, plain_short, plain_long) = (local(25, 0.75), local(25, 0.0), local(90, 0.0));
+        // Measured: local 3.108% (stress 1.278e-3) against 3.107% (1.276e-3) after 90 plain
+        // sweeps and 3.431% (1.578e-3) after 25.
+        assert!(
+            fast.0 < 1.01 * plain_long.0 && fast.0 < 0.95 * plain_short.0,
+            "local distortion: momentum {}, 25 plain {}, 90 plain {}",
+            fast.0,
+            plain_short.0,
+            plain_long.0
+        );
+        assert!(
+            fast.1 < plain_short.1,
+            "stress {} vs {}",
+            fast.1,
+            plain_short.1
+        );
+    }
+
+    /// A mesh whose rows come in pairs 0.05 / 0.005 mm apart (heavily weighted short edges,
+    /// like a hull's near-coincident vertices): momentum without its guards diverges there,
+    /// with them the stress ends below MDS's and near 25 plain sweeps'.
+    #[test]
+    fn momentum_guards_hold_on_short_heavy_pairs() {
+        for gap in [0.1, 0.01] {
+            let m = grid_mesh(41, 41, |i, j| {
+                let y = 0.5 * ((j / 2.0).floor() + if j % 2.0 == 1.0 { gap } else { 0.0 });
+                let x = 0.5 * i;
+                [x, y, 0.02 * (x * x + y * y)]
+            });
+            let used: Vec<u32> = (0..m.verts.len() as u32).collect();
+            let corners = crate::algo::geodesic::Corners::new(&m);
+            let landmarks = farthest_points(&m, &used, 24);
+            let rows: Vec<Vec<f64>> = landmarks
+                .iter()
+                .map(|&l| FastMarching::sharing(&m, &corners).distances(&[l]).to_vec())
+                .collect();
+            let uv = landmark_mds(&rows, &landmarks, m.verts.len(), &used).unwrap();
+            let pairs = Pairs::new(&m, &used, &landmarks, &rows);
+            let sweeper = Sweeper::new(&pairs, crate::simd::detected());
+            let run = |momentum, guarded| {
+                pairs.stress(&refine_with(&sweeper, uv.clone(), 25, momentum, guarded))
+            };
+            let (mds, unguarded, guarded, plain) = (
+                pairs.stress(&uv),
+                run(0.75, false),
+                run(0.75, true),
+                run(0.0, false),
+            );
+            // Measured: MDS 2.4e-5 / 3.1e-5; unguarded 6e6 / 2e8; guarded 1.66e-5 / 2.88e-5
+            // against 1.57e-5 / 2.87e-5 plain.
+            assert!(
+                unguarded.is_nan() || unguarded > 10.0 * mds,
+                "gap {gap}: unguarded {unguarded:e}, MDS {mds:e}"
+            );
+            assert!(
+                guarded < mds && guarded < 1.1 * plain,
+                "gap {gap}: guarded {guarded:e}, MDS {mds:e}, plain {plain:e}"
+            );
+        }
+    }
+
     /// On a spherical cap (not developable, like a fingertip) plain MDS spreads the unavoidable
     /// distortion evenly; the d⁻²-weighted stress refinement moves it out of short distances.
     #[test]
@@ -1071,7 +1266,7 @@ mod tests {
             distortion(&plain, &sample, truth, 3.0),
             distortion(&refined, &sample, truth, 3.0),
         );
-        // Measured: 4.0% → 3.4% with 60 sweeps (2.9% at 200).
+        // Measured: 4.0% → 3.1% with the default sweeps (2.9% after 200 plain ones).
         assert!(
             l1 < 0.9 * l0,
             "local distortion: refined {l1}, plain MDS {l0}"
