@@ -175,7 +175,7 @@ pub fn flatten_mesh(
     let stress_mds = pairs.stress(&uv);
     let t_pairs = t0.elapsed();
     let sweeper = Sweeper::new(&pairs, crate::simd::detected());
-    let uv = refine(&sweeper, uv, p.smacof_sweeps, p.smacof_momentum);
+    let uv = refine(&sweeper, uv, stress_mds, p.smacof_sweeps, p.smacof_momentum);
     let stress_final = pairs.stress(&uv);
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
     tracing::debug!(
@@ -208,8 +208,15 @@ pub fn flatten_mesh(
 /// reverses has its factor halved; and every [`CHECK_SWEEPS`] sweeps the stress is compared with
 /// the last check's: if it rose, the layout goes back to that check and the remaining sweeps
 /// run plain, whose stress does not rise.
-fn refine(sweeper: &Sweeper, uv: Vec<[f64; 2]>, sweeps: usize, momentum: f64) -> Vec<[f64; 2]> {
-    refine_with(sweeper, uv, sweeps, momentum, true)
+/// `stress` is `uv`'s.
+fn refine(
+    sweeper: &Sweeper,
+    uv: Vec<[f64; 2]>,
+    stress: f64,
+    sweeps: usize,
+    momentum: f64,
+) -> Vec<[f64; 2]> {
+    refine_with(sweeper, uv, stress, sweeps, momentum, true)
 }
 
 /// Sweeps between the momentum's stress checks ([`refine`]).
@@ -219,6 +226,7 @@ const CHECK_SWEEPS: usize = 8;
 fn refine_with(
     sweeper: &Sweeper,
     mut uv: Vec<[f64; 2]>,
+    stress: f64,
     sweeps: usize,
     momentum: f64,
     guarded: bool,
@@ -227,7 +235,7 @@ fn refine_with(
     let mut step = vec![[0.0f64; 2]; uv.len()];
     let mut factor = vec![momentum.max(0.0); uv.len()];
     let mut pushed = momentum > 0.0;
-    let mut checked = (uv.clone(), sweeper.pairs.stress_quick(&uv));
+    let mut checked = (uv.clone(), stress);
     for k in 1..=sweeps {
         let next = if pushed {
             let ahead: Vec<[f64; 2]> = uv
@@ -250,7 +258,7 @@ fn refine_with(
         };
         uv = next;
         if guarded && pushed && (k % CHECK_SWEEPS == 0 || k == sweeps) {
-            let stress = sweeper.pairs.stress_quick(&uv);
+            let stress = sweeper.pairs.stress(&uv);
             // A NaN stress (a vertex gone to infinity) fails the check too.
             if stress.is_finite() && stress <= checked.1 {
                 checked = (uv.clone(), stress);
@@ -624,46 +632,12 @@ impl Pairs {
         p
     }
 
-    /// Normalised stress: Σ w (|x_i − x_j| − d)² / Σ w d² over the pairs in order. The pairs'
-    /// lengths (a `hypot` each, most of the time) are found in parallel a block at a time, the
-    /// sums then run in pair order: the same value as [`Pairs::stress_reference`], bit for bit.
+    /// Normalised stress: Σ w (|x_i − x_j| − d)² / Σ w d². The lengths by `sqrt`, not `hypot`
+    /// (no overflow is possible at these magnitudes, and glibc's `hypot` made the two stress
+    /// figures cost as much as a tenth of the unwrap), summed per block of rows in parallel and
+    /// then over the blocks in order: the same value on every run and thread count, within
+    /// 1e-12 of [`Pairs::stress_reference`] (test).
     fn stress(&self, uv: &[[f64; 2]]) -> f64 {
-        const BLOCK: usize = 1 << 15;
-        const CHUNK: usize = 2048;
-        let total = self.other.len();
-        let mut len = vec![0.0; BLOCK.min(total)];
-        let (mut num, mut den) = (0.0, 0.0);
-        for b0 in (0..total).step_by(BLOCK) {
-            let b1 = (b0 + BLOCK).min(total);
-            len[..b1 - b0]
-                .par_chunks_mut(CHUNK)
-                .enumerate()
-                .for_each(|(c, out)| {
-                    let k0 = b0 + c * CHUNK;
-                    // The row holding pair k0 (the last row starting at or before it).
-                    let mut i = self.start.partition_point(|&s| s <= k0) - 1;
-                    for (k, o) in (k0..).zip(out.iter_mut()) {
-                        while self.start[i + 1] <= k {
-                            i += 1;
-                        }
-                        let j = self.other[k] as usize;
-                        *o = (uv[i][0] - uv[j][0]).hypot(uv[i][1] - uv[j][1]);
-                    }
-                });
-            for k in b0..b1 {
-                let e = len[k - b0] - self.dist[k];
-                num += self.weight[k] * e * e;
-                den += self.weight[k] * self.dist[k] * self.dist[k];
-            }
-        }
-        if den > 0.0 { num / den } else { 0.0 }
-    }
-
-    /// The normalised stress for the momentum's checks ([`refine`]): the lengths by `sqrt`
-    /// (glibc's `hypot` is several times slower), the sums per block of rows in parallel, then
-    /// over the blocks in order — the same value on every run, within rounding of
-    /// [`Pairs::stress`].
-    fn stress_quick(&self, uv: &[[f64; 2]]) -> f64 {
         const ROWS: usize = 512;
         let n = self.start.len() - 1;
         let blocks: Vec<(f64, f64)> = (0..n.div_ceil(ROWS))
@@ -1046,24 +1020,29 @@ mod tests {
             assert_eq!(bits(&a.weight), bits(&b.weight));
         };
         same_pairs(&pairs, &Pairs::new_reference(&m, &used, &landmarks, &rows));
-        // The blocked stress equals the row-by-row sums (several blocks; and with rows left
-        // empty by vertices outside `used`).
-        let stress_bits = |p: &Pairs, uv: &[[f64; 2]]| {
-            assert_eq!(p.stress(uv).to_bits(), p.stress_reference(uv).to_bits());
+        // The blocked stress equals the row-by-row sums within 1e-12 (several blocks; and with
+        // rows left empty by vertices outside `used`).
+        let stress_close = |p: &Pairs, uv: &[[f64; 2]]| {
+            let (fast, reference) = (p.stress(uv), p.stress_reference(uv));
+            assert!(reference > 0.0);
+            assert!(
+                (fast - reference).abs() <= 1e-12 * reference,
+                "{fast:e} vs {reference:e}"
+            );
         };
         assert!(
-            pairs.other.len() > 2 * (1 << 15),
-            "{} pairs",
-            pairs.other.len()
+            pairs.start.len() > 2 * 512 + 1,
+            "{} rows",
+            pairs.start.len() - 1
         );
-        stress_bits(&pairs, &start);
+        stress_close(&pairs, &start);
         let half: Vec<u32> = used.iter().copied().filter(|v| v % 3 != 1).collect();
         let half_pairs = Pairs::new(&m, &half, &landmarks, &rows);
         same_pairs(
             &half_pairs,
             &Pairs::new_reference(&m, &half, &landmarks, &rows),
         );
-        stress_bits(&half_pairs, &start);
+        stress_close(&half_pairs, &start);
         let mut reference = start.clone();
         for _ in 0..90 {
             reference = pairs.guttman_sweep_reference(&reference);
@@ -1212,15 +1191,18 @@ mod tests {
             let uv = landmark_mds(&rows, &landmarks, m.verts.len(), &used).unwrap();
             let pairs = Pairs::new(&m, &used, &landmarks, &rows);
             let sweeper = Sweeper::new(&pairs, crate::simd::detected());
+            let mds = pairs.stress(&uv);
             let run = |momentum, guarded| {
-                pairs.stress(&refine_with(&sweeper, uv.clone(), 25, momentum, guarded))
+                pairs.stress(&refine_with(
+                    &sweeper,
+                    uv.clone(),
+                    mds,
+                    25,
+                    momentum,
+                    guarded,
+                ))
             };
-            let (mds, unguarded, guarded, plain) = (
-                pairs.stress(&uv),
-                run(0.75, false),
-                run(0.75, true),
-                run(0.0, false),
-            );
+            let (unguarded, guarded, plain) = (run(0.75, false), run(0.75, true), run(0.0, false));
             // Measured: MDS 2.4e-5 / 3.1e-5; unguarded 6e6 / 2e8; guarded 1.66e-5 / 2.88e-5
             // against 1.57e-5 / 2.87e-5 plain.
             assert!(
