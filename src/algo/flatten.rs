@@ -206,9 +206,8 @@ pub fn flatten_mesh(
 /// short, heavily weighted pair swap their separation error back and forth under Jacobi sweeps;
 /// pushed on, it grows (the hull of a blunt tapered finger diverged). So a vertex whose step
 /// reverses has its factor halved; and every [`CHECK_SWEEPS`] sweeps the stress is compared with
-/// the last check's: if it rose, the layout goes back to that check and the remaining sweeps
-/// run plain, whose stress does not rise.
-/// `stress` is `uv`'s.
+/// the last check's (the first against `stress`, `uv`'s own): if it rose, the layout goes back to
+/// that check and the remaining sweeps run plain.
 fn refine(
     sweeper: &Sweeper,
     uv: Vec<[f64; 2]>,
@@ -1100,14 +1099,15 @@ mod tests {
     }
 
     /// A cylinder patch (developable) flattens isometrically, before and after refinement
-    /// (measured 0.0033% / 0.0036%; 0.5% with the planar-wavefront fast marching).
+    /// with the default sweeps (measured 0.0033% / 0.0037%; 0.5% with the planar-wavefront fast
+    /// marching).
     #[test]
     fn cylinder_patch_flattens_near_isometrically() {
         let (nu, nv) = (61, 61); // 120° × 18 mm
         let (point, truth) = cylinder_patch(nu);
         let m = grid_mesh(nu, nv, point);
         let sample: Vec<usize> = (0..nu * nv).step_by(29).collect();
-        for sweeps in [0, 90] {
+        for sweeps in [0, FlattenParams::default().smacof_sweeps] {
             let f = flatten_mesh(
                 &m,
                 &FlattenParams {
