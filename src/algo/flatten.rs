@@ -1122,25 +1122,40 @@ mod tests {
         }
     }
 
-    /// The sweeps' momentum: the default 25 sweeps at 0.75 bring a spherical cap's local
-    /// distortion to what 90 plain sweeps reach, which 25 plain sweeps do not (measured on the
-    /// finger family: within 0.011 points of 90 plain sweeps on all 15 cases).
-    #[test]
-    fn momentum_reaches_ninety_plain_sweeps_in_twenty_five() {
-        let (r, n) = (8.0, 61);
-        let m = grid_mesh(n, n, |i, j| {
-            let (lon, lat) = ((i - 30.0) * 0.028, (j - 30.0) * 0.028); // ±48°
+    /// Radius of [`sphere_cap`]'s sphere, mm.
+    const CAP_RADIUS: f64 = 8.0;
+
+    /// A 61 × 61 grid on a sphere (not developable, like a fingertip), ±48° in longitude and
+    /// latitude.
+    fn sphere_cap() -> TriMesh {
+        let r = CAP_RADIUS;
+        grid_mesh(61, 61, |i, j| {
+            let (lon, lat) = ((i - 30.0) * 0.028, (j - 30.0) * 0.028);
             [
                 r * lat.cos() * lon.sin(),
                 r * lat.sin(),
                 r * lat.cos() * lon.cos(),
             ]
-        });
-        let truth = |i: usize, j: usize| {
-            let (a, b) = (m.vertex(i as u32) / r, m.vertex(j as u32) / r);
-            r * a.dot(&b).clamp(-1.0, 1.0).acos()
-        };
-        let sample: Vec<usize> = (0..n * n).step_by(7).collect();
+        })
+    }
+
+    /// The great-circle distance between vertices `i` and `j` of [`sphere_cap`].
+    fn cap_geodesic(m: &TriMesh, i: usize, j: usize) -> f64 {
+        let (a, b) = (
+            m.vertex(i as u32) / CAP_RADIUS,
+            m.vertex(j as u32) / CAP_RADIUS,
+        );
+        CAP_RADIUS * a.dot(&b).clamp(-1.0, 1.0).acos()
+    }
+
+    /// The sweeps' momentum: the default 25 sweeps at 0.75 bring a spherical cap's local
+    /// distortion to what 90 plain sweeps reach, which 25 plain sweeps do not (measured on the
+    /// finger family: within 0.011 points of 90 plain sweeps on all 15 cases).
+    #[test]
+    fn momentum_reaches_ninety_plain_sweeps_in_twenty_five() {
+        let m = sphere_cap();
+        let truth = |i: usize, j: usize| cap_geodesic(&m, i, j);
+        let sample: Vec<usize> = (0..m.verts.len()).step_by(7).collect();
         let local = |sweeps: usize, momentum: f64| {
             let p = FlattenParams {
                 smacof_sweeps: sweeps,
@@ -1220,20 +1235,9 @@ mod tests {
     /// distortion evenly; the d⁻²-weighted stress refinement moves it out of short distances.
     #[test]
     fn refinement_beats_plain_mds_on_local_distances_of_a_sphere_cap() {
-        let (r, n) = (8.0, 61);
-        let m = grid_mesh(n, n, |i, j| {
-            let (lon, lat) = ((i - 30.0) * 0.028, (j - 30.0) * 0.028); // ±48°
-            [
-                r * lat.cos() * lon.sin(),
-                r * lat.sin(),
-                r * lat.cos() * lon.cos(),
-            ]
-        });
-        let truth = |i: usize, j: usize| {
-            let (a, b) = (m.vertex(i as u32) / r, m.vertex(j as u32) / r);
-            r * a.dot(&b).clamp(-1.0, 1.0).acos()
-        };
-        let sample: Vec<usize> = (0..n * n).step_by(7).collect();
+        let m = sphere_cap();
+        let truth = |i: usize, j: usize| cap_geodesic(&m, i, j);
+        let sample: Vec<usize> = (0..m.verts.len()).step_by(7).collect();
         let plain = flatten_mesh(
             &m,
             &FlattenParams {
