@@ -235,7 +235,21 @@ impl<'m> FastMarching<'m> {
                 continue;
             }
             self.accepted[v as usize] = true;
-            for &t in self.corners.tris_of(v) {
+            let tris = self.corners.tris_of(v);
+            // A march is bound by the latency of its loads: every triangle's data is met in the
+            // order the front reaches it, which no hardware prefetcher predicts. So all of this
+            // vertex's triangles are asked for first, and their misses overlap instead of each
+            // update waiting on its own (a hint: no result depends on it).
+            for &t in tris {
+                let t = t as usize;
+                prefetch(&self.mesh.tris[t]);
+                let g = self.corners.geo[t * 3..t * 3 + 3].as_ptr() as *const u8;
+                prefetch(g);
+                prefetch(g.wrapping_add(64));
+                prefetch(g.wrapping_add(128));
+                prefetch(&self.last[t * 3]);
+            }
+            for &t in tris {
                 let tri = self.mesh.tris[t as usize];
                 for (k, &c) in tri.iter().enumerate() {
                     if self.accepted[c as usize] {
@@ -367,6 +381,19 @@ impl<'m> FastMarching<'m> {
         }
         None
     }
+}
+
+/// Asks for the cache line holding `p` (no effect off x86-64, and never a fault: a prefetch
+/// of any address is only a hint).
+#[inline(always)]
+fn prefetch<T>(p: *const T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: `prefetcht0` reads nothing architecturally and cannot fault, whatever the address.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p as *const i8)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
 }
 
 /// The other two vertices of a triangle.
@@ -576,6 +603,39 @@ mod tests {
                 "({i},{j}): {got} vs {exact}"
             );
         }
+    }
+
+    /// A fingertip-sized march for timing (not a timed test; run by hand): `cargo test --release
+    /// --lib geodesic::tests::march_timing -- --ignored --nocapture`. A 108 × 108 grid over a
+    /// curved, skewed cap (about the unwrap's 11.6k vertices, obtuse corners included), 24
+    /// marches from spread sources on one thread; prints the best of 7 and a checksum.
+    #[test]
+    #[ignore]
+    fn march_timing() {
+        let n = 108;
+        let m = grid(n, 1.0, |i, j| {
+            let (x, y) = ((i - 54.0) * 0.18 + 0.03 * j, (j - 54.0) * 0.18);
+            [x, y, -0.05 * x * x - 0.02 * y * y]
+        });
+        let sources: Vec<u32> = (0..24)
+            .map(|k| ((10 + (k * 37) % 88) * n + 10 + (k * 53) % 88) as u32)
+            .collect();
+        let corners = Corners::new(&m);
+        let mut best = f64::INFINITY;
+        let mut sum = 0.0;
+        for _ in 0..7 {
+            let t = std::time::Instant::now();
+            sum = 0.0;
+            for &s in &sources {
+                let mut fm = FastMarching::sharing(&m, &corners);
+                sum += fm.distances(&[s]).iter().sum::<f64>();
+            }
+            best = best.min(t.elapsed().as_secs_f64() * 1e3);
+        }
+        println!(
+            "24 marches over {} vertices: best {best:.2} ms, checksum {sum:.12e}",
+            n * n
+        );
     }
 
     /// On a sphere, distances are great-circle arcs; a skewed latitude–longitude mesh has many
