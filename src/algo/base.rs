@@ -331,6 +331,8 @@ pub struct Smoother<F> {
     /// Σ G·w per cell, and the least of it a cell needs (`min_weight` × the kernel's peak).
     weight: Vec<f64>,
     threshold: f64,
+    /// The instruction-set level of the passes ([`crate::simd`]; the same bits at each).
+    level: crate::simd::Level,
 }
 
 fn gaussian_kernel(sigma: f64) -> (isize, Vec<f64>) {
@@ -350,7 +352,29 @@ impl<F: Fn(usize) -> f64 + Sync> Smoother<F> {
         min_weight: f64,
         stretch: F,
     ) -> Smoother<F> {
+        Self::new_at(
+            crate::simd::detected(),
+            weight,
+            nu,
+            nv,
+            sigma_cells,
+            min_weight,
+            stretch,
+        )
+    }
+
+    /// [`Smoother::new`] with its passes compiled for `level` (the tests compare the levels).
+    fn new_at(
+        level: crate::simd::Level,
+        weight: &[f64],
+        nu: usize,
+        nv: usize,
+        sigma_cells: f64,
+        min_weight: f64,
+        stretch: F,
+    ) -> Smoother<F> {
         let mut s = Smoother::unweighted(nu, nv, sigma_cells, min_weight, stretch);
+        s.level = level;
         s.weight = s.pass(&s.pass(weight, true), false);
         s
     }
@@ -374,6 +398,7 @@ impl<F: Fn(usize) -> f64 + Sync> Smoother<F> {
             stretch,
             weight: Vec::new(),
             threshold: min_weight * peak,
+            level: crate::simd::detected(),
         }
     }
 
@@ -397,10 +422,12 @@ impl<F: Fn(usize) -> f64 + Sync> Smoother<F> {
     /// Each output sums its in-range taps in increasing tap order (out-of-range taps skipped, as
     /// zero padding would not be: 0·x can be −0 or NaN); looping tap-outer, pixel-inner keeps
     /// exactly that order per output while the inner loop runs over contiguous memory without a
-    /// bounds test per tap, so the compiler vectorises it. `reference_pass` in the tests is the
+    /// bounds test per tap, so the compiler vectorises it — at run time for the widest level the
+    /// CPU has ([`crate::simd::dispatch`]). `reference_pass` in the tests is the
     /// tap-by-tap definition they compare with, bit for bit.
     fn pass(&self, src: &[f64], horizontal: bool) -> Vec<f64> {
         let (nu, nv, r, k) = (self.nu, self.nv, self.r, &self.k);
+        let level = self.level;
         let mut out = vec![0.0; src.len()];
         out.par_chunks_mut(nu).enumerate().for_each(|(j, row)| {
             if horizontal {
@@ -412,34 +439,60 @@ impl<F: Fn(usize) -> f64 + Sync> Smoother<F> {
                     }
                     _ => (r, k),
                 };
-                let line = &src[j * nu..(j + 1) * nu];
-                for (t, &kv) in k.iter().enumerate() {
-                    let off = t as isize - r;
-                    // Outputs i with 0 ≤ i + off < nu.
-                    let lo = (-off).max(0) as usize;
-                    let hi = (nu as isize - off).clamp(0, nu as isize) as usize;
-                    if lo >= hi {
-                        continue;
-                    }
-                    let from = (lo as isize + off) as usize;
-                    for (o, s) in row[lo..hi].iter_mut().zip(&line[from..from + hi - lo]) {
-                        *o += kv * s;
-                    }
-                }
+                horizontal_taps(level, row, &src[j * nu..(j + 1) * nu], r, k);
             } else {
-                for (t, &kv) in k.iter().enumerate() {
-                    let jj = j as isize + t as isize - r;
-                    if jj < 0 || jj as usize >= nv {
-                        continue;
-                    }
-                    let line = &src[jj as usize * nu..(jj as usize + 1) * nu];
-                    for (o, s) in row.iter_mut().zip(line) {
-                        *o += kv * s;
-                    }
-                }
+                vertical_taps(level, row, src, j, nv, r, k);
             }
         });
         out
+    }
+}
+
+crate::simd::dispatch! {
+    /// One row of a horizontal pass ([`horizontal_taps_body`]) compiled for `level`.
+    fn horizontal_taps(row: &mut [f64], line: &[f64], r: isize, k: &[f64]) => horizontal_taps_body
+}
+
+crate::simd::dispatch! {
+    /// One row of a vertical pass ([`vertical_taps_body`]) compiled for `level`.
+    fn vertical_taps(row: &mut [f64], src: &[f64], j: usize, nv: usize, r: isize, k: &[f64]) => vertical_taps_body
+}
+
+/// Adds each tap of kernel `k` (radius `r`) times `line` shifted by the tap's offset into `row`,
+/// tap after tap (see [`Smoother::pass`]): a multiply and an add per lane, never fused, so the
+/// same bits at every vector width.
+#[inline(always)]
+fn horizontal_taps_body(row: &mut [f64], line: &[f64], r: isize, k: &[f64]) {
+    let nu = row.len();
+    for (t, &kv) in k.iter().enumerate() {
+        let off = t as isize - r;
+        // Outputs i with 0 ≤ i + off < nu.
+        let lo = (-off).max(0) as usize;
+        let hi = (nu as isize - off).clamp(0, nu as isize) as usize;
+        if lo >= hi {
+            continue;
+        }
+        let from = (lo as isize + off) as usize;
+        for (o, s) in row[lo..hi].iter_mut().zip(&line[from..from + hi - lo]) {
+            *o += kv * s;
+        }
+    }
+}
+
+/// Row `j` of a vertical pass over `src` (rows of `row.len()` cells, `nv` of them): each
+/// in-range tap's row times the tap, tap after tap.
+#[inline(always)]
+fn vertical_taps_body(row: &mut [f64], src: &[f64], j: usize, nv: usize, r: isize, k: &[f64]) {
+    let nu = row.len();
+    for (t, &kv) in k.iter().enumerate() {
+        let jj = j as isize + t as isize - r;
+        if jj < 0 || jj as usize >= nv {
+            continue;
+        }
+        let line = &src[jj as usize * nu..(jj as usize + 1) * nu];
+        for (o, s) in row.iter_mut().zip(line) {
+            *o += kv * s;
+        }
     }
 }
 
@@ -673,8 +726,8 @@ mod tests {
         }
     }
 
-    /// The vectorised smoothing equals the tap-by-tap definition bit for bit, kernels wider
-    /// than the grid and stretched rows included.
+    /// The vectorised smoothing equals the tap-by-tap definition bit for bit at every SIMD
+    /// level the CPU has, kernels wider than the grid and stretched rows included.
     #[test]
     fn smoothing_equals_the_tap_by_tap_definition_bit_for_bit() {
         let gauss = |sigma: f64| -> (isize, Vec<f64>) {
@@ -700,7 +753,6 @@ mod tests {
                     1.0
                 }
             };
-            let fast = normalised_smooth_rows(&sum, &weight, nu, nv, sigma, 0.05, stretch);
             let h = |j: usize| {
                 let s = stretch(j);
                 gauss(if s > 1.0 { sigma * s } else { sigma })
@@ -709,16 +761,21 @@ mod tests {
             let s2 = reference_pass(&reference_pass(&sum, nu, nv, true, h), nu, nv, false, v);
             let w2 = reference_pass(&reference_pass(&weight, nu, nv, true, h), nu, nv, false, v);
             let peak: f64 = gauss(sigma).1.iter().sum::<f64>().powi(2);
-            for (i, f) in fast.iter().enumerate() {
-                let r = if w2[i] >= 0.05 * peak {
-                    s2[i] / w2[i]
-                } else {
-                    f64::NAN
-                };
-                assert!(
-                    f.to_bits() == r.to_bits() || (f.is_nan() && r.is_nan()),
-                    "{nu}×{nv} σ {sigma}: cell {i}: {f} vs {r}"
-                );
+            for level in crate::simd::available() {
+                let fast =
+                    Smoother::new_at(level, &weight, nu, nv, sigma, 0.05, stretch).smooth(&sum);
+                for (i, f) in fast.iter().enumerate() {
+                    let r = if w2[i] >= 0.05 * peak {
+                        s2[i] / w2[i]
+                    } else {
+                        f64::NAN
+                    };
+                    assert!(
+                        f.to_bits() == r.to_bits() || (f.is_nan() && r.is_nan()),
+                        "{} {nu}×{nv} σ {sigma}: cell {i}: {f} vs {r}",
+                        level.name()
+                    );
+                }
             }
         }
     }
