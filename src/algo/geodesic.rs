@@ -43,7 +43,9 @@ impl PartialOrd for Entry {
 ///
 /// Per triangle corner C (of triangle t, at index k: entry 3t + k), what an update of C through
 /// the opposite edge needs from the geometry: the other two vertices A, B (in [`others`]' order)
-/// in C's 2D frame (C at the origin, A on +x) and the edge lengths |CA|, |CB|; whether the
+/// in C's 2D frame (C at the origin, A on +x), the edge lengths |CA|, |CB| and what the point
+/// source through AB needs of AB alone ([`segment`]: computed once here, not in each update,
+/// as the same expressions, so the same bits); whether the
 /// corner is obtuse; and the triangle across that edge. The same expressions as computing them
 /// in each update, so the distances are the same bit for bit; a degenerate triangle has NaN
 /// coordinates. The triangles around each vertex are kept in one array (in the mesh's order), so
@@ -51,7 +53,7 @@ impl PartialOrd for Entry {
 /// obtuse corner's unfolding looks up the next triangle here instead of hashing its edge.
 #[derive(Clone, Debug)]
 pub struct Corners {
-    geo: Vec<[f64; 6]>,
+    geo: Vec<[f64; 10]>,
     obtuse: Vec<bool>,
     /// The triangle across the edge opposite each corner ([`TriMesh::across`]), `u32::MAX` for none.
     across: Vec<u32>,
@@ -65,7 +67,7 @@ const NO_TRIANGLE: u32 = u32::MAX;
 impl Corners {
     pub fn new(mesh: &TriMesh) -> Corners {
         use rayon::prelude::*;
-        let geo: Vec<[f64; 6]> = (0..mesh.tris.len() * 3)
+        let geo: Vec<[f64; 10]> = (0..mesh.tris.len() * 3)
             .into_par_iter()
             .map(|i| {
                 let tri = mesh.tris[i / 3];
@@ -75,13 +77,15 @@ impl Corners {
                 let (la, lb) = ((pa - pc).norm(), (pb - pc).norm());
                 let ex = (pa - pc).normalize();
                 let nrm = (pa - pc).cross(&(pb - pc));
+                let nan = f64::NAN;
                 if nrm.norm() < 1e-300 {
-                    return [f64::NAN, f64::NAN, f64::NAN, f64::NAN, la, lb];
+                    return [nan, nan, nan, nan, la, lb, nan, nan, nan, nan];
                 }
                 let ey = nrm.normalize().cross(&ex);
-                let to2 = |p: &Vector3<f64>| [(p - pc).dot(&ex), (p - pc).dot(&ey)];
+                let to2 = |p: &Vector3<f64>| Vector2::new((p - pc).dot(&ex), (p - pc).dot(&ey));
                 let (qa, qb) = (to2(&pa), to2(&pb));
-                [qa[0], qa[1], qb[0], qb[1], la, lb]
+                let [l, ux, uy, side] = segment(qa, qb).unwrap_or([nan; 4]);
+                [qa.x, qa.y, qb.x, qb.y, la, lb, l, ux, uy, side]
             })
             .collect();
         let obtuse = geo
@@ -244,9 +248,9 @@ impl<'m> FastMarching<'m> {
                 let t = t as usize;
                 prefetch(&self.mesh.tris[t]);
                 let g = self.corners.geo[t * 3..t * 3 + 3].as_ptr() as *const u8;
-                prefetch(g);
-                prefetch(g.wrapping_add(64));
-                prefetch(g.wrapping_add(128));
+                for line in 0..4 {
+                    prefetch(g.wrapping_add(64 * line));
+                }
                 prefetch(&self.last[t * 3]);
             }
             for &t in tris {
@@ -305,7 +309,9 @@ impl<'m> FastMarching<'m> {
         }
         let (qa, qb) = (Vector2::new(q[0], q[1]), Vector2::new(q[2], q[3]));
         if qa.dot(&qb) >= 0.0 {
-            best = best.min(wave(qa, ta, qb, tb));
+            let seg = [q[6], q[7], q[8], q[9]];
+            let seg = (!seg[0].is_nan()).then_some(seg);
+            best = best.min(wave_on(qa, ta, qb, tb, seg));
         } else if let Some((qd, td)) = self.unfold(c, a, b, t, qa, qb) {
             best = best.min(wave(qa, ta, qd, td)).min(wave(qd, td, qb, tb));
         }
@@ -408,37 +414,64 @@ fn others(tri: [u32; 3], c: u32) -> (u32, u32) {
 /// The point at distances r0 from q0 and r1 from q1, on the side of the line q0–q1 away from the
 /// origin.
 fn place(q0: Vector2<f64>, q1: Vector2<f64>, r0: f64, r1: f64) -> Option<Vector2<f64>> {
+    Some(place_on(q0, &segment(q0, q1)?, r0, r1))
+}
+
+/// What [`place`] needs of the segment q0–q1 alone: its length l, unit direction u and the side
+/// (±1 along u's left normal) away from the origin; None when it has no length.
+fn segment(q0: Vector2<f64>, q1: Vector2<f64>) -> Option<[f64; 4]> {
     let e = q1 - q0;
     let l = e.norm();
     if l < 1e-300 {
         return None;
     }
     let u = e / l;
+    let perp = Vector2::new(-u.y, u.x);
+    // Choose the side opposite the origin.
+    let side = if perp.dot(&(-q0)) > 0.0 { -1.0 } else { 1.0 };
+    Some([l, u.x, u.y, side])
+}
+
+/// [`place`] with the segment's part ([`segment`]) given.
+fn place_on(q0: Vector2<f64>, seg: &[f64; 4], r0: f64, r1: f64) -> Vector2<f64> {
+    let [l, ux, uy, side] = *seg;
+    let u = Vector2::new(ux, uy);
     let x = (r0 * r0 - r1 * r1 + l * l) / (2.0 * l);
     let h = (r0 * r0 - x * x).max(0.0).sqrt();
     let perp = Vector2::new(-u.y, u.x);
     let base = q0 + u * x;
-    // Choose the side opposite the origin.
-    let side = if perp.dot(&(-q0)) > 0.0 { -1.0 } else { 1.0 };
-    Some(base + perp * (side * h))
+    base + perp * (side * h)
 }
 
 /// Arrival time at the origin through the segment (qa, qb) with times ta, tb there: from the
 /// virtual point source both times imply, or — where they imply none (|ta − tb| beyond the
 /// segment's length, from accumulated error) — from a planar wave.
 fn wave(qa: Vector2<f64>, ta: f64, qb: Vector2<f64>, tb: f64) -> f64 {
-    point_source(qa, ta, qb, tb).unwrap_or_else(|| planar(qa, ta, qb, tb))
+    wave_on(qa, ta, qb, tb, segment(qa, qb))
+}
+
+/// [`wave`] with the segment's part of the point source ([`segment`]) given.
+fn wave_on(qa: Vector2<f64>, ta: f64, qb: Vector2<f64>, tb: f64, seg: Option<[f64; 4]>) -> f64 {
+    point_source_on(qa, ta, qb, tb, seg).unwrap_or_else(|| planar(qa, ta, qb, tb))
 }
 
 /// The distance from the virtual source S (|S − qa| = ta, |S − qb| = tb, on the far side of the
 /// segment from the origin) to the origin, if the straight path from S crosses the segment;
 /// `Some(∞)` if it passes outside it, `None` if no such S exists.
-fn point_source(qa: Vector2<f64>, ta: f64, qb: Vector2<f64>, tb: f64) -> Option<f64> {
-    let l = (qb - qa).norm();
+fn point_source_on(
+    qa: Vector2<f64>,
+    ta: f64,
+    qb: Vector2<f64>,
+    tb: f64,
+    seg: Option<[f64; 4]>,
+) -> Option<f64> {
+    // A segment without length implies no source.
+    let seg = seg?;
+    let l = seg[0];
     if (ta - tb).abs() >= l * (1.0 - 1e-12) {
         return None;
     }
-    let s = place(qa, qb, ta, tb)?;
+    let s = place_on(qa, &seg, ta, tb);
     let cross = |u: Vector2<f64>, v: Vector2<f64>| u.x * v.y - u.y * v.x;
     // The ray S → origin crosses segment AB iff A and B lie on opposite sides of it.
     let (ca, cb) = (cross(-s, qa - s), cross(-s, qb - s));
