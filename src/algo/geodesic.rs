@@ -18,24 +18,110 @@
 use super::mesh::TriMesh;
 use nalgebra::{Vector2, Vector3};
 use std::cmp::Ordering;
-use std::collections::BinaryHeap;
 
 /// How many triangles the obtuse-angle unfolding may cross.
 const MAX_UNFOLD: usize = 8;
 /// Edge rings around a source initialised with straight-line distances.
 const SOURCE_RINGS: usize = 3;
 
-#[derive(PartialEq)]
-struct Entry(f64, u32);
-impl Eq for Entry {}
-impl Ord for Entry {
-    fn cmp(&self, o: &Self) -> Ordering {
-        o.0.total_cmp(&self.0).then(o.1.cmp(&self.1))
-    }
+/// The march's front: the vertices with a tentative distance, in a binary heap keyed by
+/// (distance, vertex) — the total order that decides every tie the same way — where each vertex
+/// is held once and its key lowered in place ([`Front::set`]). The vertices leave in the order a
+/// heap holding every pushed (distance, vertex) pair would give them once its stale pairs were
+/// skipped, without those pairs.
+struct Front {
+    items: Vec<(f64, u32)>,
+    /// Each vertex's index in `items`, or [`NOT_HELD`].
+    pos: Vec<u32>,
 }
-impl PartialOrd for Entry {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
+
+const NOT_HELD: u32 = u32::MAX;
+
+impl Front {
+    fn new(n: usize) -> Front {
+        Front {
+            items: Vec::new(),
+            pos: vec![NOT_HELD; n],
+        }
+    }
+
+    fn clear(&mut self) {
+        for &(_, v) in &self.items {
+            self.pos[v as usize] = NOT_HELD;
+        }
+        self.items.clear();
+    }
+
+    fn before(a: (f64, u32), b: (f64, u32)) -> bool {
+        a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)) == Ordering::Less
+    }
+
+    /// Holds `v` at distance `d`: added, or moved up if held (`d` is never larger than its key:
+    /// a vertex's distance only falls).
+    fn set(&mut self, d: f64, v: u32) {
+        let i = match self.pos[v as usize] {
+            NOT_HELD => {
+                self.items.push((d, v));
+                self.items.len() - 1
+            }
+            i => {
+                self.items[i as usize].0 = d;
+                i as usize
+            }
+        };
+        self.up(i);
+    }
+
+    /// The vertex of least (distance, vertex), taken out.
+    fn pop(&mut self) -> Option<u32> {
+        let top = *self.items.first()?;
+        let last = self.items.pop().expect("not empty");
+        self.pos[top.1 as usize] = NOT_HELD;
+        if !self.items.is_empty() {
+            self.items[0] = last;
+            self.pos[last.1 as usize] = 0;
+            self.down(0);
+        }
+        Some(top.1)
+    }
+
+    fn up(&mut self, mut i: usize) {
+        let it = self.items[i];
+        while i > 0 {
+            let parent = (i - 1) / 2;
+            if !Self::before(it, self.items[parent]) {
+                break;
+            }
+            self.items[i] = self.items[parent];
+            self.pos[self.items[i].1 as usize] = i as u32;
+            i = parent;
+        }
+        self.items[i] = it;
+        self.pos[it.1 as usize] = i as u32;
+    }
+
+    fn down(&mut self, mut i: usize) {
+        let n = self.items.len();
+        let it = self.items[i];
+        loop {
+            let l = 2 * i + 1;
+            if l >= n {
+                break;
+            }
+            let c = if l + 1 < n && Self::before(self.items[l + 1], self.items[l]) {
+                l + 1
+            } else {
+                l
+            };
+            if !Self::before(self.items[c], it) {
+                break;
+            }
+            self.items[i] = self.items[c];
+            self.pos[self.items[i].1 as usize] = i as u32;
+            i = c;
+        }
+        self.items[i] = it;
+        self.pos[it.1 as usize] = i as u32;
     }
 }
 
@@ -44,17 +130,18 @@ impl PartialOrd for Entry {
 /// Per triangle corner C (of triangle t, at index k: entry 3t + k), what an update of C through
 /// the opposite edge needs from the geometry: the other two vertices A, B (in [`others`]' order)
 /// in C's 2D frame (C at the origin, A on +x), the edge lengths |CA|, |CB| and what the point
-/// source through AB needs of AB alone ([`segment`]: computed once here, not in each update,
-/// as the same expressions, so the same bits); whether the
-/// corner is obtuse; and the triangle across that edge. The same expressions as computing them
-/// in each update, so the distances are the same bit for bit; a degenerate triangle has NaN
+/// source through AB needs of AB alone ([`segment`]); whether a repeated update there may be
+/// skipped; and the triangle across that edge. The same expressions as computing them in each
+/// update, so the distances are the same bit for bit; a degenerate triangle has NaN
 /// coordinates. The triangles around each vertex are kept in one array (in the mesh's order), so
 /// a march reads its neighbourhood from contiguous memory instead of a list per vertex, and an
 /// obtuse corner's unfolding looks up the next triangle here instead of hashing its edge.
 #[derive(Clone, Debug)]
 pub struct Corners {
     geo: Vec<[f64; 10]>,
-    obtuse: Vec<bool>,
+    /// Neither obtuse nor in a triangle with a repeated vertex: where a march may skip a
+    /// repeated update ([`FastMarching::last`]).
+    skippable: Vec<bool>,
     /// The triangle across the edge opposite each corner ([`TriMesh::across`]), `u32::MAX` for none.
     across: Vec<u32>,
     /// Triangles of vertex v: `vert_tris[vert_start[v]..vert_start[v + 1]]`.
@@ -88,7 +175,7 @@ impl Corners {
                 [qa.x, qa.y, qb.x, qb.y, la, lb, l, ux, uy, side]
             })
             .collect();
-        let obtuse = geo
+        let obtuse: Vec<bool> = geo
             .iter()
             .map(|q| q[0] * q[2] + q[1] * q[3] < 0.0)
             .collect();
@@ -99,9 +186,17 @@ impl Corners {
             vert_tris.extend_from_slice(ts);
             vert_start.push(vert_tris.len() as u32);
         }
+        let skippable = obtuse
+            .iter()
+            .enumerate()
+            .map(|(i, &o)| {
+                let t = mesh.tris[i / 3];
+                !o && t[0] != t[1] && t[1] != t[2] && t[0] != t[2]
+            })
+            .collect();
         let mut corners = Corners {
             geo,
-            obtuse,
+            skippable,
             across: Vec::new(),
             vert_start,
             vert_tris,
@@ -158,13 +253,17 @@ pub struct FastMarching<'m> {
     corners: std::borrow::Cow<'m, Corners>,
     dist: Vec<f64>,
     accepted: Vec<bool>,
-    heap: BinaryHeap<Entry>,
-    /// Per triangle corner (as in [`Corners`]), the two distances its last update was computed
-    /// from: the same two again give the same arrival time, which cannot improve on what the
-    /// first one set (a vertex's distance only falls), so the update is skipped — except at an
-    /// obtuse corner, whose unfolding reads a third vertex. Bit for bit the march without the
-    /// skip (unit test); about half the updates, which are most of a march's time.
-    last: Vec<[f64; 2]>,
+    heap: Front,
+    /// Per triangle corner (as in [`Corners`]), what its first update read of the vertex that
+    /// was not yet accepted. A corner C of triangle (A, B, C) is updated when A is accepted and
+    /// when B is; by the second, A's distance is final, so the second update has the first's
+    /// inputs exactly when B's distance is what the first read — and the same inputs give the
+    /// same arrival time, which cannot improve on what the first set (a vertex's distance only
+    /// falls), so that update is skipped. Not at an obtuse corner, whose unfolding reads a third
+    /// vertex, nor in a triangle with a repeated vertex ([`Corners::skippable`]). Bit for bit
+    /// the march without the skip (unit test); a quarter of the candidate updates on the
+    /// default finger's mesh (17k of 68k a march).
+    last: Vec<f64>,
     /// Off: every update is computed (the reference for the test).
     skip_repeats: bool,
 }
@@ -185,8 +284,8 @@ impl<'m> FastMarching<'m> {
             corners,
             dist: vec![f64::INFINITY; mesh.verts.len()],
             accepted: vec![false; mesh.verts.len()],
-            heap: BinaryHeap::new(),
-            last: vec![[f64::NAN; 2]; mesh.tris.len() * 3],
+            heap: Front::new(mesh.verts.len()),
+            last: vec![f64::NAN; mesh.tris.len() * 3],
             skip_repeats: true,
         }
     }
@@ -215,7 +314,7 @@ impl<'m> FastMarching<'m> {
     fn reset(&mut self) {
         self.dist.iter_mut().for_each(|d| *d = f64::INFINITY);
         self.accepted.iter_mut().for_each(|a| *a = false);
-        self.last.iter_mut().for_each(|l| *l = [f64::NAN; 2]);
+        self.last.iter_mut().for_each(|l| *l = f64::NAN);
         self.heap.clear();
     }
 
@@ -228,16 +327,13 @@ impl<'m> FastMarching<'m> {
             let d = (self.mesh.vertex(v) - p).norm();
             if d < self.dist[v as usize] {
                 self.dist[v as usize] = d;
-                self.heap.push(Entry(d, v));
+                self.heap.set(d, v);
             }
         }
     }
 
     fn march(&mut self) {
-        while let Some(Entry(d, v)) = self.heap.pop() {
-            if self.accepted[v as usize] || d > self.dist[v as usize] {
-                continue;
-            }
+        while let Some(v) = self.heap.pop() {
             self.accepted[v as usize] = true;
             let tris = self.corners.tris_of(v);
             // A march is bound by the latency of its loads: every triangle's data is met in the
@@ -261,17 +357,17 @@ impl<'m> FastMarching<'m> {
                     }
                     let (a, b) = others(tri, c);
                     let slot = t as usize * 3 + k;
-                    let inputs = [self.dist[a as usize], self.dist[b as usize]];
-                    if self.skip_repeats {
-                        if !self.corners.obtuse[slot] && self.last[slot] == inputs {
+                    if self.skip_repeats && self.corners.skippable[slot] {
+                        if self.last[slot] == self.dist[v as usize] {
                             continue;
                         }
-                        self.last[slot] = inputs;
+                        let other = if a == v { b } else { a };
+                        self.last[slot] = self.dist[other as usize];
                     }
                     let new = self.update(c, a, b, t, k);
                     if new < self.dist[c as usize] {
                         self.dist[c as usize] = new;
-                        self.heap.push(Entry(new, c));
+                        self.heap.set(new, c);
                     }
                 }
             }
@@ -552,17 +648,15 @@ mod tests {
                 assert_eq!(fast.to_bits(), slow.to_bits(), "triangle {t} corner {k}");
                 checked += 1;
                 let q = &fm.corners.geo[t * 3 + k];
-                assert_eq!(
-                    fm.corners.obtuse[t * 3 + k],
-                    q[0] * q[2] + q[1] * q[3] < 0.0
-                );
+                let obtuse = q[0] * q[2] + q[1] * q[3] < 0.0;
+                assert_eq!(fm.corners.skippable[t * 3 + k], !obtuse);
                 let (a, b) = others(*tri, c);
                 assert_eq!(
                     fm.corners.across(&m, a, b, t as u32),
                     m.across(a, b, t as u32)
                 );
                 assert_eq!(fm.corners.tris_of(c), &m.vert_tris[c as usize][..]);
-                if fm.corners.obtuse[t * 3 + k] {
+                if obtuse {
                     unfolded += 1;
                 }
             }
@@ -638,10 +732,44 @@ mod tests {
         }
     }
 
+    /// The front gives up its vertices in (distance, vertex) order, ties by vertex, whatever
+    /// order they were set and lowered in — the order of a heap of every pushed pair with the
+    /// stale pairs skipped.
+    #[test]
+    fn front_pops_in_distance_then_vertex_order() {
+        let mut rnd = crate::algo::test_shapes::uniform(0x5851_f42d_4c95_7f2d);
+        let n = 500;
+        let mut front = Front::new(n);
+        for round in 0..3 {
+            let mut key = vec![f64::INFINITY; n];
+            for _ in 0..2000 {
+                let v = (rnd() * n as f64) as usize % n;
+                // Coarse keys, so that ties between vertices happen.
+                let d = (rnd() * 40.0).floor();
+                if d < key[v] {
+                    key[v] = d;
+                    front.set(d, v as u32);
+                }
+            }
+            let mut want: Vec<(f64, u32)> = (0..n)
+                .filter(|&v| key[v].is_finite())
+                .map(|v| (key[v], v as u32))
+                .collect();
+            want.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let got: Vec<u32> = std::iter::from_fn(|| front.pop()).collect();
+            assert_eq!(
+                got,
+                want.iter().map(|w| w.1).collect::<Vec<_>>(),
+                "round {round}"
+            );
+            front.clear();
+        }
+    }
+
     /// A fingertip-sized march for timing (not a timed test; run by hand): `cargo test --release
     /// --lib geodesic::tests::march_timing -- --ignored --nocapture`. A 108 × 108 grid over a
     /// curved, skewed cap (about the unwrap's 11.6k vertices, obtuse corners included), 24
-    /// marches from spread sources on one thread; prints the best of 7 and a checksum.
+    /// marches from spread sources on one thread; prints the best of 15 and a checksum.
     #[test]
     #[ignore]
     fn march_timing() {
@@ -654,19 +782,32 @@ mod tests {
             .map(|k| ((10 + (k * 37) % 88) * n + 10 + (k * 53) % 88) as u32)
             .collect();
         let corners = Corners::new(&m);
-        let mut best = f64::INFINITY;
+        // The thread's CPU time as well as the wall's: on a shared host the wall includes the
+        // time the hypervisor ran someone else.
+        let cpu = || {
+            let mut t = libc::timespec {
+                tv_sec: 0,
+                tv_nsec: 0,
+            };
+            // SAFETY: a valid pointer to a timespec, which the call fills.
+            unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+            t.tv_sec as f64 * 1e3 + t.tv_nsec as f64 * 1e-6
+        };
+        let (mut best, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
         let mut sum = 0.0;
-        for _ in 0..7 {
-            let t = std::time::Instant::now();
+        for _ in 0..15 {
+            let (t, c) = (std::time::Instant::now(), cpu());
             sum = 0.0;
             for &s in &sources {
                 let mut fm = FastMarching::sharing(&m, &corners);
                 sum += fm.distances(&[s]).iter().sum::<f64>();
             }
             best = best.min(t.elapsed().as_secs_f64() * 1e3);
+            best_cpu = best_cpu.min(cpu() - c);
         }
         println!(
-            "24 marches over {} vertices: best {best:.2} ms, checksum {sum:.12e}",
+            "24 marches over {} vertices: best {best:.2} ms wall, {best_cpu:.2} ms CPU, \
+             checksum {sum:.12e}",
             n * n
         );
     }
