@@ -579,11 +579,13 @@ fn dilate(m: &mut [f32], dims: [usize; 3]) {
         if n < 2 {
             continue;
         }
-        for start in 0..m.len() {
-            // Each line along `axis` once, from its first cell.
-            if (start / s) % n != 0 {
-                continue;
-            }
+        // Each line along `axis` once, from its first cell: the cells whose index along `axis`
+        // is 0, i.e. `block` + `within` for every block of n · s cells and every `within` < s.
+        let len = m.len();
+        let starts = (0..len)
+            .step_by(n * s)
+            .flat_map(|block| (block..block + s).take_while(move |&i| i < len));
+        for start in starts {
             line.clear();
             line.extend((0..n).map(|t| m[start + t * s]));
             for t in 0..n {
