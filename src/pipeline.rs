@@ -356,7 +356,14 @@ fn check_working_volume(
         total += n;
     }
     let fraction = inside as f64 / total.max(1) as f64;
-    if total == 0 || fraction >= params.min_inside_fraction {
+    if inside == total {
+        // Nothing to mark (the usual scan): the marking pass would only read every point again.
+        for c in cameras.iter_mut() {
+            c.outside_working_volume = 0;
+        }
+        return Ok(());
+    }
+    if fraction >= params.min_inside_fraction {
         for c in cameras.iter_mut() {
             use rayon::prelude::*;
             c.outside_working_volume = c
