@@ -59,6 +59,18 @@ pub fn peak_rss() -> Option<usize> {
     Some(kb * 1024)
 }
 
+/// User + system CPU time of the whole process so far, ms (`getrusage`): over a scan, how much
+/// of the cores' time the scan used (its wall time × the threads would be all of it).
+fn process_cpu_ms() -> f64 {
+    // SAFETY: getrusage writes only the struct it is given, which is zeroed and owned here.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
+        return f64::NAN;
+    }
+    let ms = |t: libc::timeval| t.tv_sec as f64 * 1e3 + t.tv_usec as f64 * 1e-3;
+    ms(u.ru_utime) + ms(u.ru_stime)
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -388,11 +400,14 @@ fn latency(
     );
     let mut per_stage: Vec<(String, Vec<f64>)> = Vec::new();
     let (mut total, mut write, mut heap) = (Vec::new(), Vec::new(), 0usize);
+    let mut cpu = Vec::new();
     for _ in 0..repeat {
         let base = heap_reset_peak();
+        let c0 = process_cpu_ms();
         let t0 = Instant::now();
         let dir = crate::app::process_capture(&cfg, &processor, &fs, 0.0, &spool, false)?;
         let all = t0.elapsed().as_secs_f64() * 1e3;
+        cpu.push(process_cpu_ms() - c0);
         total.push(all);
         heap = heap.max(heap_peak() - base);
         let report: serde_json::Value =
@@ -407,7 +422,9 @@ fn latency(
             if name == "capture" {
                 continue;
             }
-            rest -= ms;
+            if !pipeline::StageTime::within_decode(&name) {
+                rest -= ms;
+            }
             match per_stage.iter_mut().find(|(n, _)| *n == name) {
                 Some((_, v)) => v.push(ms),
                 None => per_stage.push((name, vec![ms])),
@@ -436,6 +453,11 @@ fn latency(
         "| **total (capture end → folder committed)** | **{:.1}** | **{:.1}** |",
         median(total.clone()),
         min(&total)
+    );
+    println!(
+        "| CPU time of the process over the total (user + system, all threads) | {:.1} | {:.1} |",
+        median(cpu.clone()),
+        min(&cpu)
     );
     println!();
     println!("heap peak above the frames: {:.1} MB", heap as f64 / MB);

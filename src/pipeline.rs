@@ -28,10 +28,23 @@ pub struct ProcessParams {
 }
 
 /// Wall time of one stage.
+///
+/// The entries of one camera (`decode:<camera>`, `triangulate:<camera>`, `scatter:<camera>`) run
+/// alongside the other cameras' inside the `decode` entry ([`StageTime::within_decode`]): summing
+/// a report's stages counts `decode` and not those.
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct StageTime {
     pub stage: String,
     pub wall_ms: f64,
+}
+
+impl StageTime {
+    /// Whether a stage named `stage` is one camera's, overlapping the others inside `decode`.
+    pub fn within_decode(stage: &str) -> bool {
+        ["decode:", "triangulate:", "scatter:"]
+            .iter()
+            .any(|p| stage.starts_with(p))
+    }
 }
 
 /// One camera's decoded data.
@@ -434,10 +447,27 @@ pub fn decode_all(
             fs.calibration.cameras.len()
         )));
     }
-    let mut stages = Vec::new();
-    let mut cameras = Vec::new();
-    for ci in 0..fs.frames.len() {
-        cameras.push(decode_camera(fs, prepared, ci, params, &mut stages)?);
+    // The cameras at once, each over both cores: one camera's serial stretches (the noise
+    // estimate, the order growth, the region fills) leave a core the others' rows fill. The
+    // group's wall is the `decode` stage; each camera's own entries overlap inside it.
+    use rayon::prelude::*;
+    let t0 = Instant::now();
+    let per: Vec<(Result<CameraResult, PipelineError>, Vec<StageTime>)> = (0..fs.frames.len())
+        .into_par_iter()
+        .map(|ci| {
+            let mut own = Vec::new();
+            (decode_camera(fs, prepared, ci, params, &mut own), own)
+        })
+        .collect();
+    let mut stages = vec![StageTime {
+        stage: "decode".into(),
+        wall_ms: t0.elapsed().as_secs_f64() * 1e3,
+    }];
+    let mut cameras = Vec::with_capacity(per.len());
+    // The first failing camera in camera order, as when they ran one after another.
+    for (result, own) in per {
+        stages.extend(own);
+        cameras.push(result?);
     }
     timed(&mut stages, "working volume".into(), || {
         check_working_volume(&mut cameras, prepared, fs, &params.checks)

@@ -133,6 +133,22 @@ fn scan_writes_a_complete_private_scan_folder() {
             .iter()
             .any(|s| s["stage"] == "merge")
     );
+    // The cameras decode at once: the `decode` entry is the group's wall, and every camera's
+    // own entries (each at most the group) come after it, before the working-volume check.
+    let stages: Vec<(&str, f64)> = report["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| (s["stage"].as_str().unwrap(), s["wall_ms"].as_f64().unwrap()))
+        .collect();
+    let group = stages.iter().position(|s| s.0 == "decode").unwrap();
+    let volume = stages.iter().position(|s| s.0 == "working volume").unwrap();
+    let own = &stages[group + 1..volume];
+    assert_eq!(own.len(), 6, "{stages:?}");
+    for (name, ms) in own {
+        assert!(name.starts_with("decode:") || name.starts_with("triangulate:"));
+        assert!(*ms <= stages[group].1, "{stages:?}");
+    }
     let ply = std::fs::read(dir.join("cloud.ply")).unwrap();
     let head = String::from_utf8_lossy(&ply[..400]);
     assert!(
