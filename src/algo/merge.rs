@@ -47,6 +47,16 @@ pub struct MergeView<'a> {
     pub full_scale: f32,
 }
 
+/// One view's outward unit normals and view cosines, per pixel as two planes (NaN where
+/// undefined), and its count of valid points. The ranking and the cosine grids read only the
+/// cosines, a quarter of the bytes of the normals with them.
+pub struct ViewNormals {
+    pub dir: Vec<[f32; 3]>,
+    pub cos: Vec<f32>,
+    /// Pixels with a point (a finite x), the view's offered points.
+    pub valid: usize,
+}
+
 /// Outward unit normals and view cosines of an organised grid (NaN normal where undefined).
 ///
 /// Per pixel, the normal is the cross product of the grid's two differences across the widest
@@ -57,11 +67,7 @@ pub struct MergeView<'a> {
 /// runs over those columns with no branch, vectorised and dispatched at run time
 /// ([`crate::simd`]). The same operations in the same order as [`grid_normals_reference`], so
 /// the same bits at every level (unit test).
-pub fn grid_normals(
-    points: &CameraPoints,
-    camera_centre: &Vector3<f64>,
-    span: u32,
-) -> Vec<[f32; 4]> {
+pub fn grid_normals(points: &CameraPoints, camera_centre: &Vector3<f64>, span: u32) -> ViewNormals {
     grid_normals_at(crate::simd::detected(), points, camera_centre, span)
 }
 
@@ -70,55 +76,72 @@ fn grid_normals_at(
     points: &CameraPoints,
     camera_centre: &Vector3<f64>,
     span: u32,
-) -> Vec<[f32; 4]> {
+) -> ViewNormals {
     let (w, h) = (points.width as usize, points.height as usize);
     let k = span.max(1) as usize;
-    let mut out = vec![[f32::NAN; 4]; w * h];
+    // Zeroed, so fresh pages with no fill pass over them: each row writes all of its pixels.
+    let mut dir = vec![[0f32; 3]; w * h];
+    let mut cos = vec![0f32; w * h];
     let at = |i: usize| {
         let p = points.points[i];
         [p[0] as f64, p[1] as f64, p[2] as f64]
     };
     let valid = |i: usize| points.points[i][0].is_finite();
-    out.par_chunks_mut(w).enumerate().for_each_init(
-        || NormalRows::new(w),
-        |rows, (row, out)| {
-            rows.cols.clear();
-            for col in 0..w {
-                let i = row * w + col;
-                if !valid(i) {
-                    continue;
+    let valid_per_row: Vec<usize> = dir
+        .par_chunks_mut(w.max(1))
+        .zip(cos.par_chunks_mut(w.max(1)))
+        .enumerate()
+        .map_init(
+            || NormalRows::new(w),
+            |rows, (row, (dir, cos))| {
+                dir.fill([f32::NAN; 3]);
+                cos.fill(f32::NAN);
+                rows.cols.clear();
+                let mut valid_here = 0;
+                for col in 0..w {
+                    let i = row * w + col;
+                    if !valid(i) {
+                        continue;
+                    }
+                    valid_here += 1;
+                    // The widest symmetric stencil up to k whose ends are both valid.
+                    let du = (1..=k)
+                        .rev()
+                        .find(|&d| col >= d && col + d < w && valid(i - d) && valid(i + d));
+                    let dv = (1..=k)
+                        .rev()
+                        .find(|&d| row >= d && row + d < h && valid(i - d * w) && valid(i + d * w));
+                    let (Some(du), Some(dv)) = (du, dv) else {
+                        continue;
+                    };
+                    let n = rows.cols.len();
+                    let (p, (u0, u1), (v0, v1)) = (
+                        at(i),
+                        (at(i - du), at(i + du)),
+                        (at(i - dv * w), at(i + dv * w)),
+                    );
+                    for c in 0..3 {
+                        rows.du[c][n] = u1[c] - u0[c];
+                        rows.dv[c][n] = v1[c] - v0[c];
+                        rows.view[c][n] = camera_centre[c] - p[c];
+                    }
+                    rows.cols.push(col as u32);
                 }
-                // The widest symmetric stencil up to k whose ends are both valid.
-                let du = (1..=k)
-                    .rev()
-                    .find(|&d| col >= d && col + d < w && valid(i - d) && valid(i + d));
-                let dv = (1..=k)
-                    .rev()
-                    .find(|&d| row >= d && row + d < h && valid(i - d * w) && valid(i + d * w));
-                let (Some(du), Some(dv)) = (du, dv) else {
-                    continue;
-                };
-                let n = rows.cols.len();
-                let (p, (u0, u1), (v0, v1)) = (
-                    at(i),
-                    (at(i - du), at(i + du)),
-                    (at(i - dv * w), at(i + dv * w)),
-                );
-                for c in 0..3 {
-                    rows.du[c][n] = u1[c] - u0[c];
-                    rows.dv[c][n] = v1[c] - v0[c];
-                    rows.view[c][n] = camera_centre[c] - p[c];
+                normals_from_columns(level, rows, rows.cols.len());
+                for (j, &col) in rows.cols.iter().enumerate() {
+                    let o = &rows.out;
+                    dir[col as usize] = [o[0][j], o[1][j], o[2][j]];
+                    cos[col as usize] = o[3][j];
                 }
-                rows.cols.push(col as u32);
-            }
-            normals_from_columns(level, rows, rows.cols.len());
-            for (j, &col) in rows.cols.iter().enumerate() {
-                let o = &rows.out;
-                out[col as usize] = [o[0][j], o[1][j], o[2][j], o[3][j]];
-            }
-        },
-    );
-    out
+                valid_here
+            },
+        )
+        .collect();
+    ViewNormals {
+        dir,
+        cos,
+        valid: valid_per_row.iter().sum(),
+    }
 }
 
 /// One row's stencil results as columns (x, y, z apart), and the normals made from them.
@@ -233,33 +256,35 @@ fn grid_normals_reference(
 /// Replaces each valid view cosine by its mean over a (2r+1)² window of valid pixels (a
 /// separable box filter that skips holes), so the camera ranking varies smoothly and the seams
 /// between cameras are clean lines rather than ridge-scale interleaving.
-fn smooth_view_cosines(n: &mut [[f32; 4]], w: usize, r: usize) {
-    let h = n.len() / w;
+fn smooth_view_cosines(n: &mut [f32], w: usize, r: usize) {
+    let h = n.len() / w.max(1);
     let valid = |v: f32| v.is_finite();
     // Row pass: running sums of (value, count).
     let mut tmp = vec![(0f32, 0f32); n.len()];
-    tmp.par_chunks_mut(w).enumerate().for_each(|(row, out)| {
-        let src = &n[row * w..(row + 1) * w];
-        let (mut s, mut c) = (0f32, 0f32);
-        let add = |s: &mut f32, c: &mut f32, v: f32, sign: f32| {
-            if valid(v) {
-                *s += sign * v;
-                *c += sign;
+    tmp.par_chunks_mut(w.max(1))
+        .enumerate()
+        .for_each(|(row, out)| {
+            let src = &n[row * w..(row + 1) * w];
+            let (mut s, mut c) = (0f32, 0f32);
+            let add = |s: &mut f32, c: &mut f32, v: f32, sign: f32| {
+                if valid(v) {
+                    *s += sign * v;
+                    *c += sign;
+                }
+            };
+            for v in &src[..r.min(w)] {
+                add(&mut s, &mut c, *v, 1.0);
             }
-        };
-        for v in &src[..r.min(w)] {
-            add(&mut s, &mut c, v[3], 1.0);
-        }
-        for x in 0..w {
-            if x + r < w {
-                add(&mut s, &mut c, src[x + r][3], 1.0);
+            for x in 0..w {
+                if x + r < w {
+                    add(&mut s, &mut c, src[x + r], 1.0);
+                }
+                if x > r {
+                    add(&mut s, &mut c, src[x - r - 1], -1.0);
+                }
+                out[x] = (s, c);
             }
-            if x > r {
-                add(&mut s, &mut c, src[x - r - 1][3], -1.0);
-            }
-            out[x] = (s, c);
-        }
-    });
+        });
     // Column pass on the row sums, every column's running sum advanced a row at a time (the
     // same additions per column, in the same order, as walking each column down — but over
     // contiguous rows), written back where the pixel itself is valid.
@@ -284,8 +309,8 @@ fn smooth_view_cosines(n: &mut [[f32; 4]], w: usize, r: usize) {
             }
         }
         for (x, p) in n[y * w..(y + 1) * w].iter_mut().enumerate() {
-            if p[3].is_finite() {
-                p[3] = if c[x] > 0.5 { s[x] / c[x] } else { f32::NAN };
+            if p.is_finite() {
+                *p = if c[x] > 0.5 { s[x] / c[x] } else { f32::NAN };
             }
         }
     }
@@ -328,12 +353,12 @@ fn merge(
 ) -> (PointCloud, Vec<MergeCounts>) {
     let t0 = std::time::Instant::now();
     // The views at once: each view's smoothing has serial stretches the others can fill.
-    let normals: Vec<Vec<[f32; 4]>> = views
+    let normals: Vec<ViewNormals> = views
         .par_iter()
         .map(|v| {
             let mut n = grid_normals(v.points, &v.camera.centre_mm(), params.normal_span_px);
             smooth_view_cosines(
-                &mut n,
+                &mut n.cos,
                 v.points.width as usize,
                 params.normal_span_px as usize,
             );
@@ -357,9 +382,10 @@ fn merge(
     for (ci, view) in views.iter().enumerate() {
         let w = view.points.width as usize;
         let mut c = MergeCounts {
-            offered: view.points.valid(),
+            offered: normals[ci].valid,
             ..MergeCounts::default()
         };
+        let cos = &normals[ci].cos;
         let t1 = std::time::Instant::now();
         // One pass per row: the kept pixels and the two counted causes.
         let per_row: Vec<(Vec<u32>, usize, usize)> = (0..view.points.height as usize)
@@ -371,12 +397,15 @@ fn merge(
                 }
                 for col in (0..w).step_by(stride) {
                     let i = row * w + col;
-                    if !view.points.points[i][0].is_finite() {
-                        continue;
-                    }
-                    let q = normals[ci][i][3];
+                    let q = cos[i];
                     if !q.is_finite() {
-                        no_normal += 1;
+                        // A hole, or a point without a normal. Told apart here only when
+                        // `stride` skips pixels: with every pixel taken, the points without a
+                        // normal are the valid ones not ranked (counted below), and the
+                        // points' plane is not read where there is no cosine.
+                        if stride > 1 && view.points.points[i][0].is_finite() {
+                            no_normal += 1;
+                        }
                     } else if better_elsewhere(views, &normals, grids.as_ref(), ci, i, q, tol2) {
                         elsewhere += 1;
                     } else {
@@ -386,10 +415,17 @@ fn merge(
                 (kept, no_normal, elsewhere)
             })
             .collect();
-        c.no_normal_stencil = per_row.iter().map(|r| r.1).sum();
         c.seen_better_elsewhere = per_row.iter().map(|r| r.2).sum();
+        let per_row_no_normal: usize = per_row.iter().map(|r| r.1).sum();
         let kept: Vec<Vec<u32>> = per_row.into_iter().map(|r| r.0).collect();
         c.kept = kept.iter().map(Vec::len).sum();
+        // A finite cosine implies a point (its view vector is finite), so with every pixel
+        // taken each valid point is kept, seen better elsewhere, or without a normal.
+        c.no_normal_stencil = if stride > 1 {
+            per_row_no_normal
+        } else {
+            c.offered - c.kept - c.seen_better_elsewhere
+        };
         c.stride = c.offered - c.kept - c.no_normal_stencil - c.seen_better_elsewhere;
         counts.push(c);
         t_rank += t1.elapsed();
@@ -408,10 +444,7 @@ fn merge(
     cloud.normals = Some(
         kept_all
             .par_iter()
-            .map(|o| {
-                let n = normals[o.0 as usize][o.1 as usize];
-                [n[0], n[1], n[2]]
-            })
+            .map(|o| normals[o.0 as usize].dir[o.1 as usize])
             .collect(),
     );
     cloud.colors = Some(
@@ -456,10 +489,10 @@ struct CosineGrids {
 const MAX_GRID_CELLS: f64 = 1_048_576.0;
 
 impl CosineGrids {
-    fn new(views: &[MergeView], normals: &[Vec<[f32; 4]>], tol_mm: f32) -> CosineGrids {
+    fn new(views: &[MergeView], normals: &[ViewNormals], tol_mm: f32) -> CosineGrids {
         let usable = |v: usize, i: usize| {
             let p = views[v].points.points[i];
-            (p.iter().all(|c| c.is_finite()) && normals[v][i][3].is_finite()).then_some(p)
+            (normals[v].cos[i].is_finite() && p.iter().all(|c| c.is_finite())).then_some(p)
         };
         // The bounds from every 8th pixel of every 8th row, widened by a cell: the grid need not
         // hold every point (one outside is counted in the nearest cell, which only widens what
@@ -510,14 +543,14 @@ impl CosineGrids {
                     .points
                     .points
                     .par_chunks(64 * 1024)
-                    .zip(normals[v].par_chunks(64 * 1024))
+                    .zip(normals[v].cos.par_chunks(64 * 1024))
                     .fold(
                         || vec![f32::NEG_INFINITY; cells],
-                        |mut m, (ps, ns)| {
-                            for (p, n) in ps.iter().zip(ns) {
-                                if p.iter().all(|c| c.is_finite()) && n[3].is_finite() {
+                        |mut m, (ps, qs)| {
+                            for (p, &q) in ps.iter().zip(qs) {
+                                if q.is_finite() && p.iter().all(|c| c.is_finite()) {
                                     let c = g.clamped_cell(*p);
-                                    m[c] = m[c].max(n[3]);
+                                    m[c] = m[c].max(q);
                                 }
                             }
                             m
@@ -599,7 +632,7 @@ fn dilate(m: &mut [f32], dims: [usize; 3]) {
 /// Whether another view sees point `i` of view `ci` as the same surface, more squarely.
 fn better_elsewhere(
     views: &[MergeView],
-    normals: &[Vec<[f32; 4]>],
+    normals: &[ViewNormals],
     grids: Option<&CosineGrids>,
     ci: usize,
     i: usize,
@@ -625,11 +658,11 @@ fn better_elsewhere(
             return false;
         }
         let j = row as usize * other.points.width as usize + col as usize;
-        let pj = other.points.points[j];
-        let qj = normals[cj][j][3];
-        if !pj[0].is_finite() || !qj.is_finite() {
-            return false;
+        let qj = normals[cj].cos[j];
+        if !qj.is_finite() {
+            return false; // no point there, or no normal (a finite cosine implies a point)
         }
+        let pj = other.points.points[j];
         let d2 = (0..3).map(|k| (pj[k] - p[k]).powi(2)).sum::<f32>();
         d2 < tol2 && (qj > q || (qj == q && cj < ci))
     })
@@ -671,9 +704,11 @@ mod tests {
             assert!(defined > w * h / 3, "span {span}: {defined} normals");
             for level in crate::simd::available() {
                 let got = grid_normals_at(level, &cp, &centre, span);
-                for (i, (g, r)) in got.iter().zip(&want).enumerate() {
+                assert_eq!(got.valid, cp.valid(), "span {span}");
+                for (i, r) in want.iter().enumerate() {
+                    let g = got.dir[i];
                     assert_eq!(
-                        g.map(f32::to_bits),
+                        [g[0], g[1], g[2], got.cos[i]].map(f32::to_bits),
                         r.map(f32::to_bits),
                         "span {span}, {}: pixel {i}",
                         level.name()
