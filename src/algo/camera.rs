@@ -50,31 +50,67 @@ impl Distortion {
         (xd, yd)
     }
 
-    /// Inverts [`Distortion::apply`] by Newton's method on the 2×2 system (converges to
-    /// ~1e-15 in a few steps for the mild distortion of machine-vision lenses).
+    /// [`Distortion::apply`]'s Jacobian at `(x, y)`: `[[∂xd/∂x, ∂xd/∂y], [∂yd/∂x, ∂yd/∂y]]`.
+    pub fn jacobian(&self, x: f64, y: f64) -> [[f64; 2]; 2] {
+        let r2 = x * x + y * y;
+        // radial = num / den in r²; its derivative in r² by the quotient rule.
+        let num = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3));
+        let dnum = self.k1 + r2 * (2.0 * self.k2 + 3.0 * r2 * self.k3);
+        let (radial, dradial) = if self.k4 != 0.0 || self.k5 != 0.0 || self.k6 != 0.0 {
+            let den = 1.0 + r2 * (self.k4 + r2 * (self.k5 + r2 * self.k6));
+            let dden = self.k4 + r2 * (2.0 * self.k5 + 3.0 * r2 * self.k6);
+            (num / den, (dnum * den - num * dden) / (den * den))
+        } else {
+            (num, dnum) // the denominator is 1: no division (as in `apply`)
+        };
+        let (p1, p2) = (self.p1, self.p2);
+        // ∂r²/∂x = 2x, ∂r²/∂y = 2y; the mixed terms are equal.
+        let mixed = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y;
+        [
+            [
+                radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x,
+                mixed,
+            ],
+            [
+                mixed,
+                radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x,
+            ],
+        ]
+    }
+
+    /// Inverts [`Distortion::apply`] by Newton's method on the 2×2 system with the analytic
+    /// Jacobian (to a residual below 1e-15 in a few steps for the mild distortion of
+    /// machine-vision lenses), starting from the distorted point itself.
     pub fn remove(&self, xd: f64, yd: f64) -> (f64, f64) {
+        self.remove_from(xd, yd, (xd, yd))
+    }
+
+    /// [`Distortion::remove`] from a starting guess (a neighbouring pixel's answer shifted by
+    /// the step between them needs about one step fewer); a guess that is not finite is
+    /// replaced by the distorted point.
+    pub fn remove_from(&self, xd: f64, yd: f64, start: (f64, f64)) -> (f64, f64) {
         if self.is_zero() {
             return (xd, yd);
         }
-        let (mut x, mut y) = (xd, yd);
+        let (mut x, mut y) = if start.0.is_finite() && start.1.is_finite() {
+            start
+        } else {
+            (xd, yd)
+        };
         for _ in 0..20 {
             let (fx, fy) = self.apply(x, y);
             let (ex, ey) = (fx - xd, fy - yd);
             if ex.abs() < 1e-15 && ey.abs() < 1e-15 {
                 break;
             }
-            // Numerical Jacobian: cheap and exact enough for a well-conditioned 2×2 system.
-            let h = 1e-7;
-            let (ax, ay) = self.apply(x + h, y);
-            let (bx, by) = self.apply(x, y + h);
-            let (j00, j10) = ((ax - fx) / h, (ay - fy) / h);
-            let (j01, j11) = ((bx - fx) / h, (by - fy) / h);
+            let [[j00, j01], [j10, j11]] = self.jacobian(x, y);
             let det = j00 * j11 - j01 * j10;
-            if det.abs() < 1e-12 {
+            if det.abs() < 1e-12 || det.is_nan() {
                 break;
             }
-            x -= (j11 * ex - j01 * ey) / det;
-            y -= (-j10 * ex + j00 * ey) / det;
+            let inv = 1.0 / det;
+            x -= (j11 * ex - j01 * ey) * inv;
+            y -= (-j10 * ex + j00 * ey) * inv;
         }
         (x, y)
     }
@@ -189,6 +225,11 @@ impl Pinhole {
         let (x, y) = self
             .distortion
             .remove((col - self.cx) / self.fx, (row - self.cy) / self.fy);
+        self.undistorted_ray(x, y)
+    }
+
+    /// Unit ray direction in the world frame through undistorted normalised coordinates.
+    fn undistorted_ray(&self, x: f64, y: f64) -> Vector3<f64> {
         (self.rotation.transpose() * Vector3::new(x, y, 1.0)).normalize()
     }
 }
@@ -208,12 +249,24 @@ impl RayTable {
         use rayon::prelude::*;
         let (w, h) = (cam.width as usize, cam.height as usize);
         let mut dirs = vec![[0f32; 3]; w * h];
-        dirs.par_chunks_mut(w).enumerate().for_each(|(row, out)| {
-            for (col, d) in out.iter_mut().enumerate() {
-                let r = cam.pixel_ray(col as f64, row as f64);
-                *d = [r.x as f32, r.y as f32, r.z as f32];
-            }
-        });
+        dirs.par_chunks_mut(w.max(1))
+            .enumerate()
+            .for_each(|(row, out)| {
+                // Along a row, each pixel's inversion starts from its left neighbour's answer
+                // shifted by the step between them ([`Pinhole::pixel_ray`]'s rays, to the Newton
+                // tolerance: a step fewer a pixel).
+                let yd = (row as f64 - cam.cy) / cam.fy;
+                let (mut last_xd, mut last) = (f64::NAN, (f64::NAN, f64::NAN));
+                for (col, d) in out.iter_mut().enumerate() {
+                    let xd = (col as f64 - cam.cx) / cam.fx;
+                    let (x, y) =
+                        cam.distortion
+                            .remove_from(xd, yd, (last.0 + (xd - last_xd), last.1));
+                    (last_xd, last) = (xd, (x, y));
+                    let r = cam.undistorted_ray(x, y);
+                    *d = [r.x as f32, r.y as f32, r.z as f32];
+                }
+            });
         RayTable {
             width: cam.width,
             height: cam.height,
@@ -259,16 +312,95 @@ mod tests {
         }
     }
 
+    /// The analytic Jacobian equals central differences, with every term of the model (the
+    /// rational denominator included).
+    #[test]
+    fn distortion_jacobian_equals_central_differences() {
+        let d = Distortion {
+            k1: -0.12,
+            k2: 0.05,
+            p1: 0.001,
+            p2: -0.0007,
+            k3: 0.02,
+            k4: 0.03,
+            k5: -0.01,
+            k6: 0.004,
+        };
+        let h = 1e-6;
+        for &(x, y) in &[
+            (0.0, 0.0),
+            (0.1, -0.05),
+            (-0.16, 0.12),
+            (0.2, 0.2),
+            (-0.3, -0.25),
+        ] {
+            let j = d.jacobian(x, y);
+            let ((ax, ay), (bx, by)) = (d.apply(x + h, y), d.apply(x - h, y));
+            let ((cx, cy), (ex, ey)) = (d.apply(x, y + h), d.apply(x, y - h));
+            let num = [
+                [(ax - bx) / (2.0 * h), (cx - ex) / (2.0 * h)],
+                [(ay - by) / (2.0 * h), (cy - ey) / (2.0 * h)],
+            ];
+            for (r, c) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                assert!(
+                    (j[r][c] - num[r][c]).abs() < 1e-8,
+                    "({x},{y}) [{r}][{c}]: {} vs {}",
+                    j[r][c],
+                    num[r][c]
+                );
+            }
+        }
+    }
+
+    /// The ray table's rays (each row's inversions warm-started) are [`Pinhole::pixel_ray`]'s,
+    /// and project back onto their pixels.
+    #[test]
+    fn ray_table_equals_pixel_rays() {
+        let c = cam();
+        let t = RayTable::new(&c);
+        for (col, row) in [
+            (0u32, 0u32),
+            (1, 0),
+            (319, 239),
+            (639, 0),
+            (600, 17),
+            (5, 470),
+            (639, 479),
+        ] {
+            let d = t.dir((row * c.width + col) as usize);
+            let r = c.pixel_ray(col as f64, row as f64);
+            assert!((d - r).norm() < 3e-7, "({col},{row}): {d:?} vs {r:?}");
+            let [u, v] = c.project(&(c.centre_mm() + r * 97.0)).unwrap();
+            assert!((u - col as f64).abs() < 1e-6 && (v - row as f64).abs() < 1e-6);
+        }
+    }
+
     #[test]
     fn undistort_inverts_distort() {
-        let d = cam().distortion;
-        for &(x, y) in &[(0.0, 0.0), (0.1, -0.05), (-0.16, 0.12), (0.2, 0.2)] {
-            let (xd, yd) = d.apply(x, y);
-            let (ux, uy) = d.remove(xd, yd);
-            assert!(
-                (ux - x).abs() < 1e-12 && (uy - y).abs() < 1e-12,
-                "{x},{y} -> {ux},{uy}"
-            );
+        let rational = Distortion {
+            k3: 0.02,
+            k4: 0.03,
+            k5: -0.01,
+            k6: 0.004,
+            ..cam().distortion
+        };
+        for d in [cam().distortion, rational] {
+            for &(x, y) in &[(0.0, 0.0), (0.1, -0.05), (-0.16, 0.12), (0.2, 0.2)] {
+                let (xd, yd) = d.apply(x, y);
+                let (ux, uy) = d.remove(xd, yd);
+                assert!(
+                    (ux - x).abs() < 1e-12 && (uy - y).abs() < 1e-12,
+                    "{d:?}: {x},{y} -> {ux},{uy}"
+                );
+                // From a poor start, and from none (NaN: the distorted point instead).
+                for start in [(x + 0.01, y - 0.01), (f64::NAN, 0.0)] {
+                    let (vx, vy) = d.remove_from(xd, yd, start);
+                    assert!(
+                        (vx - x).abs() < 1e-12 && (vy - y).abs() < 1e-12,
+                        "{start:?}"
+                    );
+                }
+            }
         }
     }
 
