@@ -138,7 +138,13 @@ fn motion_truth_round_trips() {
 /// wanders and was within 1.5e-8 mm of converging after its 12 steps — it converged by chance
 /// before and misses now. Every other sample of every frame is unchanged; the truth moves by
 /// rounding only (grid surface points by ≤ 1 ulp, one base normal by 2e-9, minutia directions
-/// by 1e-16 rad).
+/// by 1e-16 rad). Re-taken 2026-12-25 when the lens distortion came to be inverted with its
+/// analytic Jacobian (`Distortion::remove`, tested against central differences; the rays move
+/// in their last bits): 138 of the 2,949,120 samples changed, in two 3×3 spots — cam-centre
+/// around column 262, row 148 and cam-right around column 264, row 127 — each the blur of one
+/// ray that missed the finger before and hits it now (truth flags 0 → 3, depth ~109 mm): rays
+/// of the same wandering Newton iteration as above. Every other sample and every other truth
+/// depth is unchanged.
 #[test]
 fn a_still_ideal_finger_renders_todays_frames_bit_for_bit() {
     let cfg = small_config("");
