@@ -78,8 +78,7 @@ impl Front {
         let last = self.items.pop().expect("not empty");
         self.pos[top.1 as usize] = NOT_HELD;
         if !self.items.is_empty() {
-            self.items[0] = last;
-            self.pos[last.1 as usize] = 0;
+            self.put(0, last);
             self.down(0);
         }
         Some(top.1)
@@ -92,12 +91,10 @@ impl Front {
             if !Self::before(it, self.items[parent]) {
                 break;
             }
-            self.items[i] = self.items[parent];
-            self.pos[self.items[i].1 as usize] = i as u32;
+            self.put(i, self.items[parent]);
             i = parent;
         }
-        self.items[i] = it;
-        self.pos[it.1 as usize] = i as u32;
+        self.put(i, it);
     }
 
     fn down(&mut self, mut i: usize) {
@@ -116,10 +113,14 @@ impl Front {
             if !Self::before(self.items[c], it) {
                 break;
             }
-            self.items[i] = self.items[c];
-            self.pos[self.items[i].1 as usize] = i as u32;
+            self.put(i, self.items[c]);
             i = c;
         }
+        self.put(i, it);
+    }
+
+    /// `it` into slot `i`, its vertex's position kept with it.
+    fn put(&mut self, i: usize, it: (f64, u32)) {
         self.items[i] = it;
         self.pos[it.1 as usize] = i as u32;
     }
